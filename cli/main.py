@@ -1,0 +1,22 @@
+"""The ``wysiwyg`` command: one click group, one thin command per stage."""
+
+from __future__ import annotations
+
+from importlib.metadata import version as package_version
+
+import click
+
+from wysiwyg.cli.simulate import simulate
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(package_version("wysiwyg"), prog_name="wysiwyg")
+def cli() -> None:
+    """Visibility-aware LiDAR 3D object detection (Hu et al., CVPR 2020) on nuScenes.
+
+    Stages: simulate (a synthetic nuScenes-format dataset) -> preprocess (visibility store)
+    -> train -> evaluate; inspect shows one sample. Every command takes --help.
+    """
+
+
+cli.add_command(simulate)

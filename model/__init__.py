@@ -1,0 +1,1 @@
+"""Two-stream PointPillars detector."""

@@ -1,0 +1,1 @@
+"""Cached visibility store and detector pipeline stages: sweeps -> store -> loader."""

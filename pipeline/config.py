@@ -1,0 +1,236 @@
+"""The typed configuration tree and the one grid definition.
+
+Configs are TOML files in ``configs/`` (``paper.toml``, ``tiny.toml``) or any path. Every stage
+takes its grid from :class:`Grid`; nothing else re-derives bounds, voxel size or shape.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+class ConfigError(ValueError):
+    """A config file that cannot be used; the message names the file, the key and the fix."""
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Axis-aligned voxel grid in the keyframe lidar frame, laid out (z, y, x).
+
+    Bounds are in metres; ``voxel`` is the edge length of a cubic voxel. The visibility grid equals
+    the pillar grid in x and y, so its z-slices become the detector's visibility channels.
+    """
+
+    x_min: float = -50.0
+    x_max: float = 50.0
+    y_min: float = -50.0
+    y_max: float = 50.0
+    z_min: float = -5.0
+    z_max: float = 3.0
+    voxel: float = 0.25
+
+    def __post_init__(self) -> None:
+        for lo, hi, axis in (
+            (self.x_min, self.x_max, "x"),
+            (self.y_min, self.y_max, "y"),
+            (self.z_min, self.z_max, "z"),
+        ):
+            if not hi > lo:
+                raise ConfigError(f"grid: {axis}_max ({hi}) must exceed {axis}_min ({lo})")
+            cells = (hi - lo) / self.voxel
+            if abs(cells - round(cells)) > 1e-6:
+                raise ConfigError(
+                    f"grid: the {axis} extent {hi - lo} m is not a whole number of "
+                    f"{self.voxel} m voxels; change the bounds or the voxel size"
+                )
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Number of voxels as (nz, ny, nx)."""
+        return (
+            round((self.z_max - self.z_min) / self.voxel),
+            round((self.y_max - self.y_min) / self.voxel),
+            round((self.x_max - self.x_min) / self.voxel),
+        )
+
+    @property
+    def lower(self) -> np.ndarray:
+        """Lower corner (x, y, z) in metres, float64."""
+        return np.array([self.x_min, self.y_min, self.z_min], dtype=np.float64)
+
+    @property
+    def dims_xyz(self) -> np.ndarray:
+        """Number of voxels as (nx, ny, nz), int64, the order the kernels index in."""
+        nz, ny, nx = self.shape
+        return np.array([nx, ny, nz], dtype=np.int64)
+
+    def voxel_index(self, points: np.ndarray) -> np.ndarray:
+        """Integer voxel coordinates (ix, iy, iz) of points (N, >=3); may lie outside the grid."""
+        return np.floor((np.asarray(points)[:, :3] - self.lower) / self.voxel).astype(np.int64)
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """Boolean mask (N,) of the points whose voxel lies inside the grid."""
+        idx = self.voxel_index(points)
+        return np.all((idx >= 0) & (idx < self.dims_xyz), axis=1)
+
+    def as_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """Which LiDAR sweeps make one sample, and which points are dropped before casting."""
+
+    n_sweeps: int = 10  # previous sweeps in addition to the keyframe
+    near_radius: float = 1.0  # drop |x| < r and |y| < r (ego body, no-return), as the devkit does
+
+
+@dataclass(frozen=True)
+class LogOddsConfig:
+    """OctoMap sensor model. ``clamp`` false is the released code's rule (sum, no clamping)."""
+
+    hit: float = math.log(0.7 / 0.3)
+    miss: float = math.log(0.4 / 0.6)
+    clamp: bool = False
+    clamp_min: float = math.log(0.1192 / 0.8808)
+    clamp_max: float = math.log(0.971 / 0.029)
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Two-stream PointPillars (SPEC section 5)."""
+
+    max_points_per_pillar: int = 60
+    max_pillars_train: int = 25000
+    max_pillars_eval: int = 30000
+    pillar_channels: int = 64
+    layer_nums: tuple[int, ...] = (3, 5, 5)
+    layer_strides: tuple[int, ...] = (2, 2, 2)
+    filters: tuple[int, ...] = (96, 192, 384)
+    upsample_strides: tuple[float, ...] = (0.5, 1.0, 2.0)
+    upsample_filters: tuple[int, ...] = (192, 192, 192)
+    small_head_channels: int = 64
+    small_head_range: float = 40.0
+    fusion: str = "early"  # early | late | none | only
+    visibility_input: str = "temporal"  # temporal (sigmoid log-odds) | instantaneous
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Object augmentation from the object database (SPEC section 4)."""
+
+    mode: str = "drilling"  # none | naive | culling | drilling
+    classes: tuple[str, ...] = ("bus", "trailer", "truck")
+    max_per_class: int = 4
+    min_points: int = 5
+    flip_x: bool = True
+    flip_y: bool = True
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Adam with a one-cycle schedule (SPEC section 5)."""
+
+    epochs: int = 20
+    batch_size: int = 3
+    lr_max: float = 3e-3
+    div_factor: float = 10.0
+    pct_start: float = 0.4
+    weight_decay: float = 0.01
+    grad_clip: float = 10.0
+    num_workers: int = 2
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole tree; ``name`` is the preset or file it came from."""
+
+    name: str = "paper"
+    grid: Grid = field(default_factory=Grid)
+    sweeps: SweepConfig = field(default_factory=SweepConfig)
+    logodds: LogOddsConfig = field(default_factory=LogOddsConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+_SECTIONS: dict[str, type] = {
+    "grid": Grid,
+    "sweeps": SweepConfig,
+    "logodds": LogOddsConfig,
+    "detector": DetectorConfig,
+    "augment": AugmentConfig,
+    "train": TrainConfig,
+}
+
+
+def _build_section(cls: type, values: dict[str, Any], source: str, section: str) -> Any:
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ConfigError(
+            f"{source}: unknown key(s) {unknown} in [{section}]; known keys: {sorted(known)}"
+        )
+    kwargs = {}
+    for key, value in values.items():
+        default = getattr(cls(), key) if key in known else None
+        if isinstance(default, tuple):
+            value = tuple(value)
+        elif isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ConfigError(f"{source}: [{section}] {key} must be true or false")
+        elif isinstance(default, float):
+            value = float(value)
+        elif isinstance(default, int) and not isinstance(value, int):
+            raise ConfigError(f"{source}: [{section}] {key} must be an integer, got {value!r}")
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<dict>", name: str = "custom") -> Config:
+    """Build a :class:`Config` from nested dicts, rejecting unknown sections and keys."""
+    unknown = sorted(set(data) - set(_SECTIONS) - {"name"})
+    if unknown:
+        raise ConfigError(
+            f"{source}: unknown section(s) {unknown}; known sections: {sorted(_SECTIONS)}"
+        )
+    sections = {
+        key: _build_section(cls, data.get(key, {}), source, key) for key, cls in _SECTIONS.items()
+    }
+    return Config(name=str(data.get("name", name)), **sections)
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+
+
+def load_config(name_or_path: str | Path = "paper") -> Config:
+    """Load a preset by name (``paper``, ``tiny``) or a TOML file by path."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = CONFIG_DIR / f"{name_or_path}.toml"
+        if not path.exists():
+            raise ConfigError(
+                f"no config preset {str(name_or_path)!r}; presets: {preset_names()}, "
+                "or pass the path of a .toml file"
+            )
+    if not path.exists():
+        raise ConfigError(f"config file {path} does not exist")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from err
+    return config_from_dict(data, source=str(path), name=path.stem)

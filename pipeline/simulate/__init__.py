@@ -1,0 +1,1 @@
+"""Synthetic nuScenes-format LiDAR world: scene layout, HDL-32E raycaster, table writer."""
