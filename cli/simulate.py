@@ -39,7 +39,8 @@ def simulate(dataroot: Path, version: str, seed: int, scenes: int | None, durati
     from wysiwyg.pipeline.simulate.writer import simulate_dataset, sweeps_total
 
     if version == "v1.0-mini" and scenes is not None:
-        raise click.BadParameter("v1.0-mini always has its 10 scenes; use --version v1.0-trainval", param_hint="--scenes")
+        raise click.BadParameter("v1.0-mini always has its 10 scenes; use --version v1.0-trainval",
+                                 param_hint="--scenes")
     if (dataroot / version).exists():
         if not overwrite:
             raise click.ClickException(f"{dataroot / version} already exists; use --overwrite to replace it")

@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-
 from wysiwyg.pipeline.simulate import lidar
 from wysiwyg.pipeline.simulate.world import (
     DETECTION_CLASSES,
@@ -194,7 +193,6 @@ def _write_scene(dataroot: Path, tables: _Tables, index: int, name: str, layout:
     jitter = rng.integers(-800, 800, size=n_sweeps)
     timestamps = [stamp + i * 1_000_000 // SWEEP_HZ + int(jitter[i]) for i in range(n_sweeps)]
     materials = np.concatenate([[a.material for a in layout.actors], layout.static_material]).astype(np.int64)
-    n_actors = len(layout.actors)
     ann_chain: dict[int, list[dict]] = {}
     n_points = []
 

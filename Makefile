@@ -1,0 +1,34 @@
+# The two front-door commands: `make demo` (the main job end to end on the synthetic set)
+# and `make test`. Both create .venv and install the project on first use.
+VENV ?= .venv
+PYTHON ?= python3
+BIN := $(VENV)/bin
+DATAROOT ?= data/nuscenes
+OUT ?= outputs
+
+.PHONY: install demo test lint clean
+
+install: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# the local CPU wheel; an unpinned torch would pull a multi-GB CUDA build
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[test]'
+	touch $@
+
+demo: install
+	$(BIN)/wysiwyg simulate --dataroot $(DATAROOT) --version v1.0-mini --seed 0 --overwrite \
+		--preview $(OUT)/simulate_preview.png
+	@echo "dataset:  $(DATAROOT) (v1.0-mini, 10 scenes)"
+	@echo "preview:  $(OUT)/simulate_preview.png"
+
+test: install
+	$(BIN)/python -m pytest -q
+
+lint: install
+	$(BIN)/ruff check .
+
+clean:
+	rm -rf $(VENV) $(OUT) cache runs inspect

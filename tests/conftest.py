@@ -1,0 +1,46 @@
+"""Shared fixtures: the small synthetic dataset and the real data in ../shared."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+from wysiwyg.pipeline.simulate.writer import simulate_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("WYSIWYG_SHARED", REPO.parent / "shared"))
+REAL_SWEEP = "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
+
+# Seconds per scene of the test dataset: 4 keyframes a scene, 41 sweeps.
+TEST_DURATION = 2.0
+
+
+def shared_file(name: str) -> Path:
+    """A file of ../shared/data/real; skips when shared/ is absent, except on CI where it fails."""
+    path = SHARED / "data" / "real" / name
+    if not path.exists():
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"{path} is missing: CI must provide ../shared (set WYSIWYG_SHARED to move it)")
+        pytest.skip(f"{path} not present (../shared is not part of the repository)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def real_sweep_path() -> Path:
+    return shared_file(REAL_SWEEP)
+
+
+@pytest.fixture(scope="session")
+def mini_dataroot(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The 10 mini scenes, 2 s each, seed 0."""
+    root = tmp_path_factory.mktemp("nuscenes_mini")
+    simulate_dataset(root, "v1.0-mini", seed=0, duration=TEST_DURATION)
+    return root
+
+
+@pytest.fixture(scope="session")
+def mini_nusc(mini_dataroot: Path):
+    from nuscenes import NuScenes
+
+    return NuScenes("v1.0-mini", str(mini_dataroot), verbose=False)
