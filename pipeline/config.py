@@ -46,12 +46,14 @@ class Grid:
         ):
             if not hi > lo:
                 raise ConfigError(f"grid: {axis}_max ({hi}) must exceed {axis}_min ({lo})")
-            cells = (hi - lo) / self.voxel
-            if abs(cells - round(cells)) > 1e-6:
-                raise ConfigError(
-                    f"grid: the {axis} extent {hi - lo} m is not a whole number of "
-                    f"{self.voxel} m voxels; change the bounds or the voxel size"
-                )
+            for bound in (lo, hi):
+                # voxel faces on multiples of the voxel size, as OctoMap's keys, so the two agree
+                cells = bound / self.voxel
+                if abs(cells - round(cells)) > 1e-9:
+                    raise ConfigError(
+                        f"grid: {axis} bound {bound} m is not a whole number of {self.voxel} m voxels; "
+                        "change the bounds or the voxel size"
+                    )
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -61,6 +63,12 @@ class Grid:
             round((self.y_max - self.y_min) / self.voxel),
             round((self.x_max - self.x_min) / self.voxel),
         )
+
+    @property
+    def lower_key(self) -> np.ndarray:
+        """Integer key (floor(coordinate / voxel)) of the lower corner voxel, (x, y, z), int64."""
+        return np.array([round(self.x_min / self.voxel), round(self.y_min / self.voxel),
+                         round(self.z_min / self.voxel)], dtype=np.int64)
 
     @property
     def lower(self) -> np.ndarray:
@@ -74,8 +82,13 @@ class Grid:
         return np.array([nx, ny, nz], dtype=np.int64)
 
     def voxel_index(self, points: np.ndarray) -> np.ndarray:
-        """Integer voxel coordinates (ix, iy, iz) of points (N, >=3); may lie outside the grid."""
-        return np.floor((np.asarray(points)[:, :3] - self.lower) / self.voxel).astype(np.int64)
+        """Integer voxel coordinates (ix, iy, iz) of points (N, >=3); may lie outside the grid.
+
+        The rule is OctoMap's: floor(coordinate * (1 / voxel)) on the float32 coordinate, less the
+        lower corner's key, so that a point on a voxel face belongs to the voxel above it.
+        """
+        coords = np.asarray(points)[:, :3].astype(np.float32).astype(np.float64)
+        return np.floor(coords * (1.0 / self.voxel)).astype(np.int64) - self.lower_key
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """Boolean mask (N,) of the points whose voxel lies inside the grid."""

@@ -45,7 +45,7 @@ def test_unknown_key_and_section_are_refused(tmp_path: Path) -> None:
 
 def test_grid_must_tile_its_extent() -> None:
     with pytest.raises(ConfigError, match="whole number"):
-        Grid(x_min=-1.0, x_max=1.1, voxel=0.25)
+        Grid(x_min=-1.1, x_max=1.0, voxel=0.25)
 
 
 def test_grid_indexing() -> None:

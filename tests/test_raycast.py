@@ -1,0 +1,278 @@
+"""The raycasting kernels against slow references, by hand, and by property tests."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+from reference_raycast import (
+    alg1_reference,
+    exact_segment_voxels,
+    key_of,
+    octomap_ray_keys,
+    reference_labels,
+    reference_temporal,
+)
+from wysiwyg.pipeline import raycast
+from wysiwyg.pipeline.config import Grid, LogOddsConfig
+
+GRID = Grid(x_min=-4.0, x_max=4.0, y_min=-4.0, y_max=4.0, z_min=-2.0, z_max=2.0, voxel=0.5)
+PROPERTY = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def _linear(keys, grid: Grid = GRID) -> list[int]:
+    lo = grid.lower_key
+    nx, ny, nz = grid.dims_xyz
+    out = []
+    for k in keys:
+        x, y, z = k[0] - lo[0], k[1] - lo[1], k[2] - lo[2]
+        if 0 <= x < nx and 0 <= y < ny and 0 <= z < nz:
+            out.append(int((z * ny + y) * nx + x))
+    return out
+
+
+def kernel_ray(origin, point, grid: Grid = GRID) -> list[int]:
+    return raycast.trace_ray(np.asarray(origin, np.float32), np.asarray(point, np.float32),
+                             float(grid.voxel), grid.lower_key, grid.dims_xyz).tolist()
+
+
+# coordinates: anywhere in and around the grid, on voxel faces, or on a coarse lattice of corners
+def _coord(lo: float, hi: float):
+    return st.one_of(
+        st.floats(lo, hi, allow_nan=False, width=32),
+        st.integers(int(lo * 4), int(hi * 4)).map(lambda i: i * 0.25),
+        st.integers(int(lo), int(hi)).map(float),
+    )
+
+
+point3 = st.tuples(_coord(-6, 6), _coord(-6, 6), _coord(-3.5, 3.5))
+origin3 = st.tuples(_coord(-4.625, 4.625), _coord(-4.625, 4.625), _coord(-2.375, 2.375))
+
+
+def _axis_aligned(origin, axis: int, delta: float):
+    p = list(origin)
+    p[axis] += delta
+    return tuple(p)
+
+
+@PROPERTY
+@given(origin3, point3)
+def test_trace_equals_octomap_port(origin, point) -> None:
+    assert kernel_ray(origin, point) == _linear(octomap_ray_keys(origin, point, GRID.voxel))
+
+
+@PROPERTY
+@given(origin3, st.integers(0, 2), st.floats(-9, 9, allow_nan=False, width=32))
+def test_axis_aligned_rays_equal_octomap_port(origin, axis, delta) -> None:
+    point = _axis_aligned(origin, axis, delta)
+    assert kernel_ray(origin, point) == _linear(octomap_ray_keys(origin, point, GRID.voxel))
+
+
+@PROPERTY
+@given(st.integers(0, 2**32 - 1))
+def test_generic_rays_cross_exactly_the_voxels_of_the_segment(seed) -> None:
+    """Away from ties (corner crossings, endpoints on faces) the float walk is the exact geometry."""
+    rng = np.random.default_rng(seed)  # generic coordinates: hypothesis prefers the tie cases
+    origin = rng.uniform([-4.6, -4.6, -2.4], [4.6, 4.6, 2.4]).astype(np.float32)
+    point = rng.uniform([-6, -6, -3.5], [6, 6, 3.5]).astype(np.float32)
+    o, p = origin, point
+    d = p.astype(np.float64) - o
+    for i in range(3):
+        assume(abs(d[i]) > 1e-3)
+        for c in (o[i], p[i]):
+            assume(abs(c / GRID.voxel - round(c / GRID.voxel)) > 1e-4)
+    ts = []
+    for i in range(3):
+        for m in range(-40, 40):
+            t = (m * GRID.voxel - o[i]) / d[i]
+            if 0 < t < 1:
+                ts.append(t)
+    ts.sort()
+    assume(all(b - a > 1e-6 for a, b in zip(ts[:-1], ts[1:], strict=False)))
+    assert kernel_ray(origin, point) == _linear(exact_segment_voxels(origin, point, GRID.voxel))
+
+
+def test_trace_by_hand() -> None:
+    g = Grid(x_min=0, x_max=3, y_min=0, y_max=1, z_min=0, z_max=1, voxel=1.0)  # three voxels in x
+    # from the middle of voxel 0 to the middle of voxel 2: voxels 0 and 1 free, 2 is the end
+    assert kernel_ray((0.5, 0.5, 0.5), (2.5, 0.5, 0.5), g) == [0, 1]
+    # same voxel: nothing free
+    assert kernel_ray((0.2, 0.5, 0.5), (0.8, 0.5, 0.5), g) == []
+    # an endpoint on a face belongs to the voxel above it
+    assert kernel_ray((0.5, 0.5, 0.5), (2.0, 0.5, 0.5), g) == [0, 1]
+    # negative direction, no start-voxel shift: from voxel 2 back to voxel 0
+    assert kernel_ray((2.5, 0.5, 0.5), (0.5, 0.5, 0.5), g) == [2, 1]
+    # from outside the grid: only the in-grid voxels before the end
+    assert kernel_ray((-5.5, 0.5, 0.5), (2.5, 0.5, 0.5), g) == [0, 1]
+    # a point beyond the grid frees every in-grid voxel on its ray
+    assert kernel_ray((0.5, 0.5, 0.5), (9.5, 0.5, 0.5), g) == [0, 1, 2]
+    # a ray that misses the grid entirely
+    assert kernel_ray((0.5, 5.5, 0.5), (2.5, 5.5, 0.5), g) == []
+
+
+clouds = st.lists(point3, min_size=0, max_size=40)
+
+
+@PROPERTY
+@given(clouds, origin3)
+def test_instantaneous_equals_octomap_port(points, origin) -> None:
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    ours = raycast.instantaneous_visibility(pts, origin, GRID)
+    assert ours.dtype == np.int8 and ours.shape == GRID.shape
+    np.testing.assert_array_equal(ours, reference_labels(pts, origin, GRID))
+
+
+@PROPERTY
+@given(clouds, origin3)
+def test_instantaneous_invariants(points, origin) -> None:
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    vol = raycast.instantaneous_visibility(pts, origin, GRID).ravel()
+    ends = set(_linear([key_of(p, GRID.voxel) for p in pts]))
+    assert set(np.flatnonzero(vol == 1).tolist()) == ends  # occupied = in-grid endpoint voxels
+    for p in pts:
+        crossed = kernel_ray(origin, p)
+        assert all(vol[v] != 0 for v in crossed)  # crossed before the endpoint: free or occupied
+
+
+def test_empty_and_bad_input() -> None:
+    empty = raycast.instantaneous_visibility(np.zeros((0, 3)), (0, 0, 0), GRID)
+    assert not empty.any()
+    with pytest.raises(ValueError, match="non-finite"):
+        raycast.instantaneous_visibility(np.array([[np.nan, 0, 0]]), (0, 0, 0), GRID)
+    with pytest.raises(ValueError, match="shape"):
+        raycast.instantaneous_visibility(np.zeros((4, 2)), (0, 0, 0), GRID)
+    with pytest.raises(ValueError, match="origin"):
+        raycast.instantaneous_visibility(np.zeros((4, 3)), (0, 0), GRID)
+
+
+def test_threads_give_the_same_volume() -> None:
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-6, 6, size=(3000, 3)).astype(np.float32)
+    one = raycast.instantaneous_visibility(pts, (0.1, 0.2, 0.3), GRID, threads=1)
+    two = raycast.instantaneous_visibility(pts, (0.1, 0.2, 0.3), GRID, threads=2)
+    np.testing.assert_array_equal(one, two)
+
+
+sweep_sets = st.lists(st.tuples(clouds, origin3), min_size=1, max_size=5)
+
+
+@PROPERTY
+@given(sweep_sets)
+def test_temporal_equals_octomap_port(sweeps) -> None:
+    clouds_ = [np.asarray(c, np.float32).reshape(-1, 3) for c, _ in sweeps]
+    origins = np.array([o for _, o in sweeps], dtype=np.float64)
+    cfg = LogOddsConfig()
+    for threads in (1, 2):
+        counts = raycast.temporal_counts(clouds_, origins, GRID, threads=threads)
+        # the counts are the sums of the sweeps' own labels
+        labels = [raycast.instantaneous_visibility(c, o, GRID) for c, o in zip(clouds_, origins, strict=True)]
+        np.testing.assert_array_equal(counts.hits, sum((lab == 1).astype(np.uint8) for lab in labels))
+        np.testing.assert_array_equal(counts.misses, sum((lab == -1).astype(np.uint8) for lab in labels))
+    ref, ref_known = reference_temporal(clouds_, origins, GRID, cfg.hit, cfg.miss, clamp=None)
+    ours, known = raycast.temporal_logodds(clouds_, origins, GRID, cfg)
+    np.testing.assert_array_equal(known, ref_known)
+    np.testing.assert_allclose(ours, ref, atol=1e-5)  # float32 sums in another order
+    clamped = LogOddsConfig(clamp=True)
+    ref_c, ref_known_c = reference_temporal(clouds_, origins, GRID, cfg.hit, cfg.miss,
+                                            clamp=(clamped.clamp_min, clamped.clamp_max))
+    ours_c, known_c = raycast.temporal_logodds(clouds_, origins, GRID, clamped)
+    np.testing.assert_array_equal(known_c, ref_known_c)
+    np.testing.assert_array_equal(ours_c, ref_c)  # same order, same float32 arithmetic: exact
+
+
+def test_clamping_is_applied_after_every_sweep() -> None:
+    # one voxel observed free 8 times, then occupied twice: clamped -2.0 + 2 * 0.847 > 0,
+    # unclamped 8 * -0.405 + 2 * 0.847 < 0
+    pt_free = np.array([[3.2, 0.1, 0.1]], np.float32)  # its ray crosses (1.2, 0.1, 0.1)
+    pt_hit = np.array([[1.2, 0.1, 0.1]], np.float32)
+    sweeps = [pt_free] * 8 + [pt_hit] * 2
+    origins = np.zeros((10, 3))
+    v = tuple(GRID.voxel_index(pt_hit)[0])
+    clamped, _ = raycast.temporal_logodds(sweeps, origins, GRID, LogOddsConfig(clamp=True))
+    unclamped, _ = raycast.temporal_logodds(sweeps, origins, GRID, LogOddsConfig(clamp=False))
+    assert clamped[v[2], v[1], v[0]] == pytest.approx(-2.0 + 2 * 0.8473, abs=1e-3)
+    assert unclamped[v[2], v[1], v[0]] == pytest.approx(8 * -0.4055 + 2 * 0.8473, abs=1e-3)
+
+
+# ---- Alg. 1 -------------------------------------------------------------------------------
+
+LINE = Grid(x_min=0, x_max=10, y_min=-1, y_max=1, z_min=-1, z_max=1, voxel=0.5)
+ORIGIN = (0.25, 0.25, 0.25)
+
+
+def _row(x: float) -> np.ndarray:
+    return np.array([[x, 0.25, 0.25]], np.float32)
+
+
+def test_alg1_by_hand_wall_in_front_of_pasted_object() -> None:
+    wall, pasted, behind = _row(3.1), _row(6.1), _row(8.1)
+    points = np.concatenate([wall, behind])
+    obj = np.zeros(1, np.int64)
+    ix = lambda x: (2, 2, int(x / 0.5))  # noqa: E731  (z, y, x) of the row's voxel
+    for mode in raycast.MODES:
+        out = raycast.augmented_visibility(points, pasted, obj, ORIGIN, LINE, mode)
+        assert not out.keep_points[1], "a real point behind the pasted object survives"
+        assert out.labels[ix(8.1)] == 0
+    naive = raycast.augmented_visibility(points, pasted, obj, ORIGIN, LINE, "naive")
+    assert naive.keep_points[0] and naive.keep_pasted[0]
+    assert naive.labels[ix(3.1)] == 1 and naive.labels[ix(6.1)] == 1
+    culled = raycast.augmented_visibility(points, pasted, obj, ORIGIN, LINE, "culling")
+    assert culled.keep_points[0] and not culled.keep_pasted[0]
+    assert culled.labels[ix(3.1)] == 1 and culled.labels[ix(6.1)] == 0
+    drilled = raycast.augmented_visibility(points, pasted, obj, ORIGIN, LINE, "drilling")
+    assert not drilled.keep_points[0] and drilled.keep_pasted[0]
+    assert drilled.labels[ix(3.1)] == -1 and drilled.labels[ix(6.1)] == 1
+
+
+def test_alg1_pasted_objects_occlude_each_other() -> None:
+    pasted = np.concatenate([_row(4.1), _row(7.1)])
+    out = raycast.augmented_visibility(np.zeros((0, 3)), pasted, np.array([0, 1]), ORIGIN, LINE, "drilling")
+    assert out.keep_pasted.tolist() == [True, False]
+    same = raycast.augmented_visibility(np.zeros((0, 3)), pasted, np.array([0, 0]), ORIGIN, LINE, "drilling")
+    assert same.keep_pasted.tolist() == [True, True]  # one object's points do not cull each other
+
+
+def test_alg1_shared_voxel_stays_occupied() -> None:
+    real, pasted = _row(5.1), _row(5.3)  # one voxel, x in [5.0, 5.5)
+    for mode in raycast.MODES:
+        out = raycast.augmented_visibility(real, pasted, np.zeros(1, np.int64), ORIGIN, LINE, mode)
+        assert out.labels[2, 2, 10] == 1 and out.keep_pasted[0] and out.keep_points[0]
+
+
+scenes = st.tuples(clouds, st.lists(st.tuples(point3, st.integers(0, 2)), max_size=25), origin3,
+                   st.sampled_from(raycast.MODES))
+
+
+@PROPERTY
+@given(scenes)
+def test_alg1_equals_reference_and_invariants(scene) -> None:
+    points, pasted_and_obj, origin, mode = scene
+    p = np.asarray(points, np.float32).reshape(-1, 3)
+    q = np.asarray([x for x, _ in pasted_and_obj], np.float32).reshape(-1, 3)
+    obj = np.asarray([k for _, k in pasted_and_obj], np.int64)
+    out = raycast.augmented_visibility(p, q, obj, origin, GRID, mode)
+    labels, keep_p, keep_q = alg1_reference(p, q, obj, origin, GRID, mode)
+    np.testing.assert_array_equal(out.labels, labels)
+    np.testing.assert_array_equal(out.keep_points, keep_p)
+    np.testing.assert_array_equal(out.keep_pasted, keep_q)
+    p_voxels = set(_linear([key_of(x, GRID.voxel) for x in p]))
+    q_voxels = set(_linear([key_of(x, GRID.voxel) for x in q]))
+    if mode == "culling":  # no kept pasted point has a real point in front of it
+        for x, kept in zip(q, out.keep_pasted, strict=True):
+            if kept:
+                assert not (set(kernel_ray(origin, x)) & (p_voxels - q_voxels))
+    if mode == "drilling":  # no kept real point lies in front of a kept pasted point
+        kept_rays = set()
+        for x, kept in zip(q, out.keep_pasted, strict=True):
+            if kept:
+                kept_rays |= set(kernel_ray(origin, x))
+        for x, kept in zip(p, out.keep_points, strict=True):
+            v = _linear([key_of(x, GRID.voxel)])
+            if kept and v and v[0] not in q_voxels:
+                assert v[0] not in kept_rays
+
+
+def test_alg1_rejects_a_bad_mode() -> None:
+    with pytest.raises(ValueError, match="mode"):
+        raycast.augmented_visibility(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1), (0, 0, 0), GRID, "drill")
