@@ -235,6 +235,21 @@ def trace_ray(origin, point, res, lo, dims):
     return buf[:n].copy()
 
 
+@ngjit
+def _count_steps(points, origin, res, lo, dims):
+    buf = np.empty(dims[0] + dims[1] + dims[2] + 3, dtype=np.int64)
+    total = 0
+    for i in range(points.shape[0]):
+        total += _trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
+                        res, 1.0 / res, lo, dims, buf)
+    return total
+
+
+def voxel_steps(points: np.ndarray, origin: np.ndarray, grid: Grid) -> int:
+    """How many in-grid voxels the rays of one sweep walk through (for benchmarks)."""
+    return int(_count_steps(_as_points(points, "points"), _as_origin(origin), *_grid_args(grid)))
+
+
 def _chunks(n: int, n_chunks: int) -> np.ndarray:
     return np.linspace(0, n, n_chunks + 1).astype(np.int64)
 
