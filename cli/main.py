@@ -5,6 +5,8 @@ from __future__ import annotations
 from importlib.metadata import version as package_version
 
 import click
+from wysiwyg.cli.inspect_cmd import inspect
+from wysiwyg.cli.preprocess import preprocess
 from wysiwyg.cli.simulate import simulate
 
 
@@ -19,3 +21,5 @@ def cli() -> None:
 
 
 cli.add_command(simulate)
+cli.add_command(preprocess)
+cli.add_command(inspect)

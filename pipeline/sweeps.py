@@ -61,3 +61,22 @@ def moved_copies(points: np.ndarray, n: int, step: float = 0.5, yaw_deg: float =
         sweeps.append(transform(points, m).astype(np.float32))
         origins.append(m[:3, 3])
     return sweeps, np.array(origins)
+
+
+def load_sample_sweeps(files: list[str], transforms: np.ndarray, dts: np.ndarray, near_radius: float
+                       ) -> tuple[list[np.ndarray], np.ndarray, int]:
+    """The sweeps of one sample in the keyframe lidar frame, keyframe first.
+
+    Each sweep (N, 5): x, y, z, intensity, dt. Points near the sensor are dropped in the sweep's
+    own frame, non-finite ones everywhere (and counted). Returns (sweeps, origins (S, 3), dropped).
+    """
+    sweeps, origins, dropped = [], [], 0
+    for path, matrix, dt in zip(files, transforms, dts, strict=True):
+        points, bad = drop_non_finite(load_sweep(path))
+        dropped += bad
+        points = drop_near_sensor(points, near_radius)
+        moved = transform(points, matrix)
+        moved[:, 4] = dt  # the ring index is not used downstream; the time lag is
+        sweeps.append(moved)
+        origins.append(matrix[:3, 3])
+    return sweeps, np.asarray(origins, dtype=np.float64).reshape(-1, 3), dropped

@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from wysiwyg.pipeline.classes import DETECTION_CLASSES
 
 # Mean size (w, l, h) in metres and detection class of each category used (nuScenes-like).
 CATEGORY_SIZES: dict[str, tuple[float, float, float]] = {
@@ -37,18 +38,6 @@ CATEGORY_SIZES: dict[str, tuple[float, float, float]] = {
     "movable_object.barrier": (2.49, 0.49, 0.98),
 }
 
-DETECTION_CLASSES: tuple[str, ...] = (
-    "car",
-    "truck",
-    "bus",
-    "trailer",
-    "construction_vehicle",
-    "pedestrian",
-    "motorcycle",
-    "bicycle",
-    "traffic_cone",
-    "barrier",
-)
 
 # Materials: index into the reflectivity table of the LiDAR model.
 GROUND, BUILDING, WALL, POLE, VEHICLE, PERSON, CYCLE, CONE, BARRIER = range(9)

@@ -16,13 +16,9 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
+from wysiwyg.pipeline.classes import ATTRIBUTES
 from wysiwyg.pipeline.simulate import lidar
-from wysiwyg.pipeline.simulate.world import (
-    DETECTION_CLASSES,
-    SceneLayout,
-    build_scene,
-    detection_class,
-)
+from wysiwyg.pipeline.simulate.world import SceneLayout, build_scene
 
 SWEEP_HZ = 20
 SWEEPS_PER_KEYFRAME = 10  # 2 Hz keyframes
@@ -42,11 +38,6 @@ CATEGORIES = (
     "vehicle.emergency.police", "vehicle.trailer", "movable_object.barrier",
     "movable_object.trafficcone", "movable_object.pushable_pullable", "movable_object.debris",
     "static_object.bicycle_rack",
-)
-ATTRIBUTES = (
-    "vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider",
-    "cycle.without_rider", "pedestrian.sitting_lying_down", "pedestrian.standing",
-    "pedestrian.moving",
 )
 # visibility token -> (level, upper bound of the visible fraction)
 VISIBILITY_LEVELS = {"1": ("v0-40", 0.4), "2": ("v40-60", 0.6), "3": ("v60-80", 0.8), "4": ("v80-100", 1.0)}
@@ -320,5 +311,3 @@ def sweeps_total(version: str, n_scenes: int | None, duration: float) -> int:
     return len(scene_names(version, n_scenes)) * (LEAD_SWEEPS + SWEEPS_PER_KEYFRAME * (n_samples - 1) + 1)
 
 
-__all__ = ["DETECTION_CLASSES", "SimulationSummary", "detection_class", "simulate_dataset",
-           "scene_names", "sweeps_total", "visibility_token"]

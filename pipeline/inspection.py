@@ -1,0 +1,125 @@
+"""Pictures of one cached sample: visibility slices (paper Fig. 4) and a bird's-eye view."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import ListedColormap  # noqa: E402
+from wysiwyg.pipeline.classes import DETECTION_CLASSES  # noqa: E402
+from wysiwyg.pipeline.config import Grid  # noqa: E402
+from wysiwyg.pipeline.store import VisibilityStore  # noqa: E402
+from wysiwyg.pipeline.sweeps import SweepError, load_sample_sweeps  # noqa: E402
+
+VISIBILITY_COLOURS = ListedColormap(["tab:blue", "lightgrey", "tab:red"])  # free, unknown, occupied
+
+
+@dataclass(frozen=True)
+class InspectSummary:
+    token: str
+    z_index: int
+    z_metres: float
+    occupied: int
+    free: int
+    unknown: int
+    logodds_min: float
+    logodds_max: float
+    files: tuple[Path, ...]
+
+    def text(self) -> str:
+        return (f"sample {self.token}\n"
+                f"slice z index {self.z_index} (from {self.z_metres:+.2f} m)\n"
+                f"instantaneous: {self.occupied} occupied, {self.free} free, {self.unknown} unknown voxels\n"
+                f"temporal log-odds range over known voxels: [{self.logodds_min:.3f}, {self.logodds_max:.3f}]\n")
+
+
+def slice_index(grid: Grid, z: float | None) -> int:
+    """The z slice holding height z (m, lidar frame); default the sensor's height (0), else the middle."""
+    nz = grid.shape[0]
+    if z is None:
+        z = 0.0 if grid.z_min <= 0.0 < grid.z_max else (grid.z_min + grid.z_max) / 2
+    if not grid.z_min <= z < grid.z_max:
+        raise ValueError(f"--z {z} m lies outside the grid's [{grid.z_min}, {grid.z_max}) m")
+    return min(nz - 1, int(np.floor((z - grid.z_min) / grid.voxel)))
+
+
+def _box_outline(box: np.ndarray) -> np.ndarray:
+    c, s = np.cos(box[6]), np.sin(box[6])
+    corners = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1], [1, 1]]) * [box[4] / 2, box[3] / 2]
+    return corners @ np.array([[c, s], [-s, c]]) + box[:2]
+
+
+def inspect_sample(store: VisibilityStore, token: str, out: Path | None = None, z: float | None = None
+                   ) -> InspectSummary:
+    """Writes instantaneous.png, temporal.png, bev.png and summary.txt for one sample."""
+    index = store.index
+    i = index.find(token)
+    token = str(index.token[i])
+    spec = store.spec
+    grid = spec.grid
+    k = slice_index(grid, z)
+    out = Path(out or Path("inspect") / token)
+    out.mkdir(parents=True, exist_ok=True)
+    inst = store.instantaneous(i)
+    logodds = store.logodds(i)
+    known = store.known(i)
+    extent = (grid.x_min, grid.x_max, grid.y_min, grid.y_max)
+    z_lo = grid.z_min + k * grid.voxel
+    boxes = index.boxes(i)
+
+    fig, ax = plt.subplots(figsize=(7, 7), dpi=110)
+    ax.imshow(inst[k], origin="lower", extent=extent, cmap=VISIBILITY_COLOURS, vmin=-1, vmax=1,
+              interpolation="nearest")
+    ax.set_title(f"instantaneous visibility, z in [{z_lo:.2f}, {z_lo + grid.voxel:.2f}) m\n"
+                 "red occupied, blue free, grey unknown")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    fig.savefig(out / "instantaneous.png", bbox_inches="tight")
+    plt.close(fig)
+
+    prob = np.where(known[k], 1.0 / (1.0 + np.exp(-logodds[k])), 0.5)
+    fig, ax = plt.subplots(figsize=(8, 7), dpi=110)
+    im = ax.imshow(prob, origin="lower", extent=extent, cmap="RdBu_r", vmin=0, vmax=1, interpolation="nearest")
+    fig.colorbar(im, ax=ax, label="P(occupied) = sigmoid(log-odds); unknown 0.5")
+    n_sweeps = int(index.sweep_count[i])
+    ax.set_title(f"temporal occupancy over {n_sweeps} sweeps, same slice")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    fig.savefig(out / "temporal.png", bbox_inches="tight")
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 7), dpi=110)
+    note = ""
+    try:
+        files = [str(Path(spec.dataroot) / p) for p in index.sweep_path[i, :n_sweeps]]
+        sweeps, _, _ = load_sample_sweeps(files, index.sweep_transform[i, :n_sweeps], index.sweep_dt[i, :n_sweeps],
+                                          spec.sweeps.near_radius)
+        pts = np.concatenate(sweeps)
+        ax.scatter(pts[:, 0], pts[:, 1], s=0.2, c=pts[:, 4], cmap="viridis_r", linewidths=0)
+    except SweepError as err:
+        note = f" (points unavailable: {err})"
+    for box, label in zip(boxes.box, boxes.label, strict=True):
+        outline = _box_outline(box)
+        ax.plot(outline[:, 0], outline[:, 1], color=plt.cm.tab10(label % 10), lw=1.0)
+    for c, name in enumerate(DETECTION_CLASSES):
+        ax.plot([], [], color=plt.cm.tab10(c), label=name)
+    ax.legend(fontsize=6, loc="upper right")
+    ax.set_xlim(grid.x_min, grid.x_max)
+    ax.set_ylim(grid.y_min, grid.y_max)
+    ax.set_aspect("equal")
+    ax.set_title(f"points of {n_sweeps} sweeps (colour: time lag) and ground-truth boxes{note}")
+    fig.savefig(out / "bev.png", bbox_inches="tight")
+    plt.close(fig)
+
+    values = logodds[known]
+    summary = InspectSummary(
+        token, k, float(z_lo), int((inst == 1).sum()), int((inst == -1).sum()), int((inst == 0).sum()),
+        float(values.min()) if values.size else 0.0, float(values.max()) if values.size else 0.0,
+        (out / "instantaneous.png", out / "temporal.png", out / "bev.png", out / "summary.txt"))
+    (out / "summary.txt").write_text(summary.text())
+    return summary

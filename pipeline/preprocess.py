@@ -1,0 +1,201 @@
+"""The preprocess stage: nuScenes index -> per-sample volumes -> the zarr store, on dask.
+
+Planning is pure (:func:`plan`: which samples still need work); execution is swappable
+(:func:`execute_serial` in-process, :func:`execute_dask` on a dask.distributed client). Each job
+reads its sweeps from the dataroot, runs the kernels and writes its own chunks to the store, so
+nothing large goes through the scheduler. A sample is marked complete after its volumes are
+written, so a run killed at any moment redoes exactly the incomplete samples.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from wysiwyg.pipeline import raycast
+from wysiwyg.pipeline.config import Config, Grid, LogOddsConfig, SweepConfig
+from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex, load_index
+from wysiwyg.pipeline.objects import drop_parts, extract_objects, join_parts, write_part
+from wysiwyg.pipeline.store import (
+    BAD,
+    COMPLETE,
+    StoreError,
+    StoreSpec,
+    VisibilityStore,
+    encode_clamped,
+    encode_counts,
+)
+from wysiwyg.pipeline.sweeps import SweepError, load_sample_sweeps
+
+TRAIN_SPLITS = ("train", "mini_train")
+
+
+class PreprocessError(RuntimeError):
+    """A sample that cannot be preprocessed; the message names the sample and the file."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One sample to compute."""
+
+    index: int
+    token: str
+    files: tuple[str, ...]  # absolute paths, keyframe first
+    transforms: np.ndarray  # (S, 4, 4) sweep -> keyframe lidar
+    dts: np.ndarray  # (S,)
+    boxes: Boxes | None  # for the object database, None when not built
+
+
+@dataclass(frozen=True)
+class JobSettings:
+    """What every job shares."""
+
+    store: str
+    grid: Grid
+    sweeps: SweepConfig
+    logodds: LogOddsConfig
+    min_object_points: int
+    threads: int = 1
+
+
+@dataclass(frozen=True)
+class JobResult:
+    index: int
+    token: str
+    status: int  # COMPLETE or BAD
+    error: str
+    nonfinite: int
+    objects: int
+    seconds: float
+
+
+def plan(index: SampleIndex, status: np.ndarray, dataroot: Path, with_objects: bool) -> list[Job]:
+    """The samples whose status is not complete, as jobs."""
+    jobs = []
+    for i in np.flatnonzero(status != COMPLETE):
+        n = int(index.sweep_count[i])
+        jobs.append(Job(int(i), str(index.token[i]), tuple(str(Path(dataroot) / p) for p in index.sweep_path[i, :n]),
+                        index.sweep_transform[i, :n], index.sweep_dt[i, :n],
+                        index.boxes(int(i)) if with_objects else None))
+    return jobs
+
+
+def compute_volumes(sweeps: list[np.ndarray], origins: np.ndarray, grid: Grid, logodds: LogOddsConfig,
+                    threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(instantaneous int8, temporal uint8 as stored) of one sample; sweeps keyframe first."""
+    inst = raycast.instantaneous_visibility(sweeps[0], origins[0], grid, threads)
+    oldest_first = sweeps[::-1], origins[::-1]
+    if logodds.clamp:
+        values, known = raycast.temporal_logodds(*oldest_first, grid, logodds, threads)
+        return inst, encode_clamped(values, known, logodds)
+    return inst, encode_counts(raycast.temporal_counts(*oldest_first, grid, threads))
+
+
+def run_job(job: Job, settings: JobSettings) -> JobResult:
+    """Worker side: read, compute and write one sample."""
+    import numba
+
+    start = time.perf_counter()
+    numba.set_num_threads(max(1, min(settings.threads, numba.config.NUMBA_NUM_THREADS)))
+    try:
+        sweeps, origins, nonfinite = load_sample_sweeps(list(job.files), job.transforms, job.dts,
+                                                        settings.sweeps.near_radius)
+    except SweepError as err:
+        return JobResult(job.index, job.token, BAD, str(err), 0, 0, time.perf_counter() - start)
+    inst, temporal = compute_volumes(sweeps, origins, settings.grid, settings.logodds, settings.threads)
+    store = VisibilityStore.open(Path(settings.store), mode="r+")
+    n_objects = 0
+    if job.boxes is not None:
+        part = extract_objects(sweeps, job.boxes, job.index, settings.min_object_points)
+        write_part(store.group, job.index, part)
+        n_objects = len(part)
+    store.write_sample(job.index, inst, temporal, nonfinite)
+    return JobResult(job.index, job.token, COMPLETE, "", nonfinite, n_objects, time.perf_counter() - start)
+
+
+def execute_serial(jobs: Iterable[Job], settings: JobSettings) -> Iterable[JobResult]:
+    for job in jobs:
+        yield run_job(job, settings)
+
+
+def execute_dask(jobs: list[Job], settings: JobSettings, client) -> Iterable[JobResult]:
+    """Runs the jobs on a dask.distributed client, yielding results as they finish."""
+    from distributed import as_completed
+
+    futures = client.map(run_job, jobs, settings=settings, pure=False)
+    try:
+        for future in as_completed(futures):
+            yield future.result()
+    finally:
+        client.cancel(futures)
+
+
+@dataclass(frozen=True)
+class PreprocessSummary:
+    store: Path
+    version: str
+    split: str
+    samples: int
+    computed: int
+    skipped_bad: dict[str, str]
+    nonfinite: int
+    objects: int
+    seconds: float
+
+
+def open_or_create(store_path: Path, spec: StoreSpec, index: SampleIndex, overwrite: bool) -> VisibilityStore:
+    """Resumes a compatible store, or creates one; refuses a store made otherwise."""
+    if store_path.exists() and not overwrite:
+        store = VisibilityStore.open(store_path, mode="r+")
+        store.check_compatible(spec)
+        if list(store.index.token) != list(index.token):
+            raise StoreError(f"{store_path} indexes other samples than {spec.dataroot} now holds; "
+                             "pass --overwrite to rebuild it")
+        return store
+    return VisibilityStore.create(store_path, spec, index)
+
+
+def default_store_path(version: str, split: str, config_name: str) -> Path:
+    return Path("cache") / f"{version}-{split}-{config_name}.zarr"
+
+
+def preprocess(dataroot: Path, split: str, cfg: Config, store_path: Path | None = None, version: str | None = None,
+               executor: Callable[[list[Job], JobSettings], Iterable[JobResult]] = execute_serial,
+               skip_bad: bool = False, overwrite: bool = False, objects: bool = True,
+               on_start: Callable[[int, int], None] | None = None,
+               on_result: Callable[[JobResult], None] | None = None) -> PreprocessSummary:
+    """Index the split, plan the missing samples, run them, join the object database."""
+    start = time.perf_counter()
+    dataroot = Path(dataroot).resolve()
+    version, split_name, index = load_index(dataroot, version, split, cfg.sweeps.n_sweeps)
+    store_path = Path(store_path or default_store_path(version, split_name, cfg.name))
+    spec = StoreSpec(cfg.grid, cfg.sweeps, cfg.logodds, str(dataroot), version, split_name)
+    store = open_or_create(store_path, spec, index, overwrite)
+    with_objects = objects and split_name in TRAIN_SPLITS
+    jobs = plan(index, store.status(), dataroot, with_objects)
+    if on_start:
+        on_start(len(index), len(jobs))
+    settings = JobSettings(str(store_path.resolve()), cfg.grid, cfg.sweeps, cfg.logodds, cfg.augment.min_points)
+    bad: dict[str, str] = {}
+    for result in executor(jobs, settings):
+        if result.status == BAD:
+            if not skip_bad:
+                raise PreprocessError(f"sample {result.token} (#{result.index}): {result.error}. "
+                                      "Fix the file, or pass --skip-bad to record such samples and go on")
+            store.mark_bad(result.index)
+            bad[result.token] = result.error
+        if on_result:
+            on_result(result)
+    if bad:
+        store.record_bad(bad)
+    status = store.status()
+    n_objects = 0
+    if with_objects and (status != 0).all():
+        n_objects = join_parts(store.group, np.flatnonzero(status == COMPLETE))
+        drop_parts(store.group, store_path)
+    return PreprocessSummary(store_path, version, split_name, len(index), len(jobs),
+                             dict(store.group.attrs.get("bad_samples", {})),
+                             int(store.group["nonfinite"][...].sum()), n_objects, time.perf_counter() - start)

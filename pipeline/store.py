@@ -1,0 +1,229 @@
+"""The zarr schema of the visibility store: the one definition of the cache.
+
+A store is a zarr v3 group (see data/README.md for the layout and a five-line reader):
+
+- ``instantaneous`` int8 (N, Z, Y, X): the keyframe's visibility, 1 occupied / 0 unknown / -1 free;
+- ``temporal`` uint8 (N, Z, Y, X): the temporal occupancy over the keyframe and its previous
+  sweeps, encoded per ``attrs["temporal_encoding"]``:
+  ``counts``: (hits << 4) | misses, lossless; log-odds = hits * hit + misses * miss (unclamped);
+  ``quantized``: 0 unknown, else 1 + round(254 * (l - lo) / (hi - lo)) of the clamped log-odds l
+  in [lo, hi] (error at most (hi - lo) / 508, 0.011 for OctoMap's clamping);
+- ``status`` int8 (N,): 0 pending, 1 complete, -1 bad input (skipped); written last per sample;
+- ``nonfinite`` int32 (N,): non-finite points dropped per sample;
+- ``index/``: the per-sample records of :class:`~wysiwyg.pipeline.nuscenes_index.SampleIndex`;
+- ``objects/``: the object database (train split), see :mod:`wysiwyg.pipeline.objects`.
+
+Volumes are chunked one sample per chunk and compressed with zstd. Every per-sample array has
+one-sample chunks, so that workers write their own samples without touching anyone else's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from importlib.metadata import version as package_version
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+from wysiwyg.pipeline.classes import DETECTION_CLASSES
+from wysiwyg.pipeline.config import Grid, LogOddsConfig, SweepConfig
+from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex
+from wysiwyg.pipeline.raycast import TemporalCounts
+from zarr.codecs import ZstdCodec
+
+STORE_FORMAT = 1
+PENDING, COMPLETE, BAD = 0, 1, -1
+_COMPRESSOR = ZstdCodec(level=3)
+_COUNT_BITS = 4  # hits and misses, one nibble each: at most 15 sweeps
+
+
+class StoreError(ValueError):
+    """A store that cannot be used as asked; the message says how to fix it."""
+
+
+@dataclass(frozen=True)
+class StoreSpec:
+    """What a store is made from; a store made otherwise is refused on resume."""
+
+    grid: Grid
+    sweeps: SweepConfig
+    logodds: LogOddsConfig
+    dataroot: str
+    version: str
+    split: str
+
+    @property
+    def temporal_encoding(self) -> str:
+        return "quantized" if self.logodds.clamp else "counts"
+
+    def attrs(self) -> dict[str, Any]:
+        return {
+            "grid": dataclasses.asdict(self.grid),
+            "sweeps": dataclasses.asdict(self.sweeps),
+            "logodds": dataclasses.asdict(self.logodds),
+            "dataroot": self.dataroot,
+            "version": self.version,
+            "split": self.split,
+            "temporal_encoding": self.temporal_encoding,
+        }
+
+    @classmethod
+    def from_attrs(cls, attrs: dict[str, Any]) -> StoreSpec:
+        return cls(Grid(**attrs["grid"]), SweepConfig(**attrs["sweeps"]), LogOddsConfig(**attrs["logodds"]),
+                   attrs["dataroot"], attrs["version"], attrs["split"])
+
+
+def encode_counts(counts: TemporalCounts) -> np.ndarray:
+    """uint8 temporal volume of the unclamped rule: (hits << 4) | misses, lossless."""
+    if counts.hits.max(initial=0) >= 1 << _COUNT_BITS or counts.misses.max(initial=0) >= 1 << _COUNT_BITS:
+        raise StoreError("more than 15 sweeps per sample do not fit the counts encoding; lower n_sweeps")
+    return (counts.hits << _COUNT_BITS) | counts.misses
+
+
+def encode_clamped(logodds: np.ndarray, known: np.ndarray, cfg: LogOddsConfig) -> np.ndarray:
+    """uint8 temporal volume of the clamped rule: 0 unknown, else 254 steps over [lo, hi]."""
+    lo, hi = np.float32(cfg.clamp_min), np.float32(cfg.clamp_max)
+    q = 1 + np.rint(254 * (np.clip(logodds, lo, hi) - lo) / (hi - lo))
+    return np.where(known, q, 0).astype(np.uint8)
+
+
+def decode_logodds(temporal: np.ndarray, logodds: LogOddsConfig) -> np.ndarray:
+    """float32 log-odds from a stored temporal volume (0 where unknown)."""
+    if not logodds.clamp:
+        hits = (temporal >> _COUNT_BITS).astype(np.float32)
+        misses = (temporal & ((1 << _COUNT_BITS) - 1)).astype(np.float32)
+        return hits * np.float32(logodds.hit) + misses * np.float32(logodds.miss)
+    lo, hi = np.float32(logodds.clamp_min), np.float32(logodds.clamp_max)
+    values = lo + (temporal.astype(np.float32) - 1) * (hi - lo) / 254
+    return np.where(temporal > 0, values, 0).astype(np.float32)
+
+
+_INDEX_ARRAYS = ("token", "scene", "timestamp", "lidar_to_ego", "ego_to_global", "sweep_count", "sweep_path",
+                 "sweep_transform", "sweep_dt", "box_offsets")
+_BOX_ARRAYS = tuple(Boxes.__dataclass_fields__)
+
+
+def _write_array(group: zarr.Group, name: str, data: np.ndarray) -> None:
+    data = np.asarray(data)
+    if data.dtype.kind in "UO":
+        arr = group.create_array(name, shape=data.shape, dtype=str, chunks=data.shape or (1,))
+        if data.size:
+            arr[...] = data.astype(object)
+    else:
+        arr = group.create_array(name, shape=data.shape, dtype=data.dtype,
+                                 chunks=tuple(max(1, s) for s in data.shape), compressors=_COMPRESSOR)
+        if data.size:
+            arr[...] = data
+
+
+class VisibilityStore:
+    """A visibility store on disk. Open with :meth:`create` or :meth:`open`."""
+
+    def __init__(self, path: Path, group: zarr.Group) -> None:
+        self.path = Path(path)
+        self.group = group
+        self._index: SampleIndex | None = None
+
+    @classmethod
+    def create(cls, path: Path, spec: StoreSpec, index: SampleIndex) -> VisibilityStore:
+        path = Path(path)
+        group = zarr.open_group(str(path), mode="w", zarr_format=3)
+        group.attrs.update({"wysiwyg_store_format": STORE_FORMAT,
+                            "software_version": package_version("wysiwyg"),
+                            "classes": list(DETECTION_CLASSES), "bad_samples": {}, **spec.attrs()})
+        n = len(index)
+        shape = (n, *spec.grid.shape)
+        group.create_array("instantaneous", shape=shape, dtype="int8", chunks=(1, *spec.grid.shape),
+                           compressors=_COMPRESSOR, fill_value=0)
+        group.create_array("temporal", shape=shape, dtype="uint8", chunks=(1, *spec.grid.shape),
+                           compressors=_COMPRESSOR, fill_value=0)
+        group.create_array("status", shape=(n,), dtype="int8", chunks=(1,), fill_value=PENDING)
+        group.create_array("nonfinite", shape=(n,), dtype="int32", chunks=(1,), fill_value=0)
+        idx = group.create_group("index")
+        for name in _INDEX_ARRAYS:
+            _write_array(idx, name, getattr(index, name))
+        for name in _BOX_ARRAYS:
+            _write_array(idx, f"box_{name}" if name != "box" else "box", getattr(index.boxes_all, name))
+        store = cls(path, group)
+        store._index = index
+        return store
+
+    @classmethod
+    def open(cls, path: Path, mode: str = "r") -> VisibilityStore:
+        path = Path(path)
+        if not (path / "zarr.json").exists():
+            raise StoreError(f"no visibility store at {path}: run `wysiwyg preprocess` first (or pass --store)")
+        group = zarr.open_group(str(path), mode=mode)
+        if group.attrs.get("wysiwyg_store_format") != STORE_FORMAT:
+            raise StoreError(f"{path} is not a wysiwyg store of format {STORE_FORMAT}; delete it and preprocess again")
+        return cls(path, group)
+
+    @property
+    def spec(self) -> StoreSpec:
+        return StoreSpec.from_attrs(dict(self.group.attrs))
+
+    def check_compatible(self, spec: StoreSpec) -> None:
+        """Refuses a store made with another grid, sweeps, log-odds rule or dataset."""
+        mine = self.spec
+        for field in ("grid", "sweeps", "logodds", "dataroot", "version", "split"):
+            if getattr(mine, field) != getattr(spec, field):
+                raise StoreError(
+                    f"{self.path} was made with another {field} ({getattr(mine, field)}, asked for "
+                    f"{getattr(spec, field)}); pass another --store, or --overwrite to replace it")
+
+    @property
+    def index(self) -> SampleIndex:
+        if self._index is None:
+            g = self.group["index"]
+            read = {name: g[name][...] for name in _INDEX_ARRAYS}
+            boxes = Boxes(**{name: g["box" if name == "box" else f"box_{name}"][...] for name in _BOX_ARRAYS})
+            for name in ("token", "scene", "sweep_path"):
+                read[name] = read[name].astype(str)
+            boxes = dataclasses.replace(boxes, attribute=boxes.attribute.astype(str), token=boxes.token.astype(str))
+            self._index = SampleIndex(**read, boxes_all=boxes)
+        return self._index
+
+    def __len__(self) -> int:
+        return int(self.group["status"].shape[0])
+
+    def status(self) -> np.ndarray:
+        return self.group["status"][...]
+
+    def write_sample(self, i: int, instantaneous: np.ndarray, temporal: np.ndarray, nonfinite: int) -> None:
+        """Writes one sample's volumes, then marks it complete (so a killed write is redone)."""
+        self.group["instantaneous"][i] = instantaneous
+        self.group["temporal"][i] = temporal
+        self.group["nonfinite"][i] = nonfinite
+        self.group["status"][i] = COMPLETE
+
+    def mark_bad(self, i: int) -> None:
+        self.group["status"][i] = BAD
+
+    def record_bad(self, reasons: dict[str, str]) -> None:
+        """Client only: remembers why samples were skipped."""
+        bad = dict(self.group.attrs.get("bad_samples", {}))
+        bad.update(reasons)
+        self.group.attrs["bad_samples"] = bad
+
+    def instantaneous(self, i: int) -> np.ndarray:
+        return self.group["instantaneous"][i]
+
+    def temporal_raw(self, i: int) -> np.ndarray:
+        return self.group["temporal"][i]
+
+    def logodds(self, i: int) -> np.ndarray:
+        return decode_logodds(self.temporal_raw(i), self.spec.logodds)
+
+    def known(self, i: int) -> np.ndarray:
+        return self.temporal_raw(i) > 0
+
+    def bytes_per_sample(self) -> dict[str, float]:
+        """Stored (compressed) bytes per complete sample of each volume."""
+        out = {}
+        done = max(1, int((self.status() == COMPLETE).sum()))
+        for name in ("instantaneous", "temporal"):
+            files = [p for p in (self.path / name).rglob("*") if p.is_file() and p.name != "zarr.json"]
+            out[name] = sum(p.stat().st_size for p in files) / done
+        return out
