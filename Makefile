@@ -18,11 +18,21 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/pip install -q -e '.[test]'
 	touch $@
 
+CONFIG ?= tiny
+STORE_TRAIN := cache/v1.0-mini-mini_train-$(CONFIG).zarr
+STORE_VAL := cache/v1.0-mini-mini_val-$(CONFIG).zarr
+
 demo: install
-	$(BIN)/wysiwyg simulate --dataroot $(DATAROOT) --version v1.0-mini --seed 0 --overwrite \
+	$(BIN)/wysiwyg simulate --dataroot $(DATAROOT) --version v1.0-mini --seed 0 --overwrite --quiet \
 		--preview $(OUT)/simulate_preview.png
-	@echo "dataset:  $(DATAROOT) (v1.0-mini, 10 scenes)"
-	@echo "preview:  $(OUT)/simulate_preview.png"
+	$(BIN)/wysiwyg preprocess --split train --workers 2 --dataroot $(DATAROOT) --config $(CONFIG) --overwrite
+	$(BIN)/wysiwyg preprocess --split val --workers 2 --dataroot $(DATAROOT) --config $(CONFIG) --overwrite
+	$(BIN)/wysiwyg inspect --store $(STORE_VAL) --out $(OUT)/inspect
+	@echo
+	@echo "dataset:        $(DATAROOT) (synthetic v1.0-mini, 10 scenes)"
+	@echo "preview:        $(OUT)/simulate_preview.png"
+	@echo "stores:         $(STORE_TRAIN) (with the object database), $(STORE_VAL)"
+	@echo "inspect:        $(OUT)/inspect/ (instantaneous.png, temporal.png, bev.png, summary.txt)"
 
 test: install
 	$(BIN)/python -m pytest -q

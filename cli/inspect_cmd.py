@@ -21,21 +21,29 @@ def _stores_holding(token: str, root: Path) -> list[Path]:
 
 
 @click.command(name="inspect")
-@click.argument("token")
+@click.argument("token", required=False)
 @click.option("--store", type=click.Path(path_type=Path), default=None,
               help="Store to read (default: the store under cache/ that holds the token).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Folder for the pictures (default inspect/<token>/).")
 @click.option("--z", type=float, default=None,
               help="Height of the xy-slice in metres, lidar frame (default: the sensor's height, 0 m).")
-def inspect(token: str, store: Path | None, out: Path | None, z: float | None) -> None:
+def inspect(token: str | None, store: Path | None, out: Path | None, z: float | None) -> None:
     """Dump occupancy slices, a bird's-eye view and a summary of one sample.
 
-    TOKEN is a sample token or a unique prefix of one. Example: wysiwyg inspect 3e8750f3
+    TOKEN is a sample token or a unique prefix of one (default, with --store: the store's first
+    sample). Example: wysiwyg inspect 3e8750f3
     """
     from wysiwyg.pipeline.inspection import inspect_sample
     from wysiwyg.pipeline.store import StoreError, VisibilityStore
 
+    if token is None:
+        if store is None:
+            raise click.UsageError("give a TOKEN, or --store to inspect that store's first sample")
+        try:
+            token = str(VisibilityStore.open(store).index.token[0])
+        except StoreError as err:
+            raise click.ClickException(str(err)) from err
     if store is None:
         holding = _stores_holding(token, Path("cache"))
         if not holding:

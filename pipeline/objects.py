@@ -17,6 +17,7 @@ from __future__ import annotations
 import shutil
 from dataclasses import dataclass, fields
 
+import numba as nb
 import numpy as np
 import zarr
 from wysiwyg.pipeline.nuscenes_index import Boxes
@@ -54,28 +55,52 @@ def points_in_box(points: np.ndarray, box: np.ndarray, margin: float = 0.0) -> n
             & (np.abs(d[:, 2]) <= box[5] / 2 + margin))
 
 
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _in_boxes(points, boxes):
+    """(K, N) mask of the points (N, >=3) inside each box (K, 7); a radius test skips most pairs."""
+    n, k = points.shape[0], boxes.shape[0]
+    out = np.zeros((k, n), dtype=np.bool_)
+    for j in nb.prange(k):
+        cx, cy, cz = boxes[j, 0], boxes[j, 1], boxes[j, 2]
+        w, l, h, yaw = boxes[j, 3], boxes[j, 4], boxes[j, 5], boxes[j, 6]
+        c, s = np.cos(yaw), np.sin(yaw)
+        radius = 0.5 * np.sqrt(w * w + l * l)
+        for i in range(n):
+            dx = points[i, 0] - cx
+            if abs(dx) > radius:
+                continue
+            dy = points[i, 1] - cy
+            if abs(dy) > radius or abs(points[i, 2] - cz) > h / 2:
+                continue
+            if abs(c * dx + s * dy) <= l / 2 and abs(-s * dx + c * dy) <= w / 2:
+                out[j, i] = True
+    return out
+
+
 def extract_objects(sweeps: list[np.ndarray], boxes: Boxes, sample: int, min_points: int) -> ObjectPart:
     """Crops the objects of one sample from its sweeps ((N, 5) each, keyframe frame, dt last)."""
     merged = np.concatenate(sweeps) if sweeps else np.zeros((0, 5), np.float32)
+    velocity = np.nan_to_num(boxes.velocity)
+    candidates = np.flatnonzero(boxes.num_points >= min_points)
+    moving = candidates[np.hypot(velocity[candidates, 0], velocity[candidates, 1]) > MOVING_SPEED]
+    static = np.setdiff1d(candidates, moving)
+    found: dict[int, list[np.ndarray]] = {int(k): [] for k in candidates}
+    if static.size:
+        for k, mask in zip(static, _in_boxes(merged, boxes.box[static]), strict=True):
+            found[int(k)].append(merged[mask])
+    for pts in sweeps if moving.size else []:
+        moved = boxes.box[moving].copy()
+        moved[:, :2] -= velocity[moving] * (pts[0, 4] if len(pts) else 0.0)
+        for k, mask in zip(moving, _in_boxes(pts, moved), strict=True):
+            found[int(k)].append(pts[mask])
     chunks, offsets, keep = [], [0], []
-    for k in range(len(boxes)):
-        if boxes.num_points[k] < min_points:
-            continue
-        velocity = np.nan_to_num(boxes.velocity[k])
-        if np.hypot(*velocity) > MOVING_SPEED:
-            parts = []
-            for pts in sweeps:
-                moved = boxes.box[k].copy()
-                moved[:2] -= velocity * (pts[0, 4] if len(pts) else 0.0)
-                parts.append(pts[points_in_box(pts, moved)])
-            inside = np.concatenate(parts)
-        else:
-            inside = merged[points_in_box(merged, boxes.box[k])]
+    for k in candidates:
+        inside = np.concatenate(found[int(k)]) if found[int(k)] else np.zeros((0, 5), np.float32)
         if len(inside) < min_points:
             continue
         chunks.append(inside.astype(np.float32))
         offsets.append(offsets[-1] + len(inside))
-        keep.append(k)
+        keep.append(int(k))
     keep_idx = np.asarray(keep, dtype=np.int64)
     return ObjectPart(
         points=np.concatenate(chunks) if chunks else np.zeros((0, 5), np.float32),

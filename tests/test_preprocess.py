@@ -1,0 +1,256 @@
+"""The preprocess stage: index, store round trip, resume after kill -9, bad input, dask, inspect."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+from click.testing import CliRunner
+from wysiwyg.cli.main import cli
+from wysiwyg.pipeline import raycast
+from wysiwyg.pipeline.config import LogOddsConfig, load_config
+from wysiwyg.pipeline.objects import open_objects, points_in_box
+from wysiwyg.pipeline.preprocess import compute_volumes, preprocess
+from wysiwyg.pipeline.simulate.writer import simulate_dataset
+from wysiwyg.pipeline.store import BAD, COMPLETE, StoreError, VisibilityStore
+from wysiwyg.pipeline.sweeps import load_sample_sweeps
+
+TINY = load_config("tiny")
+
+
+@pytest.fixture(scope="module")
+def train_store(mini_dataroot: Path, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("stores") / "train.zarr"
+    preprocess(mini_dataroot, "train", TINY, store_path=path)
+    return path
+
+
+@pytest.fixture()
+def small_dataroot(tmp_path: Path) -> Path:
+    """Two short scenes of its own, for tests that damage files."""
+    root = tmp_path / "small"
+    simulate_dataset(root, "v1.0-trainval", seed=5, n_scenes=2, duration=2.0)
+    return root
+
+
+def _sample_inputs(store: VisibilityStore, i: int):
+    index, spec = store.index, store.spec
+    n = int(index.sweep_count[i])
+    files = [str(Path(spec.dataroot) / p) for p in index.sweep_path[i, :n]]
+    return load_sample_sweeps(files, index.sweep_transform[i, :n], index.sweep_dt[i, :n], spec.sweeps.near_radius)
+
+
+def test_index_matches_the_devkit(train_store: Path, mini_nusc) -> None:
+    store = VisibilityStore.open(train_store)
+    index = store.index
+    assert store.spec.split == "mini_train" and len(index) == 32
+    assert (index.sweep_count == 11).all()  # the keyframe and 10 previous sweeps
+    np.testing.assert_allclose(index.sweep_transform[:, 0], np.tile(np.eye(4), (32, 1, 1)), atol=1e-9)
+    assert (index.sweep_dt[:, 0] == 0).all() and (np.diff(index.sweep_dt, axis=1) > 0).all()
+    i = 5
+    _, boxes, _ = mini_nusc.get_sample_data(mini_nusc.get("sample", index.token[i])["data"]["LIDAR_TOP"])
+    mine = index.boxes(i)
+    by_token = {b.token: b for b in boxes}
+    for row, token in zip(mine.box, mine.token, strict=True):
+        np.testing.assert_allclose(row[:3], by_token[token].center, atol=1e-6)
+        assert row[6] == pytest.approx(by_token[token].orientation.yaw_pitch_roll[0], abs=1e-6)
+
+
+def test_store_round_trips_the_kernels_output(train_store: Path) -> None:
+    store = VisibilityStore.open(train_store)
+    assert (store.status() == COMPLETE).all()
+    for i in (0, 17):
+        sweeps, origins, _ = _sample_inputs(store, i)
+        inst, temporal = compute_volumes(sweeps, origins, TINY.grid, TINY.logodds)
+        np.testing.assert_array_equal(store.instantaneous(i), inst)
+        np.testing.assert_array_equal(store.temporal_raw(i), temporal)
+        counts = raycast.temporal_counts(sweeps, origins, TINY.grid)
+        np.testing.assert_array_equal(store.logodds(i), counts.logodds(TINY.logodds))  # lossless
+        np.testing.assert_array_equal(store.known(i), counts.known)
+
+
+def test_readable_with_zarr_alone(train_store: Path) -> None:
+    """The five-line example of data/README.md."""
+    root = zarr.open_group(str(train_store), mode="r")
+    i = list(root["index/token"][:]).index(str(root["index/token"][3]))
+    inst = root["instantaneous"][i]
+    t = root["temporal"][i]
+    hits, misses = t >> 4, t & 15
+    logodds = hits * root.attrs["logodds"]["hit"] + misses * root.attrs["logodds"]["miss"]
+    store = VisibilityStore.open(train_store)
+    np.testing.assert_array_equal(inst, store.instantaneous(3))
+    np.testing.assert_allclose(logodds, store.logodds(3), atol=1e-5)
+
+
+def test_clamped_store_is_within_its_stated_bound(mini_dataroot: Path, tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    cfg = replace(TINY, logodds=LogOddsConfig(clamp=True))
+    path = tmp_path / "clamped.zarr"
+    preprocess(mini_dataroot, "val", cfg, store_path=path)
+    store = VisibilityStore.open(path)
+    assert store.group.attrs["temporal_encoding"] == "quantized"
+    sweeps, origins, _ = _sample_inputs(store, 2)
+    exact, known = raycast.temporal_logodds(sweeps[::-1], origins[::-1], cfg.grid, cfg.logodds)
+    bound = (cfg.logodds.clamp_max - cfg.logodds.clamp_min) / 508 + 1e-6
+    np.testing.assert_array_equal(store.known(2), known)
+    assert np.abs(store.logodds(2)[known] - exact[known]).max() <= bound
+
+
+def test_same_inputs_give_identical_arrays(train_store: Path, mini_dataroot: Path, tmp_path: Path) -> None:
+    again = tmp_path / "again.zarr"
+    preprocess(mini_dataroot, "train", TINY, store_path=again)
+    _assert_same_store(train_store, again)
+
+
+def _assert_same_store(a: Path, b: Path) -> None:
+    ga, gb = zarr.open_group(str(a), mode="r"), zarr.open_group(str(b), mode="r")
+    for name in ("instantaneous", "temporal", "status", "nonfinite", "index/token", "index/box",
+                 "objects/points", "objects/offsets", "objects/box", "objects/label"):
+        np.testing.assert_array_equal(ga[name][...], gb[name][...], err_msg=name)
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-c", "from wysiwyg.cli.main import cli; cli()", *args]
+
+
+def test_kill9_then_resume_equals_an_uninterrupted_run(train_store: Path, mini_dataroot: Path, tmp_path: Path) -> None:
+    path = tmp_path / "killed.zarr"
+    args = _cli("preprocess", "--split", "train", "--workers", "2", "--dataroot", str(mini_dataroot),
+                "--config", "tiny", "--store", str(path), "--quiet")
+    proc = subprocess.Popen(args, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    done = 0
+    while time.time() < deadline:
+        time.sleep(0.2)
+        try:
+            done = int((zarr.open_group(str(path), mode="r")["status"][...] == COMPLETE).sum())
+        except Exception:  # the store is not created yet
+            continue
+        if done >= 3:
+            break
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 3 <= done < 32, f"could not stop the run midway ({done} samples done)"
+    status = zarr.open_group(str(path), mode="r")["status"][...]
+    assert (status == COMPLETE).sum() < 32
+    res = subprocess.run(_cli("preprocess", "--split", "train", "--workers", "0", "--dataroot", str(mini_dataroot),
+                              "--config", "tiny", "--store", str(path), "--quiet"),
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert "resuming" in res.stdout
+    computed = int(res.stdout.split(" computed now")[0].rsplit(" ", 1)[1])
+    assert computed == 32 - int((status == COMPLETE).sum())  # only the incomplete samples
+    _assert_same_store(train_store, path)
+
+
+def test_a_store_of_another_grid_is_refused(train_store: Path, mini_dataroot: Path) -> None:
+    from dataclasses import replace
+
+    from wysiwyg.pipeline.config import Grid
+
+    other = replace(TINY, grid=Grid(x_min=-16, x_max=16, y_min=-16, y_max=16, z_min=-4, z_max=2, voxel=0.5))
+    with pytest.raises(StoreError, match="grid.*--overwrite"):
+        preprocess(mini_dataroot, "train", other, store_path=train_store)
+
+
+def test_bad_input_names_the_sample_and_the_file(small_dataroot: Path, tmp_path: Path) -> None:
+    sweep_files = sorted((small_dataroot / "sweeps" / "LIDAR_TOP").glob("*.pcd.bin"))
+    truncated, missing = sweep_files[2], sweep_files[36]  # of the first (train) scene
+    truncated.write_bytes(truncated.read_bytes()[:1001])
+    missing.unlink()
+    runner = CliRunner()
+    args = ["preprocess", "--split", "val", "--workers", "0", "--dataroot", str(small_dataroot),
+            "--config", "tiny", "--store", str(tmp_path / "s.zarr"), "--quiet"]
+    args_train = [*args]
+    args_train[2] = "train"
+    res = runner.invoke(cli, args_train)
+    assert res.exit_code == 1
+    assert "sample " in res.output and (truncated.name in res.output or missing.name in res.output)
+    assert "--skip-bad" in res.output
+    res = runner.invoke(cli, [*args_train, "--skip-bad"])
+    assert res.exit_code == 0, res.output
+    store = VisibilityStore.open(tmp_path / "s.zarr")
+    status = store.status()
+    assert (status == BAD).sum() >= 1 and (status == COMPLETE).sum() >= 1
+    reasons = store.group.attrs["bad_samples"]
+    assert any(truncated.name in r or missing.name in r for r in reasons.values())
+
+
+def test_non_finite_points_are_dropped_and_counted(small_dataroot: Path, tmp_path: Path) -> None:
+    key = sorted((small_dataroot / "samples" / "LIDAR_TOP").glob("*.pcd.bin"))[3]  # no later sample reads it
+    pts = np.fromfile(key, np.float32).reshape(-1, 5)
+    pts[:7, 0] = np.nan
+    pts[7:9, 2] = np.inf
+    pts.tofile(key)
+    summary = preprocess(small_dataroot, "train", TINY, store_path=tmp_path / "nf.zarr", objects=False)
+    assert summary.nonfinite == 9 and not summary.skipped_bad
+
+
+def test_external_scheduler(mini_dataroot: Path, tmp_path: Path) -> None:
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster:
+        res = CliRunner().invoke(cli, ["preprocess", "--split", "val", "--scheduler", cluster.scheduler_address,
+                                       "--dataroot", str(mini_dataroot), "--config", "tiny",
+                                       "--store", str(tmp_path / "ext.zarr"), "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert "dask dashboard" in res.output and "8 computed now" in res.output
+    assert (VisibilityStore.open(tmp_path / "ext.zarr").status() == COMPLETE).all()
+
+
+def test_object_database(train_store: Path) -> None:
+    store = VisibilityStore.open(train_store)
+    db = open_objects(store.group)
+    assert len(db) > 100
+    assert (db.num_points >= TINY.augment.min_points).all()
+    assert set(np.unique(db.label)) >= {0, 5}  # cars and pedestrians at least
+    multi_sweep = 0
+    for k in range(0, len(db), 37):
+        pts = db.object_points(k)
+        assert len(pts) == db.num_points[k]
+        moving = np.hypot(*np.nan_to_num(db.velocity[k])) > 0.5
+        if not moving:
+            assert points_in_box(pts, db.box[k], margin=1e-4).all()
+        multi_sweep += len(np.unique(pts[:, 4])) > 1
+    assert multi_sweep > 0
+    assert "object_parts" not in store.group  # the parts were joined
+
+
+def test_inspect_writes_pictures_and_refuses_bad_tokens(train_store: Path, tmp_path: Path) -> None:
+    store = VisibilityStore.open(train_store)
+    token = str(store.index.token[4])
+    runner = CliRunner()
+    res = runner.invoke(cli, ["inspect", token[:10], "--store", str(train_store), "--out", str(tmp_path / "i")])
+    assert res.exit_code == 0, res.output
+    for name in ("instantaneous.png", "temporal.png", "bev.png"):
+        assert (tmp_path / "i" / name).read_bytes()[:4] == b"\x89PNG"
+    summary = (tmp_path / "i" / "summary.txt").read_text()
+    assert token in summary and "occupied" in summary and "log-odds range" in summary
+    bad = runner.invoke(cli, ["inspect", "nonexistent", "--store", str(train_store)])
+    assert bad.exit_code == 1 and "nearest tokens" in bad.output
+    missing = runner.invoke(cli, ["inspect", token, "--store", str(tmp_path / "none.zarr")])
+    assert missing.exit_code == 1 and "wysiwyg preprocess" in missing.output
+    high = runner.invoke(cli, ["inspect", token, "--store", str(train_store), "--z", "9"])
+    assert high.exit_code == 2 and "outside the grid" in high.output
+
+
+def test_preprocess_help_explains_every_option() -> None:
+    res = CliRunner().invoke(cli, ["preprocess", "--help"])
+    for option in ("--split", "--workers", "--dataroot", "--version", "--config", "--store", "--scheduler",
+                   "--skip-bad", "--overwrite", "--quiet"):
+        assert option in res.output
+
+
+def test_unknown_dataroot_says_how_to_make_one(tmp_path: Path) -> None:
+    res = CliRunner().invoke(cli, ["preprocess", "--dataroot", str(tmp_path), "--workers", "0"])
+    assert res.exit_code == 1 and "wysiwyg simulate" in res.output
+    shutil.rmtree(tmp_path, ignore_errors=True)
