@@ -1,0 +1,244 @@
+"""Two-stream PointPillars: pillar features, scatter, backbone, fusion with visibility, two heads.
+
+Shapes (paper config; the tiny config scales every number down):
+
+- points (N, 5): batch index, x, y, z, dt -> pillars of at most 60 points, 8 features per point
+  (r, z, dt, offsets to the pillar's point mean x y z, offsets to the pillar centre x y)
+  -> Linear 64 -> BatchNorm -> ReLU -> max: a (B, 64, 400, 400) pseudo-image;
+- visibility (B, 32, 400, 400): the z-slices as channels;
+- early fusion: backbone on the 96-channel concatenation; late: a second backbone on the
+  visibility, outputs concatenated; none: points only (vanilla); only: visibility only;
+- backbone: three blocks (a stride-2 conv then 3 / 5 / 5 convs; 96 / 192 / 384 channels; vanilla
+  widths are two thirds of those), each upsampled to 192 channels at 100 x 100: (B, 576, 100, 100);
+- large head (car, truck, trailer, bus, construction vehicle) on that map; small head
+  (pedestrian, cone, bicycle, motorcycle, barrier) on block 1's (B, 96, 200, 200) map through three
+  3x3 convs of 64, cropped to the central +-40 m.
+
+Each head predicts, per anchor at each cell: one classification logit (the anchor's own class),
+9 box codes and 2 direction logits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchors_per_cell
+from wysiwyg.model.boxes import CODE_DIMS
+from wysiwyg.pipeline.config import DetectorConfig, Grid
+
+FUSIONS = ("early", "late", "none", "only")
+POINT_FEATURES = 8
+
+
+@dataclass(frozen=True)
+class Pillars:
+    """A batch of pillars: per-point features, validity, and where each pillar goes."""
+
+    features: Tensor  # (P, M, 8)
+    mask: Tensor  # (P, M) bool: real points
+    coords: Tensor  # (P, 3) long: batch, row (y), column (x)
+
+
+def pillarize(points: np.ndarray, grid: Grid, max_points: int, max_pillars: int,
+              rng: np.random.Generator) -> Pillars:
+    """Groups points (N, 5: batch, x, y, z, dt) into pillars of the grid's x-y cells.
+
+    Points outside the grid's x, y, z range are dropped; a pillar keeps a random max_points of
+    its points and a sample keeps a random max_pillars of its pillars (the resampling is seeded).
+    """
+    nz, ny, nx = grid.shape
+    inside = ((points[:, 1] >= grid.x_min) & (points[:, 1] < grid.x_max) & (points[:, 2] >= grid.y_min)
+              & (points[:, 2] < grid.y_max) & (points[:, 3] >= grid.z_min) & (points[:, 3] < grid.z_max))
+    pts = points[inside]
+    ix = np.clip(((pts[:, 1] - grid.x_min) / grid.voxel).astype(np.int64), 0, nx - 1)
+    iy = np.clip(((pts[:, 2] - grid.y_min) / grid.voxel).astype(np.int64), 0, ny - 1)
+    batch = pts[:, 0].astype(np.int64)
+    key = (batch * ny + iy) * nx + ix
+    order = np.lexsort((rng.random(len(key)), key))  # random order within each pillar
+    key, pts = key[order], pts[order]
+    uniq, start, counts = np.unique(key, return_index=True, return_counts=True)
+    keep = []
+    for b in np.unique(uniq // (ny * nx)):
+        mine = np.flatnonzero(uniq // (ny * nx) == b)
+        if len(mine) > max_pillars:
+            mine = np.sort(rng.choice(mine, max_pillars, replace=False))
+        keep.append(mine)
+    sel = np.concatenate(keep) if keep else np.zeros(0, np.int64)
+    p = len(sel)
+    feats = np.zeros((p, max_points, POINT_FEATURES), np.float32)
+    mask = np.zeros((p, max_points), bool)
+    coords = np.zeros((p, 3), np.int64)
+    for row, u in enumerate(sel):
+        n = min(counts[u], max_points)
+        chunk = pts[start[u]:start[u] + n]
+        k = uniq[u]
+        b, cy, cx = k // (ny * nx), (k // nx) % ny, k % nx
+        centre_x = grid.x_min + (cx + 0.5) * grid.voxel
+        centre_y = grid.y_min + (cy + 0.5) * grid.voxel
+        mean = chunk[:, 1:4].mean(axis=0)
+        feats[row, :n, 0] = np.hypot(chunk[:, 1], chunk[:, 2])
+        feats[row, :n, 1] = chunk[:, 3]
+        feats[row, :n, 2] = chunk[:, 4]
+        feats[row, :n, 3:6] = chunk[:, 1:4] - mean
+        feats[row, :n, 6] = chunk[:, 1] - centre_x
+        feats[row, :n, 7] = chunk[:, 2] - centre_y
+        mask[row, :n] = True
+        coords[row] = (b, cy, cx)
+    return Pillars(torch.from_numpy(feats), torch.from_numpy(mask), torch.from_numpy(coords))
+
+
+class PillarFeatureNet(nn.Module):
+    """Linear -> BatchNorm -> ReLU on every point, max over the pillar's points: (P, C)."""
+
+    def __init__(self, out_channels: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(POINT_FEATURES, out_channels, bias=False)
+        self.norm = nn.BatchNorm1d(out_channels, eps=1e-3, momentum=0.01)
+
+    def forward(self, features: Tensor, mask: Tensor) -> Tensor:
+        p, m, _ = features.shape
+        x = self.linear(features.reshape(p * m, -1))
+        x = torch.relu(self.norm(x)).reshape(p, m, -1)
+        x = x.masked_fill(~mask[..., None], float("-inf"))
+        return x.max(dim=1).values.clamp(min=0.0)  # empty slots never win; ReLU output is >= 0
+
+
+def scatter(features: Tensor, coords: Tensor, batch_size: int, shape: tuple[int, int]) -> Tensor:
+    """(P, C) pillar features at coords (P, 3) -> pseudo-image (B, C, H, W)."""
+    h, w = shape
+    c = features.shape[1]
+    canvas = features.new_zeros(batch_size, h * w, c)
+    canvas[coords[:, 0], coords[:, 1] * w + coords[:, 2]] = features
+    # (B, H*W, C) -> (B, C, H, W)
+    return canvas.permute(0, 2, 1).reshape(batch_size, c, h, w)
+
+
+def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01),
+                         nn.ReLU())
+
+
+class Backbone(nn.Module):
+    """Three down blocks, each resampled to a common resolution and concatenated."""
+
+    def __init__(self, in_channels: int, layer_nums, layer_strides, filters, upsample_strides, upsample_filters) -> None:
+        super().__init__()
+        self.blocks = nn.ModuleList()
+        self.ups = nn.ModuleList()
+        cin = in_channels
+        for n, stride, cout, up, up_out in zip(layer_nums, layer_strides, filters, upsample_strides,
+                                               upsample_filters, strict=True):
+            self.blocks.append(nn.Sequential(_conv(cin, cout, stride), *[_conv(cout, cout) for _ in range(n)]))
+            if up >= 1:
+                k = int(round(up))
+                self.ups.append(nn.Sequential(nn.ConvTranspose2d(cout, up_out, k, k, bias=False),
+                                              nn.BatchNorm2d(up_out, eps=1e-3, momentum=0.01), nn.ReLU()))
+            else:
+                k = int(round(1 / up))
+                self.ups.append(nn.Sequential(nn.Conv2d(cout, up_out, k, k, bias=False),
+                                              nn.BatchNorm2d(up_out, eps=1e-3, momentum=0.01), nn.ReLU()))
+            cin = cout
+        self.out_channels = sum(upsample_filters)
+        self.first_channels = filters[0]
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, Cin, H, W) -> (the concatenated map (B, sum(up), H', W'), block 1's output)."""
+        outs, first = [], None
+        for block, up in zip(self.blocks, self.ups, strict=True):
+            x = block(x)
+            first = x if first is None else first
+            outs.append(up(x))
+        return torch.cat(outs, dim=1), first
+
+
+class Head(nn.Module):
+    """Per anchor: a class logit, 9 box codes, 2 direction logits."""
+
+    def __init__(self, in_channels: int, anchors: int) -> None:
+        super().__init__()
+        self.anchors = anchors
+        self.cls = nn.Conv2d(in_channels, anchors, 1)
+        self.box = nn.Conv2d(in_channels, anchors * CODE_DIMS, 1)
+        self.dir = nn.Conv2d(in_channels, anchors * 2, 1)
+        nn.init.constant_(self.cls.bias, -math.log((1 - 0.01) / 0.01))  # prior 0.01, as RetinaNet
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        b, _, h, w = x.shape
+        a = self.anchors
+        # (B, A*K, H, W) -> (B, H, W, A, K) -> (B, H*W*A, K), anchors ordered (row, column, anchor)
+        cls = self.cls(x).reshape(b, a, 1, h, w).permute(0, 3, 4, 1, 2).reshape(b, h * w * a)
+        box = self.box(x).reshape(b, a, CODE_DIMS, h, w).permute(0, 3, 4, 1, 2).reshape(b, h * w * a, CODE_DIMS)
+        dirs = self.dir(x).reshape(b, a, 2, h, w).permute(0, 3, 4, 1, 2).reshape(b, h * w * a, 2)
+        return cls, box, dirs
+
+
+@dataclass(frozen=True)
+class HeadOutput:
+    cls: Tensor  # (B, A) logits
+    box: Tensor  # (B, A, 9) codes
+    dir: Tensor  # (B, A, 2) logits
+
+
+@dataclass(frozen=True)
+class DetectorOutput:
+    large: HeadOutput
+    small: HeadOutput
+
+
+class TwoStreamPointPillars(nn.Module):
+    """The detector of SPEC section 5 with the fusion modes of paper Table 4."""
+
+    def __init__(self, grid: Grid, cfg: DetectorConfig) -> None:
+        super().__init__()
+        if cfg.fusion not in FUSIONS:
+            raise ValueError(f"fusion must be one of {FUSIONS}, got {cfg.fusion!r}")
+        self.grid, self.cfg = grid, cfg
+        nz, ny, nx = grid.shape
+        self.map_shape = (ny, nx)
+        widths = cfg.filters if cfg.fusion != "none" else tuple(f * 2 // 3 for f in cfg.filters)
+        ups = cfg.upsample_filters if cfg.fusion != "none" else tuple(f * 2 // 3 for f in cfg.upsample_filters)
+        args = (cfg.layer_nums, cfg.layer_strides, widths, cfg.upsample_strides, ups)
+        self.pfn = PillarFeatureNet(cfg.pillar_channels) if cfg.fusion != "only" else None
+        in_channels = {"early": cfg.pillar_channels + nz, "late": cfg.pillar_channels, "none": cfg.pillar_channels,
+                       "only": nz}[cfg.fusion]
+        self.backbone = Backbone(in_channels, *args)
+        self.visibility_backbone = Backbone(nz, *args) if cfg.fusion == "late" else None
+        merged = self.backbone.out_channels * (2 if cfg.fusion == "late" else 1)
+        first = self.backbone.first_channels * (2 if cfg.fusion == "late" else 1)
+        self.small_tower = nn.Sequential(*[_conv(first if i == 0 else cfg.small_head_channels, cfg.small_head_channels)
+                                           for i in range(3)])
+        self.large_head = Head(merged, anchors_per_cell(LARGE_HEAD)[0].shape[0])
+        self.small_head = Head(cfg.small_head_channels, anchors_per_cell(SMALL_HEAD)[0].shape[0])
+
+    def small_crop(self, h: int, w: int) -> tuple[slice, slice]:
+        """Rows and columns of block 1's map kept for the small head (the central +-range)."""
+        g = self.grid
+        cell_x, cell_y = (g.x_max - g.x_min) / w, (g.y_max - g.y_min) / h
+        r = self.cfg.small_head_range
+        cols = (max(0, int(round((-r - g.x_min) / cell_x))), min(w, int(round((r - g.x_min) / cell_x))))
+        rows = (max(0, int(round((-r - g.y_min) / cell_y))), min(h, int(round((r - g.y_min) / cell_y))))
+        return slice(*rows), slice(*cols)
+
+    def forward(self, pillars: Pillars | None, visibility: Tensor | None, batch_size: int) -> DetectorOutput:
+        """pillars from :func:`pillarize`, visibility (B, Z, Y, X) float; either may be None if unused."""
+        streams = []
+        if self.pfn is not None:
+            assert pillars is not None, "this fusion mode needs the points"
+            streams.append(scatter(self.pfn(pillars.features, pillars.mask), pillars.coords, batch_size,
+                                   self.map_shape))
+        if self.cfg.fusion in ("early", "only"):
+            assert visibility is not None, "this fusion mode needs the visibility volume"
+            streams.append(visibility)
+        merged, first = self.backbone(torch.cat(streams, dim=1))
+        if self.visibility_backbone is not None:
+            assert visibility is not None
+            vis_merged, vis_first = self.visibility_backbone(visibility)
+            merged, first = torch.cat([merged, vis_merged], 1), torch.cat([first, vis_first], 1)
+        rows, cols = self.small_crop(first.shape[2], first.shape[3])
+        small = self.small_tower(first[:, :, rows, cols])
+        return DetectorOutput(HeadOutput(*self.large_head(merged)), HeadOutput(*self.small_head(small)))

@@ -1,0 +1,84 @@
+"""Shapes through the detector for every fusion mode, pillarization by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchor_grid
+from wysiwyg.model.network import FUSIONS, TwoStreamPointPillars, pillarize, scatter
+from wysiwyg.pipeline.config import load_config
+
+TINY = load_config("tiny")
+
+
+def test_pillarize_by_hand() -> None:
+    grid = TINY.grid
+    pts = np.array([[0, 0.1, 0.2, -1.0, 0.0], [0, 0.3, 0.4, -1.2, 0.05], [1, -10.2, 5.1, 0.0, 0.1],
+                    [0, 99.0, 0.0, 0.0, 0.0]], np.float32)  # the last is outside the grid
+    p = pillarize(pts, grid, max_points=4, max_pillars=10, rng=np.random.default_rng(0))
+    assert p.features.shape == (2, 4, 8) and p.mask.sum() == 3
+    coords = {tuple(c) for c in p.coords.tolist()}
+    assert coords == {(0, 64, 64), (1, 74, 43)}
+    row = [i for i, c in enumerate(p.coords.tolist()) if c[0] == 0][0]
+    feats = p.features[row][p.mask[row]]
+    mean = np.array([0.2, 0.3, -1.1])
+    got = sorted(feats.tolist())
+    want = sorted([[np.hypot(0.1, 0.2), -1.0, 0.0, *(np.array([0.1, 0.2, -1.0]) - mean), 0.1 - 0.25, 0.2 - 0.25],
+                   [np.hypot(0.3, 0.4), -1.2, 0.05, *(np.array([0.3, 0.4, -1.2]) - mean), 0.3 - 0.25, 0.4 - 0.25]])
+    np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_pillar_limits_are_kept() -> None:
+    rng = np.random.default_rng(1)
+    pts = np.concatenate([np.zeros((500, 1)), rng.uniform(-1, 1, (500, 2)), rng.uniform(-2, 0, (500, 1)),
+                          np.zeros((500, 1))], 1).astype(np.float32)
+    p = pillarize(pts, TINY.grid, max_points=5, max_pillars=3, rng=rng)
+    assert p.features.shape == (3, 5, 8) and p.mask.all()
+
+
+def test_scatter_places_pillars() -> None:
+    feats = torch.tensor([[1.0, 2.0], [3.0, 4.0]])
+    coords = torch.tensor([[0, 1, 2], [1, 0, 0]])
+    img = scatter(feats, coords, 2, (2, 3))
+    assert img.shape == (2, 2, 2, 3)
+    assert img[0, :, 1, 2].tolist() == [1.0, 2.0] and img[1, :, 0, 0].tolist() == [3.0, 4.0]
+    assert img.sum() == 10.0
+
+
+@pytest.mark.parametrize("fusion", FUSIONS)
+def test_shapes_for_every_fusion_mode(fusion: str) -> None:
+    from dataclasses import replace
+
+    cfg = replace(TINY.detector, fusion=fusion)
+    net = TwoStreamPointPillars(TINY.grid, cfg).eval()
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([rng.integers(0, 2, (2000, 1)), rng.uniform(-30, 30, (2000, 2)),
+                          rng.uniform(-3, 1, (2000, 1)), rng.uniform(0, 0.5, (2000, 1))], 1).astype(np.float32)
+    pillars = pillarize(pts, TINY.grid, cfg.max_points_per_pillar, cfg.max_pillars_train, rng)
+    vis = torch.rand(2, *TINY.grid.shape)
+    with torch.no_grad():
+        out = net(pillars, vis, batch_size=2)
+    nz, ny, nx = TINY.grid.shape
+    grid = TINY.grid
+    # large head: the backbone's common map, 1/4 of the pillar grid; small head: block 1, cropped
+    large_anchors, _ = anchor_grid(LARGE_HEAD, (grid.x_min, grid.x_max), (grid.y_min, grid.y_max), (ny // 4, nx // 4))
+    assert out.large.cls.shape == (2, large_anchors.shape[0])
+    assert out.large.box.shape == (2, large_anchors.shape[0], 9) and out.large.dir.shape[-1] == 2
+    rows, cols = net.small_crop(ny // 2, nx // 2)
+    h, w = rows.stop - rows.start, cols.stop - cols.start
+    small_anchors, _ = anchor_grid(SMALL_HEAD, (0, 1), (0, 1), (h, w))
+    assert out.small.cls.shape == (2, small_anchors.shape[0])
+    if fusion == "none":
+        assert net.backbone.out_channels == sum(f * 2 // 3 for f in cfg.upsample_filters)  # vanilla widths
+
+
+def test_paper_config_widths() -> None:
+    cfg = load_config("paper")
+    net = TwoStreamPointPillars(cfg.grid, cfg.detector)
+    assert net.backbone.out_channels == 576 and net.backbone.blocks[0][0][0].in_channels == 64 + 32
+    vanilla = TwoStreamPointPillars(cfg.grid, __import__("dataclasses").replace(cfg.detector, fusion="none"))
+    assert vanilla.backbone.out_channels == 384 and vanilla.backbone.blocks[0][0][0].in_channels == 64
+    rows, cols = net.small_crop(200, 200)
+    assert (rows.stop - rows.start, cols.stop - cols.start) == (160, 160)
