@@ -26,7 +26,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch import Tensor, nn
-
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchors_per_cell
 from wysiwyg.model.boxes import CODE_DIMS
 from wysiwyg.pipeline.config import DetectorConfig, Grid

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchor_grid
 from wysiwyg.model.network import FUSIONS, TwoStreamPointPillars, pillarize, scatter
 from wysiwyg.pipeline.config import load_config
