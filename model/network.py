@@ -125,7 +125,9 @@ def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 class Backbone(nn.Module):
     """Three down blocks, each resampled to a common resolution and concatenated."""
 
-    def __init__(self, in_channels: int, layer_nums, layer_strides, filters, upsample_strides, upsample_filters) -> None:
+    def __init__(self, in_channels: int, layer_nums: tuple[int, ...], layer_strides: tuple[int, ...],
+                 filters: tuple[int, ...], upsample_strides: tuple[float, ...],
+                 upsample_filters: tuple[int, ...]) -> None:
         super().__init__()
         self.blocks = nn.ModuleList()
         self.ups = nn.ModuleList()
