@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch import Tensor, nn
-from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchors_per_cell
+from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchor_grid, anchors_per_cell
 from wysiwyg.model.boxes import CODE_DIMS
 from wysiwyg.pipeline.config import DetectorConfig, Grid
 
@@ -58,36 +58,39 @@ def pillarize(points: np.ndarray, grid: Grid, max_points: int, max_pillars: int,
     iy = np.clip(((pts[:, 2] - grid.y_min) / grid.voxel).astype(np.int64), 0, ny - 1)
     batch = pts[:, 0].astype(np.int64)
     key = (batch * ny + iy) * nx + ix
-    order = np.lexsort((rng.random(len(key)), key))  # random order within each pillar
+    shuffled = rng.permutation(len(key))  # a stable sort of shuffled points: random order within pillars
+    order = shuffled[np.argsort(key[shuffled], kind="stable")]
     key, pts = key[order], pts[order]
-    uniq, start, counts = np.unique(key, return_index=True, return_counts=True)
-    keep = []
-    for b in np.unique(uniq // (ny * nx)):
-        mine = np.flatnonzero(uniq // (ny * nx) == b)
+    uniq, start, inverse = np.unique(key, return_index=True, return_inverse=True)
+    # pillars kept: all, or a random max_pillars of each sample's
+    sample_of = uniq // (ny * nx)
+    keep = np.ones(len(uniq), bool)
+    for b in np.unique(sample_of):
+        mine = np.flatnonzero(sample_of == b)
         if len(mine) > max_pillars:
-            mine = np.sort(rng.choice(mine, max_pillars, replace=False))
-        keep.append(mine)
-    sel = np.concatenate(keep) if keep else np.zeros(0, np.int64)
-    p = len(sel)
+            keep[mine] = False
+            keep[rng.choice(mine, max_pillars, replace=False)] = True
+    row_of = np.cumsum(keep) - 1  # pillar -> row in the output
+    rank = np.arange(len(key)) - start[inverse]  # position of each point within its pillar
+    use = keep[inverse] & (rank < max_points)
+    p = int(keep.sum())
+    rows, slots, chunk = row_of[inverse[use]], rank[use], pts[use]
+    counts = np.bincount(rows, minlength=p).astype(np.float64)
+    mean = np.stack([np.bincount(rows, chunk[:, c], minlength=p) for c in (1, 2, 3)], 1) / np.maximum(counts, 1)[:, None]
+    k = uniq[keep]
+    cy, cx = (k // nx) % ny, k % nx
+    centre_x = grid.x_min + (cx + 0.5) * grid.voxel
+    centre_y = grid.y_min + (cy + 0.5) * grid.voxel
     feats = np.zeros((p, max_points, POINT_FEATURES), np.float32)
     mask = np.zeros((p, max_points), bool)
-    coords = np.zeros((p, 3), np.int64)
-    for row, u in enumerate(sel):
-        n = min(counts[u], max_points)
-        chunk = pts[start[u]:start[u] + n]
-        k = uniq[u]
-        b, cy, cx = k // (ny * nx), (k // nx) % ny, k % nx
-        centre_x = grid.x_min + (cx + 0.5) * grid.voxel
-        centre_y = grid.y_min + (cy + 0.5) * grid.voxel
-        mean = chunk[:, 1:4].mean(axis=0)
-        feats[row, :n, 0] = np.hypot(chunk[:, 1], chunk[:, 2])
-        feats[row, :n, 1] = chunk[:, 3]
-        feats[row, :n, 2] = chunk[:, 4]
-        feats[row, :n, 3:6] = chunk[:, 1:4] - mean
-        feats[row, :n, 6] = chunk[:, 1] - centre_x
-        feats[row, :n, 7] = chunk[:, 2] - centre_y
-        mask[row, :n] = True
-        coords[row] = (b, cy, cx)
+    feats[rows, slots, 0] = np.hypot(chunk[:, 1], chunk[:, 2])
+    feats[rows, slots, 1] = chunk[:, 3]
+    feats[rows, slots, 2] = chunk[:, 4]
+    feats[rows, slots, 3:6] = chunk[:, 1:4] - mean[rows]
+    feats[rows, slots, 6] = chunk[:, 1] - centre_x[rows]
+    feats[rows, slots, 7] = chunk[:, 2] - centre_y[rows]
+    mask[rows, slots] = True
+    coords = np.stack([k // (ny * nx), cy, cx], 1).astype(np.int64)
     return Pillars(torch.from_numpy(feats), torch.from_numpy(mask), torch.from_numpy(coords))
 
 
@@ -216,14 +219,10 @@ class TwoStreamPointPillars(nn.Module):
         self.large_head = Head(merged, anchors_per_cell(LARGE_HEAD)[0].shape[0])
         self.small_head = Head(cfg.small_head_channels, anchors_per_cell(SMALL_HEAD)[0].shape[0])
 
-    def small_crop(self, h: int, w: int) -> tuple[slice, slice]:
+    def small_crop(self) -> tuple[slice, slice]:
         """Rows and columns of block 1's map kept for the small head (the central +-range)."""
-        g = self.grid
-        cell_x, cell_y = (g.x_max - g.x_min) / w, (g.y_max - g.y_min) / h
-        r = self.cfg.small_head_range
-        cols = (max(0, int(round((-r - g.x_min) / cell_x))), min(w, int(round((r - g.x_min) / cell_x))))
-        rows = (max(0, int(round((-r - g.y_min) / cell_y))), min(h, int(round((r - g.y_min) / cell_y))))
-        return slice(*rows), slice(*cols)
+        rows, cols, _, _ = small_head_window(self.grid, self.cfg)
+        return rows, cols
 
     def forward(self, pillars: Pillars | None, visibility: Tensor | None, batch_size: int) -> DetectorOutput:
         """pillars from :func:`pillarize`, visibility (B, Z, Y, X) float; either may be None if unused."""
@@ -240,6 +239,39 @@ class TwoStreamPointPillars(nn.Module):
             assert visibility is not None
             vis_merged, vis_first = self.visibility_backbone(visibility)
             merged, first = torch.cat([merged, vis_merged], 1), torch.cat([first, vis_first], 1)
-        rows, cols = self.small_crop(first.shape[2], first.shape[3])
+        rows, cols = self.small_crop()
         small = self.small_tower(first[:, :, rows, cols])
         return DetectorOutput(HeadOutput(*self.large_head(merged)), HeadOutput(*self.small_head(small)))
+
+
+def small_head_window(grid: Grid, cfg: DetectorConfig) -> tuple[slice, slice, tuple[float, float], tuple[float, float]]:
+    """Rows, columns of block 1's map kept for the small head, and the x and y ranges they cover."""
+    ny, nx = grid.shape[1] // cfg.layer_strides[0], grid.shape[2] // cfg.layer_strides[0]
+    cell_x, cell_y = (grid.x_max - grid.x_min) / nx, (grid.y_max - grid.y_min) / ny
+    r = cfg.small_head_range
+    cols = slice(max(0, int(round((-r - grid.x_min) / cell_x))), min(nx, int(round((r - grid.x_min) / cell_x))))
+    rows = slice(max(0, int(round((-r - grid.y_min) / cell_y))), min(ny, int(round((r - grid.y_min) / cell_y))))
+    x_range = (grid.x_min + cols.start * cell_x, grid.x_min + cols.stop * cell_x)
+    y_range = (grid.y_min + rows.start * cell_y, grid.y_min + rows.stop * cell_y)
+    return rows, cols, x_range, y_range
+
+
+@dataclass(frozen=True)
+class HeadAnchors:
+    """Anchors of both heads, in the order of the heads' outputs."""
+
+    large: Tensor  # (A_large, 7)
+    large_class: Tensor  # (A_large,) index into LARGE_HEAD
+    small: Tensor
+    small_class: Tensor
+
+
+def head_anchors(grid: Grid, cfg: DetectorConfig) -> HeadAnchors:
+    """The anchors the network's heads predict for, from the grid and the strides alone."""
+    _, ny, nx = grid.shape
+    stride = cfg.layer_strides[0] / cfg.upsample_strides[0]  # every block is resampled to this stride
+    large, large_class = anchor_grid(LARGE_HEAD, (grid.x_min, grid.x_max), (grid.y_min, grid.y_max),
+                                     (int(round(ny / stride)), int(round(nx / stride))))
+    rows, cols, x_range, y_range = small_head_window(grid, cfg)
+    small, small_class = anchor_grid(SMALL_HEAD, x_range, y_range, (rows.stop - rows.start, cols.stop - cols.start))
+    return HeadAnchors(large, large_class, small, small_class)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchor_grid
-from wysiwyg.model.network import FUSIONS, TwoStreamPointPillars, pillarize, scatter
+from wysiwyg.model.network import FUSIONS, TwoStreamPointPillars, head_anchors, pillarize, scatter
 from wysiwyg.pipeline.config import load_config
 
 TINY = load_config("tiny")
@@ -65,10 +65,12 @@ def test_shapes_for_every_fusion_mode(fusion: str) -> None:
     large_anchors, _ = anchor_grid(LARGE_HEAD, (grid.x_min, grid.x_max), (grid.y_min, grid.y_max), (ny // 4, nx // 4))
     assert out.large.cls.shape == (2, large_anchors.shape[0])
     assert out.large.box.shape == (2, large_anchors.shape[0], 9) and out.large.dir.shape[-1] == 2
-    rows, cols = net.small_crop(ny // 2, nx // 2)
+    rows, cols = net.small_crop()
     h, w = rows.stop - rows.start, cols.stop - cols.start
     small_anchors, _ = anchor_grid(SMALL_HEAD, (0, 1), (0, 1), (h, w))
     assert out.small.cls.shape == (2, small_anchors.shape[0])
+    anchors = head_anchors(TINY.grid, cfg)
+    assert anchors.large.shape[0] == out.large.cls.shape[1] and anchors.small.shape[0] == out.small.cls.shape[1]
     if fusion == "none":
         assert net.backbone.out_channels == sum(f * 2 // 3 for f in cfg.upsample_filters)  # vanilla widths
 
@@ -79,5 +81,5 @@ def test_paper_config_widths() -> None:
     assert net.backbone.out_channels == 576 and net.backbone.blocks[0][0][0].in_channels == 64 + 32
     vanilla = TwoStreamPointPillars(cfg.grid, __import__("dataclasses").replace(cfg.detector, fusion="none"))
     assert vanilla.backbone.out_channels == 384 and vanilla.backbone.blocks[0][0][0].in_channels == 64
-    rows, cols = net.small_crop(200, 200)
+    rows, cols = net.small_crop()
     assert (rows.stop - rows.start, cols.stop - cols.start) == (160, 160)

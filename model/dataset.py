@@ -1,0 +1,182 @@
+"""A torch Dataset over the visibility store, and the collate function that builds batches.
+
+Each item: the points of the keyframe and its sweeps (read from the dataroot through the stored
+index), the cached visibility volume, and the boxes. In training, objects from the database are
+pasted (Alg. 1 recomputes the volume over every sweep: the full, exact recompute) and the sample
+is flipped along x and y at random. Randomness comes from (seed, epoch, index), so that items
+are the same whatever the number of DataLoader workers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from wysiwyg.model.anchors import IGNORE, LARGE_HEAD, SMALL_HEAD, assign
+from wysiwyg.model.augment import Scene, flip, paste, sample_objects
+from wysiwyg.model.network import HeadAnchors, Pillars, pillarize
+from wysiwyg.pipeline.classes import DETECTION_CLASSES
+from wysiwyg.pipeline.config import Config
+from wysiwyg.pipeline.objects import ObjectPart, open_objects
+from wysiwyg.pipeline.store import StoreError, VisibilityStore
+from wysiwyg.pipeline.sweeps import load_sample_sweeps
+
+
+@dataclass(frozen=True)
+class Item:
+    """One sample ready for the network."""
+
+    token: str
+    points: np.ndarray  # (N, 4) float32: x, y, z, dt
+    visibility: np.ndarray  # (Z, Y, X) float32
+    boxes: np.ndarray  # (K, 9) float64
+    labels: np.ndarray  # (K,) int64, index into DETECTION_CLASSES
+
+
+@dataclass(frozen=True)
+class HeadTargets:
+    labels: torch.Tensor  # (B, A)
+    codes: torch.Tensor  # (B, A, 9)
+    direction: torch.Tensor  # (B, A)
+
+
+@dataclass(frozen=True)
+class Batch:
+    tokens: list[str]
+    pillars: Pillars
+    visibility: torch.Tensor  # (B, Z, Y, X)
+    large: HeadTargets
+    small: HeadTargets
+    boxes: list[np.ndarray]
+    labels: list[np.ndarray]
+
+    @property
+    def size(self) -> int:
+        return len(self.tokens)
+
+
+def check_grid(store: VisibilityStore, cfg: Config) -> None:
+    """Refuses a store whose grid is not the model's."""
+    if store.spec.grid != cfg.grid:
+        raise StoreError(f"{store.path} was made with grid {store.spec.grid}, the model uses {cfg.grid}: "
+                         f"preprocess with --config {cfg.name}, or train with the store's config")
+
+
+class StoreDataset(Dataset):
+    """Samples of a store. ``train`` turns on object augmentation (cfg.augment.mode) and flips."""
+
+    def __init__(self, store_path: Path, cfg: Config, train: bool, sweeps: int | None = None, seed: int = 0,
+                 augment_mode: str | None = None) -> None:
+        self.store = VisibilityStore.open(Path(store_path))
+        check_grid(self.store, cfg)
+        self.cfg = cfg
+        self.train = train
+        self.seed = seed
+        self.epoch = 0
+        stored = self.store.spec.sweeps.n_sweeps
+        self.n_sweeps = stored if sweeps is None else sweeps
+        if self.n_sweeps not in (0, stored):
+            raise StoreError(f"the store holds volumes over {stored} previous sweeps; train with --sweeps {stored} "
+                             "(multi-frame) or --sweeps 0 (single-frame), or preprocess again")
+        self.mode = augment_mode or cfg.augment.mode
+        self.db: ObjectPart | None = None
+        if train and self.mode != "none":
+            try:
+                self.db = open_objects(self.store.group)
+            except KeyError as err:
+                raise StoreError(f"{store_path} has no object database for --augment {self.mode}: preprocess "
+                                 "the train split, or pass --augment none") from err
+        self.index = self.store.index
+        self.status = self.store.status()
+        self.samples = np.flatnonzero(self.status == 1)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def scene(self, i: int) -> Scene:
+        index, spec = self.index, self.store.spec
+        n = 1 + self.n_sweeps if self.n_sweeps else 1
+        n = min(n, int(index.sweep_count[i]))
+        files = [str(Path(spec.dataroot) / p) for p in index.sweep_path[i, :n]]
+        sweeps, origins, _ = load_sample_sweeps(files, index.sweep_transform[i, :n], index.sweep_dt[i, :n],
+                                                spec.sweeps.near_radius)
+        b = index.boxes(i)
+        boxes = np.concatenate([b.box, np.nan_to_num(b.velocity)], axis=1)
+        return Scene(sweeps, origins, boxes, b.label)
+
+    def __getitem__(self, item: int) -> Item:
+        i = int(self.samples[item])
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        scene = self.scene(i)
+        single = self.n_sweeps == 0
+        if self.db is not None:
+            chosen = sample_objects(self.db, scene.boxes, self.cfg.augment, rng, exclude_sample=None)
+            pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode)
+            scene = pasted.scene
+            if single:
+                volume = pasted.instantaneous.astype(np.float32)
+            else:
+                volume = _probability(pasted.counts.logodds(self.store.spec.logodds))
+        elif single:
+            volume = self.store.instantaneous(i).astype(np.float32)
+        else:
+            volume = _probability(self.store.logodds(i))
+        points = np.concatenate(scene.sweeps)[:, [0, 1, 2, 4]].astype(np.float32)
+        boxes, labels = scene.boxes, scene.labels
+        if self.train:
+            for axis, enabled in (("x", self.cfg.augment.flip_x), ("y", self.cfg.augment.flip_y)):
+                if enabled and rng.random() < 0.5:
+                    points, boxes, volume = flip(points, boxes, volume, axis)
+        return Item(str(self.index.token[i]), points, volume, boxes, labels)
+
+
+def _probability(logodds: np.ndarray) -> np.ndarray:
+    """sigmoid(log-odds): the network's visibility input; unknown voxels (log-odds 0) give 0.5."""
+    return (1.0 / (1.0 + np.exp(-logodds))).astype(np.float32)
+
+
+class Collate:
+    """Items -> a Batch: pillars, stacked visibility, and the targets of both heads."""
+
+    def __init__(self, cfg: Config, anchors: HeadAnchors, train: bool, seed: int = 0) -> None:
+        self.cfg, self.anchors, self.train, self.seed = cfg, anchors, train, seed
+        self._large = torch.tensor([DETECTION_CLASSES.index(n) for n in LARGE_HEAD])
+        self._small = torch.tensor([DETECTION_CLASSES.index(n) for n in SMALL_HEAD])
+
+    def _head(self, items: list[Item], anchors: torch.Tensor, anchor_class: torch.Tensor, classes: tuple[str, ...],
+              global_ids: torch.Tensor) -> HeadTargets:
+        labels, codes, direction = [], [], []
+        for item in items:
+            gt = torch.as_tensor(item.boxes, dtype=torch.float32).reshape(-1, 9)
+            gl = torch.as_tensor(item.labels, dtype=torch.long)
+            in_head = (gl[:, None] == global_ids[None, :])
+            keep = in_head.any(dim=1)
+            t = assign(anchors, anchor_class, classes, gt[keep], in_head[keep].float().argmax(dim=1))
+            labels.append(t.labels)
+            codes.append(t.codes)
+            direction.append(t.direction)
+        return HeadTargets(torch.stack(labels), torch.stack(codes), torch.stack(direction))
+
+    def __call__(self, items: list[Item]) -> Batch:
+        det = self.cfg.detector
+        max_pillars = det.max_pillars_train if self.train else det.max_pillars_eval
+        points = np.concatenate([np.concatenate([np.full((len(it.points), 1), b, np.float32), it.points], 1)
+                                 for b, it in enumerate(items)])
+        rng = np.random.default_rng([self.seed, len(points)])
+        pillars = pillarize(points, self.cfg.grid, det.max_points_per_pillar, max_pillars, rng)
+        visibility = torch.from_numpy(np.stack([it.visibility for it in items]))
+        a = self.anchors
+        return Batch([it.token for it in items], pillars, visibility,
+                     self._head(items, a.large, a.large_class, LARGE_HEAD, self._large),
+                     self._head(items, a.small, a.small_class, SMALL_HEAD, self._small),
+                     [it.boxes for it in items], [it.labels for it in items])
+
+
+__all__ = ["IGNORE", "Batch", "Collate", "HeadTargets", "Item", "StoreDataset", "check_grid"]

@@ -1,0 +1,72 @@
+"""Decoding the heads into boxes: scores, box codes, direction, per-class NMS."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD
+from wysiwyg.model.boxes import BoxCoder, nms
+from wysiwyg.model.network import DetectorOutput, HeadAnchors, HeadOutput
+from wysiwyg.pipeline.classes import DETECTION_CLASSES
+
+
+@dataclass(frozen=True)
+class DecodeSettings:
+    score_threshold: float = 0.05
+    pre_max: int = 1000  # per head, before NMS
+    post_max: int = 300  # per sample, after NMS
+    iou_threshold: float = 0.5  # nearest-BEV (axis-aligned) NMS, as the released code
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Boxes of one sample in the keyframe lidar frame."""
+
+    boxes: np.ndarray  # (M, 9): x, y, z, w, l, h, yaw, vx, vy
+    scores: np.ndarray  # (M,)
+    labels: np.ndarray  # (M,) index into DETECTION_CLASSES
+
+
+def _yaw(decoded: torch.Tensor, anchor_yaw: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
+    """The regressed yaw is known up to pi (sin loss); the direction bin picks the half-turn."""
+    rel = torch.remainder(decoded - anchor_yaw + math.pi / 2, math.pi) - math.pi / 2
+    yaw = anchor_yaw + rel + math.pi * direction.float()
+    return torch.atan2(torch.sin(yaw), torch.cos(yaw))
+
+
+def _head(out: HeadOutput, b: int, anchors: torch.Tensor, anchor_class: torch.Tensor, classes: tuple[str, ...],
+          s: DecodeSettings, coder: BoxCoder) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    scores = torch.sigmoid(out.cls[b])
+    keep = torch.nonzero(scores > s.score_threshold).squeeze(1)
+    if keep.numel() > s.pre_max:
+        keep = keep[torch.topk(scores[keep], s.pre_max).indices]
+    boxes = coder.decode(out.box[b, keep], anchors[keep])
+    boxes[:, 6] = _yaw(boxes[:, 6], anchors[keep, 6], out.dir[b, keep].argmax(dim=1))
+    global_ids = torch.tensor([DETECTION_CLASSES.index(n) for n in classes])
+    return boxes, scores[keep], global_ids[anchor_class[keep]]
+
+
+def decode(output: DetectorOutput, anchors: HeadAnchors, settings: DecodeSettings | None = None) -> list[Detections]:
+    """Detections per sample of the batch: NMS per class, the best post_max overall."""
+    s = settings or DecodeSettings()
+    coder = BoxCoder()
+    results = []
+    for b in range(output.large.cls.shape[0]):
+        parts = [_head(output.large, b, anchors.large, anchors.large_class, LARGE_HEAD, s, coder),
+                 _head(output.small, b, anchors.small, anchors.small_class, SMALL_HEAD, s, coder)]
+        boxes = torch.cat([p[0] for p in parts])
+        scores = torch.cat([p[1] for p in parts])
+        labels = torch.cat([p[2] for p in parts])
+        kept = []
+        for c in torch.unique(labels):
+            idx = torch.nonzero(labels == c).squeeze(1)
+            kept.append(idx[nms(boxes[idx], scores[idx], s.iou_threshold)])
+        order = torch.cat(kept) if kept else torch.zeros(0, dtype=torch.long)
+        order = order[torch.argsort(scores[order], descending=True)][: s.post_max]
+        results.append(Detections(boxes[order].detach().cpu().numpy().astype(np.float64),
+                                  scores[order].detach().cpu().numpy(), labels[order].cpu().numpy()))
+    return results

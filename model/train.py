@@ -1,0 +1,156 @@
+"""The training stage: Adam (decoupled weight decay) with the one-cycle schedule, checkpoints,
+resume, and a JSON-lines metrics log.
+
+A run folder holds ``config.json`` (the config and options it was started with),
+``metrics.jsonl`` (one line per step: epoch, step, lr, losses), ``checkpoint_last.pt`` (after every
+epoch and on interrupt) and ``checkpoint_epoch<N>.pt``. Resuming restores the model, optimizer,
+schedule position and the place in the epoch (the shuffle order is a function of the epoch).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader
+
+from wysiwyg.model.dataset import Batch, Collate, StoreDataset
+from wysiwyg.model.losses import Losses, detection_loss
+from wysiwyg.model.network import TwoStreamPointPillars, head_anchors
+from wysiwyg.pipeline.config import Config
+
+FINAL_LR = 3e-7
+
+
+class _StepLimit(Exception):
+    """Raised inside the loop when max_steps is reached."""
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    store: Path
+    out: Path
+    epochs: int
+    batch_size: int
+    device: str = "cpu"
+    resume: bool = False
+    workers: int = 0
+    sweeps: int | None = None  # None: the store's; 0: single-frame
+    max_steps: int | None = None  # stop early (tests, smoke runs); the schedule still spans all epochs
+
+
+@dataclass(frozen=True)
+class StepLog:
+    epoch: int
+    step: int
+    lr: float
+    loss: float
+    cls: float
+    loc: float
+    dir: float
+
+
+def build_model(cfg: Config) -> TwoStreamPointPillars:
+    return TwoStreamPointPillars(cfg.grid, cfg.detector)
+
+
+def batch_loss(model: TwoStreamPointPillars, batch: Batch, device: torch.device) -> Losses:
+    out = model(_to(batch.pillars, device), batch.visibility.to(device), batch.size)
+    large = detection_loss(out.large.cls, out.large.box, out.large.dir, batch.large.labels.to(device),
+                           batch.large.codes.to(device), batch.large.direction.to(device))
+    small = detection_loss(out.small.cls, out.small.box, out.small.dir, batch.small.labels.to(device),
+                           batch.small.codes.to(device), batch.small.direction.to(device))
+    return Losses(large.total + small.total, large.cls + small.cls, large.loc + small.loc, large.dir + small.dir)
+
+
+def _to(pillars, device: torch.device):
+    return dataclasses.replace(pillars, features=pillars.features.to(device), mask=pillars.mask.to(device),
+                               coords=pillars.coords.to(device))
+
+
+def _save(path: Path, state: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | None = None) -> list[StepLog]:
+    """Trains cfg's detector on a store; returns the steps run by this call."""
+    device = torch.device(opts.device)
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.train.seed)
+    dataset = StoreDataset(opts.store, cfg, train=True, sweeps=opts.sweeps, seed=cfg.train.seed)
+    anchors = head_anchors(cfg.grid, cfg.detector)
+    collate = Collate(cfg, anchors, train=True, seed=cfg.train.seed)
+    model = build_model(cfg).to(device)
+    steps_per_epoch = max(1, len(dataset) // opts.batch_size)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr_max / cfg.train.div_factor,
+                                  weight_decay=cfg.train.weight_decay, betas=(0.95, 0.99))
+    schedule = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=cfg.train.lr_max, total_steps=opts.epochs * steps_per_epoch, pct_start=cfg.train.pct_start,
+        div_factor=cfg.train.div_factor, final_div_factor=cfg.train.lr_max / cfg.train.div_factor / FINAL_LR,
+        base_momentum=0.85, max_momentum=0.95, cycle_momentum=True)
+    start_epoch, skip, global_step = 0, 0, 0
+    last = out / "checkpoint_last.pt"
+    if opts.resume and last.exists():
+        state = torch.load(last, map_location=device, weights_only=False)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        schedule.load_state_dict(state["schedule"])
+        start_epoch, skip, global_step = state["epoch"], state["batch_in_epoch"], state["global_step"]
+    else:
+        (out / "config.json").write_text(json.dumps({"config": cfg.as_dict(), "options": {
+            k: str(v) for k, v in dataclasses.asdict(opts).items()}}, indent=2))
+    logs: list[StepLog] = []
+
+    def checkpoint(epoch: int, batch_in_epoch: int) -> None:
+        state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
+                 "epoch": epoch, "batch_in_epoch": batch_in_epoch, "global_step": global_step,
+                 "config": cfg.as_dict()}
+        _save(last, state)
+        if batch_in_epoch == 0 and epoch > 0:
+            _save(out / f"checkpoint_epoch{epoch}.pt", state)
+
+    epoch, i = start_epoch, skip
+    try:
+        with open(out / "metrics.jsonl", "a") as log:
+            for epoch in range(start_epoch, opts.epochs):
+                dataset.set_epoch(epoch)
+                order = torch.Generator().manual_seed(cfg.train.seed * 1000 + epoch)
+                loader = DataLoader(dataset, batch_size=opts.batch_size, shuffle=True, drop_last=True,
+                                    generator=order, collate_fn=collate, num_workers=opts.workers)
+                model.train()
+                for i, batch in enumerate(loader):
+                    if epoch == start_epoch and i < skip:
+                        continue
+                    if opts.max_steps is not None and global_step >= opts.max_steps:
+                        raise _StepLimit
+                    losses = batch_loss(model, batch, device)
+                    optimizer.zero_grad(set_to_none=True)
+                    losses.total.backward()
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+                    optimizer.step()
+                    schedule.step()
+                    global_step += 1
+                    entry = StepLog(epoch, global_step, float(schedule.get_last_lr()[0]), losses.total.item(),
+                                    losses.cls.item(), losses.loc.item(), losses.dir.item())
+                    log.write(json.dumps({**dataclasses.asdict(entry), "time": time.time()}) + "\n")
+                    log.flush()
+                    logs.append(entry)
+                    if on_step:
+                        on_step(entry)
+                i = 0
+                checkpoint(epoch + 1, 0)
+    except _StepLimit:
+        checkpoint(epoch, i)
+    except KeyboardInterrupt:
+        checkpoint(epoch, i)
+        raise
+    return logs
