@@ -8,6 +8,7 @@ import click
 from wysiwyg.cli.inspect_cmd import inspect
 from wysiwyg.cli.preprocess import preprocess
 from wysiwyg.cli.simulate import simulate
+from wysiwyg.cli.train_cmd import train
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -23,3 +24,4 @@ def cli() -> None:
 cli.add_command(simulate)
 cli.add_command(preprocess)
 cli.add_command(inspect)
+cli.add_command(train)

@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-
 from wysiwyg.model.boxes import nearest_bev_iou
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.classes import DETECTION_CLASSES

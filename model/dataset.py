@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.data import Dataset
-
 from wysiwyg.model.anchors import IGNORE, LARGE_HEAD, SMALL_HEAD, assign
 from wysiwyg.model.augment import Scene, flip, paste, sample_objects
 from wysiwyg.model.network import HeadAnchors, Pillars, pillarize
@@ -70,7 +69,7 @@ class StoreDataset(Dataset):
     """Samples of a store. ``train`` turns on object augmentation (cfg.augment.mode) and flips."""
 
     def __init__(self, store_path: Path, cfg: Config, train: bool, sweeps: int | None = None, seed: int = 0,
-                 augment_mode: str | None = None) -> None:
+                 augment_mode: str | None = None, limit: int | None = None) -> None:
         self.store = VisibilityStore.open(Path(store_path))
         check_grid(self.store, cfg)
         self.cfg = cfg
@@ -92,7 +91,7 @@ class StoreDataset(Dataset):
                                  "the train split, or pass --augment none") from err
         self.index = self.store.index
         self.status = self.store.status()
-        self.samples = np.flatnonzero(self.status == 1)
+        self.samples = np.flatnonzero(self.status == 1)[:limit]
 
     def __len__(self) -> int:
         return len(self.samples)

@@ -76,7 +76,8 @@ def pillarize(points: np.ndarray, grid: Grid, max_points: int, max_pillars: int,
     p = int(keep.sum())
     rows, slots, chunk = row_of[inverse[use]], rank[use], pts[use]
     counts = np.bincount(rows, minlength=p).astype(np.float64)
-    mean = np.stack([np.bincount(rows, chunk[:, c], minlength=p) for c in (1, 2, 3)], 1) / np.maximum(counts, 1)[:, None]
+    sums = np.stack([np.bincount(rows, chunk[:, c], minlength=p) for c in (1, 2, 3)], 1)
+    mean = sums / np.maximum(counts, 1)[:, None]
     k = uniq[keep]
     cy, cx = (k // nx) % ny, k % nx
     centre_x = grid.x_min + (cx + 0.5) * grid.voxel

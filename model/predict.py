@@ -7,7 +7,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD
 from wysiwyg.model.boxes import BoxCoder, nms
 from wysiwyg.model.network import DetectorOutput, HeadAnchors, HeadOutput

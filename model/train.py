@@ -19,13 +19,13 @@ from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
-
 from wysiwyg.model.dataset import Batch, Collate, StoreDataset
 from wysiwyg.model.losses import Losses, detection_loss
 from wysiwyg.model.network import TwoStreamPointPillars, head_anchors
 from wysiwyg.pipeline.config import Config
 
 FINAL_LR = 3e-7
+KEEP_EPOCH_CHECKPOINTS = 3  # checkpoint_epoch<N>.pt of the last epochs kept beside checkpoint_last.pt
 
 
 class _StepLimit(Exception):
@@ -43,6 +43,7 @@ class TrainOptions:
     workers: int = 0
     sweeps: int | None = None  # None: the store's; 0: single-frame
     max_steps: int | None = None  # stop early (tests, smoke runs); the schedule still spans all epochs
+    limit: int | None = None  # train on the first samples only (overfitting, smoke runs)
 
 
 @dataclass(frozen=True)
@@ -86,7 +87,7 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.train.seed)
-    dataset = StoreDataset(opts.store, cfg, train=True, sweeps=opts.sweeps, seed=cfg.train.seed)
+    dataset = StoreDataset(opts.store, cfg, train=True, sweeps=opts.sweeps, seed=cfg.train.seed, limit=opts.limit)
     anchors = head_anchors(cfg.grid, cfg.detector)
     collate = Collate(cfg, anchors, train=True, seed=cfg.train.seed)
     model = build_model(cfg).to(device)
@@ -117,6 +118,7 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
         _save(last, state)
         if batch_in_epoch == 0 and epoch > 0:
             _save(out / f"checkpoint_epoch{epoch}.pt", state)
+            (out / f"checkpoint_epoch{epoch - KEEP_EPOCH_CHECKPOINTS}.pt").unlink(missing_ok=True)
 
     epoch, i = start_epoch, skip
     try:

@@ -1,0 +1,74 @@
+"""``wysiwyg train``: train the two-stream detector on a visibility store."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import click
+from tqdm import tqdm
+from wysiwyg.cli.common import config_option, resolve_config
+
+
+@click.command()
+@config_option
+@click.option("--store", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True,
+              help="Visibility store of the train split (from `wysiwyg preprocess --split train`).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Run folder: config.json, metrics.jsonl, checkpoints.")
+@click.option("--fusion", type=click.Choice(["early", "late", "none", "only"]), default=None,
+              help="Visibility fusion (paper Table 4): early (default), late, none (vanilla PointPillars), only.")
+@click.option("--augment", type=click.Choice(["none", "naive", "culling", "drilling"]), default=None,
+              help="Object augmentation mode (default: the config's, drilling).")
+@click.option("--sweeps", type=int, default=None,
+              help="Previous sweeps: the store's (default, multi-frame) or 0 (single-frame: keyframe points, "
+              "instantaneous visibility).")
+@click.option("--epochs", type=click.IntRange(1), default=None, help="Epochs (default: the config's).")
+@click.option("--batch-size", type=click.IntRange(1), default=None, help="Samples per step (default: the config's).")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Where to train.")
+@click.option("--workers", type=click.IntRange(0), default=None, help="DataLoader worker processes.")
+@click.option("--resume", is_flag=True, help="Continue from --out's last checkpoint at the same schedule position.")
+@click.option("--samples", "limit", type=click.IntRange(1), default=None,
+              help="Train on the first N samples only (smoke runs, overfitting).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def train(config_name: str, store: Path, out: Path, fusion: str | None, augment: str | None, sweeps: int | None,
+          epochs: int | None, batch_size: int | None, device: str, workers: int | None, resume: bool,
+          limit: int | None, quiet: bool) -> None:
+    """Train on a store with Adam and the one-cycle schedule; a checkpoint per epoch and on Ctrl-C.
+
+    Example: wysiwyg train --config tiny --store cache/v1.0-mini-mini_train-tiny.zarr --out runs/demo
+    """
+    from wysiwyg.model.train import TrainOptions
+    from wysiwyg.model.train import train as run
+    from wysiwyg.pipeline.store import StoreError
+
+    cfg = resolve_config(config_name)
+    if fusion:
+        cfg = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, fusion=fusion))
+    if augment:
+        cfg = dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, mode=augment))
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise click.BadParameter("no CUDA device is available here", param_hint="--device")
+    opts = TrainOptions(store, out, epochs or cfg.train.epochs, batch_size or cfg.train.batch_size, device, resume,
+                        cfg.train.num_workers if workers is None else workers, sweeps, limit=limit)
+    bar = tqdm(unit="step", disable=quiet, desc="train")
+
+    def on_step(s) -> None:
+        bar.update(1)
+        bar.set_postfix(epoch=s.epoch, loss=f"{s.loss:.3f}", cls=f"{s.cls:.3f}", loc=f"{s.loc:.3f}", lr=f"{s.lr:.2e}")
+
+    try:
+        logs = run(cfg, opts, on_step)
+    except StoreError as err:
+        raise click.ClickException(str(err)) from err
+    except KeyboardInterrupt:
+        bar.close()
+        raise click.ClickException(f"interrupted: checkpoint saved in {out}; continue with --resume") from None
+    bar.close()
+    if logs:
+        click.echo(f"trained {len(logs)} steps, last loss {logs[-1].loss:.3f}; run folder {out}")
+    else:
+        click.echo(f"nothing to do: {out} has finished its {opts.epochs} epochs")

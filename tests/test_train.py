@@ -1,0 +1,87 @@
+"""Training: the small config overfits two samples, resume continues exactly, bad stores are refused."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from wysiwyg.cli.main import cli
+from wysiwyg.model.dataset import Collate, StoreDataset
+from wysiwyg.model.network import head_anchors
+from wysiwyg.model.predict import decode
+from wysiwyg.model.train import TrainOptions, build_model, train
+from wysiwyg.pipeline.config import Grid, load_config
+from wysiwyg.pipeline.preprocess import preprocess
+from wysiwyg.pipeline.store import StoreError
+
+TINY = load_config("tiny")
+SMALL = dataclasses.replace(
+    TINY, name="small", grid=Grid(x_min=-16, x_max=16, y_min=-16, y_max=16, z_min=-5, z_max=3, voxel=0.5),
+    detector=dataclasses.replace(TINY.detector, small_head_range=16.0),
+    augment=dataclasses.replace(TINY.augment, mode="none", flip_x=False, flip_y=False))
+
+
+@pytest.fixture(scope="module")
+def small_store(mini_dataroot: Path, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("train") / "val.zarr"
+    preprocess(mini_dataroot, "val", SMALL, store_path=path)
+    return path
+
+
+def test_overfits_two_samples(small_store: Path, tmp_path: Path) -> None:
+    logs = train(SMALL, TrainOptions(small_store, tmp_path / "run", epochs=120, batch_size=2, limit=2))
+    first, last = np.mean([s.loss for s in logs[:3]]), np.mean([s.loss for s in logs[-3:]])
+    assert last < 0.05 * first, (first, last)
+    model = build_model(SMALL)
+    model.load_state_dict(torch.load(tmp_path / "run" / "checkpoint_last.pt", weights_only=False)["model"])
+    # batch statistics: 120 steps are too few for BatchNorm's slow running averages (momentum 0.01)
+    model.train()
+    dataset = StoreDataset(small_store, SMALL, train=False, limit=2)
+    anchors = head_anchors(SMALL.grid, SMALL.detector)
+    batch = Collate(SMALL, anchors, train=False)([dataset[0], dataset[1]])
+    with torch.no_grad():
+        detections = decode(model(batch.pillars, batch.visibility, 2), anchors)
+    found = total = 0
+    for b, det in enumerate(detections):
+        gt, labels = batch.boxes[b], batch.labels[b]
+        points = dataset.index.boxes(int(dataset.samples[b])).num_points
+        visible = (np.abs(gt[:, :2]) < 15).all(axis=1) & (points >= 10)
+        for box, label in zip(gt[visible], labels[visible], strict=True):
+            mine = (det.labels == label) & (det.scores > 0.3)
+            total += 1
+            found += bool(mine.any() and np.hypot(*(det.boxes[mine, :2] - box[:2]).T).min() < 1.0)
+    assert total >= 20 and found / total >= 0.85, f"recall at 1 m: {found}/{total}"
+
+
+def test_resume_continues_where_it_stopped(small_store: Path, tmp_path: Path) -> None:
+    whole = train(SMALL, TrainOptions(small_store, tmp_path / "a", epochs=2, batch_size=2, limit=4))
+    assert len(whole) == 4
+    first = train(SMALL, TrainOptions(small_store, tmp_path / "b", epochs=2, batch_size=2, limit=4, max_steps=3))
+    assert len(first) == 3
+    rest = train(SMALL, TrainOptions(small_store, tmp_path / "b", epochs=2, batch_size=2, limit=4, resume=True))
+    assert [s.step for s in rest] == [4]
+    assert rest[0].loss == pytest.approx(whole[3].loss, rel=1e-5) and rest[0].lr == pytest.approx(whole[3].lr)
+    lines = (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(line)["step"] for line in lines] == [1, 2, 3, 4]
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["config"]["name"] == "small"
+    assert (tmp_path / "b" / "checkpoint_epoch2.pt").exists()
+
+
+def test_a_store_of_another_grid_is_refused(small_store: Path, tmp_path: Path) -> None:
+    with pytest.raises(StoreError, match="grid"):
+        train(TINY, TrainOptions(small_store, tmp_path / "x", epochs=1, batch_size=1))
+    res = CliRunner().invoke(cli, ["train", "--config", "tiny", "--store", str(small_store),
+                                   "--out", str(tmp_path / "y"), "--augment", "none"])
+    assert res.exit_code == 1 and "grid" in res.output
+
+
+def test_train_help_explains_every_option() -> None:
+    res = CliRunner().invoke(cli, ["train", "--help"])
+    for option in ("--config", "--store", "--out", "--fusion", "--augment", "--sweeps", "--epochs", "--batch-size",
+                   "--device", "--resume", "--quiet"):
+        assert option in res.output
