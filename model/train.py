@@ -1,6 +1,10 @@
 """The training stage: Adam (decoupled weight decay) with the one-cycle schedule, checkpoints,
 resume, and a JSON-lines metrics log.
 
+Multi-GPU: launched by ``torchrun --nproc_per_node N`` (WORLD_SIZE > 1), each process trains on
+its share of every epoch (DistributedSampler) with DistributedDataParallel (NCCL on CUDA, gloo on
+the CPU), and only rank 0 writes the run folder. The batch size is per process.
+
 A run folder holds ``config.json`` (the config and options it was started with),
 ``metrics.jsonl`` (one line per step: epoch, step, lr, losses), ``checkpoint_last.pt`` (after every
 epoch and on interrupt) and ``checkpoint_epoch<N>.pt``. Resuming restores the model, optimizer,
@@ -61,7 +65,7 @@ def build_model(cfg: Config) -> TwoStreamPointPillars:
     return TwoStreamPointPillars(cfg.grid, cfg.detector)
 
 
-def batch_loss(model: TwoStreamPointPillars, batch: Batch, device: torch.device) -> Losses:
+def batch_loss(model: torch.nn.Module, batch: Batch, device: torch.device) -> Losses:
     out = model(_to(batch.pillars, device), batch.visibility.to(device), batch.size)
     large = detection_loss(out.large.cls, out.large.box, out.large.dir, batch.large.labels.to(device),
                            batch.large.codes.to(device), batch.large.direction.to(device))
@@ -81,9 +85,25 @@ def _save(path: Path, state: dict) -> None:
     os.replace(tmp, path)
 
 
+def _distributed(opts: TrainOptions) -> tuple[int, int, torch.device]:
+    """(rank, world size, device); joins the process group when launched by torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1, torch.device(opts.device)
+    import torch.distributed as dist
+
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if opts.device == "cuda":
+        torch.cuda.set_device(local)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if opts.device == "cuda" else "gloo")
+    device = torch.device(f"cuda:{local}") if opts.device == "cuda" else torch.device("cpu")
+    return dist.get_rank(), world, device
+
+
 def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | None = None) -> list[StepLog]:
     """Trains cfg's detector on a store; returns the steps run by this call."""
-    device = torch.device(opts.device)
+    rank, world, device = _distributed(opts)
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.train.seed)
@@ -91,7 +111,11 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
     anchors = head_anchors(cfg.grid, cfg.detector)
     collate = Collate(cfg, anchors, train=True, seed=cfg.train.seed)
     model = build_model(cfg).to(device)
-    steps_per_epoch = max(1, len(dataset) // opts.batch_size)
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda"
+                                                        else None)
+    steps_per_epoch = max(1, len(dataset) // (opts.batch_size * world))
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr_max / cfg.train.div_factor,
                                   weight_decay=cfg.train.weight_decay, betas=(0.95, 0.99))
     schedule = torch.optim.lr_scheduler.OneCycleLR(
@@ -106,12 +130,14 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
         optimizer.load_state_dict(state["optimizer"])
         schedule.load_state_dict(state["schedule"])
         start_epoch, skip, global_step = state["epoch"], state["batch_in_epoch"], state["global_step"]
-    else:
+    elif rank == 0:
         (out / "config.json").write_text(json.dumps({"config": cfg.as_dict(), "options": {
             k: str(v) for k, v in dataclasses.asdict(opts).items()}}, indent=2))
     logs: list[StepLog] = []
 
     def checkpoint(epoch: int, batch_in_epoch: int) -> None:
+        if rank != 0:
+            return
         state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
                  "epoch": epoch, "batch_in_epoch": batch_in_epoch, "global_step": global_step,
                  "config": cfg.as_dict()}
@@ -122,19 +148,28 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
 
     epoch, i = start_epoch, skip
     try:
-        with open(out / "metrics.jsonl", "a") as log:
+        with open(out / "metrics.jsonl" if rank == 0 else os.devnull, "a") as log:
             for epoch in range(start_epoch, opts.epochs):
                 dataset.set_epoch(epoch)
                 order = torch.Generator().manual_seed(cfg.train.seed * 1000 + epoch)
-                loader = DataLoader(dataset, batch_size=opts.batch_size, shuffle=True, drop_last=True,
-                                    generator=order, collate_fn=collate, num_workers=opts.workers)
+                if world > 1:
+                    from torch.utils.data.distributed import DistributedSampler
+
+                    sampler = DistributedSampler(dataset, world, rank, shuffle=True, seed=cfg.train.seed,
+                                                 drop_last=True)
+                    sampler.set_epoch(epoch)
+                    loader = DataLoader(dataset, batch_size=opts.batch_size, sampler=sampler, drop_last=True,
+                                        collate_fn=collate, num_workers=opts.workers)
+                else:
+                    loader = DataLoader(dataset, batch_size=opts.batch_size, shuffle=True, drop_last=True,
+                                        generator=order, collate_fn=collate, num_workers=opts.workers)
                 model.train()
                 for i, batch in enumerate(loader):
                     if epoch == start_epoch and i < skip:
                         continue
                     if opts.max_steps is not None and global_step >= opts.max_steps:
                         raise _StepLimit
-                    losses = batch_loss(model, batch, device)
+                    losses = batch_loss(net, batch, device)
                     optimizer.zero_grad(set_to_none=True)
                     losses.total.backward()
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)

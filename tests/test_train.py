@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -85,3 +86,25 @@ def test_train_help_explains_every_option() -> None:
     for option in ("--config", "--store", "--out", "--fusion", "--augment", "--sweeps", "--epochs", "--batch-size",
                    "--device", "--resume", "--quiet"):
         assert option in res.output
+
+
+def test_torchrun_ddp_on_two_cpu_processes(small_store: Path, tmp_path: Path) -> None:
+    """The multi-GPU path, on gloo: two processes share each epoch; rank 0 writes the run folder."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "ddp.py"
+    script.write_text(
+        "from pathlib import Path\n"
+        "from test_train import SMALL\n"
+        "from wysiwyg.model.train import TrainOptions, train\n"
+        f"logs = train(SMALL, TrainOptions(Path({str(small_store)!r}), Path({str(tmp_path / 'ddp')!r}), "
+        "epochs=1, batch_size=1, limit=4))\n"
+        "print('steps', len(logs))\n")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent)}
+    res = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                          "29517", str(script)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.count("steps 2") == 2  # 4 samples, 2 processes, batch 1: 2 steps each
+    lines = (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 2 and (tmp_path / "ddp" / "checkpoint_last.pt").exists()
