@@ -27,11 +27,13 @@ demo: install
 		--preview $(OUT)/simulate_preview.png
 	$(BIN)/wysiwyg preprocess --split train --workers 2 --dataroot $(DATAROOT) --config $(CONFIG) --overwrite
 	$(BIN)/wysiwyg preprocess --split val --workers 2 --dataroot $(DATAROOT) --config $(CONFIG) --overwrite
+	$(BIN)/wysiwyg train --config $(CONFIG) --store $(STORE_TRAIN) --out runs/demo --epochs 1 --samples 40 --quiet
 	$(BIN)/wysiwyg inspect --store $(STORE_VAL) --out $(OUT)/inspect
 	@echo
 	@echo "dataset:        $(DATAROOT) (synthetic v1.0-mini, 10 scenes)"
 	@echo "preview:        $(OUT)/simulate_preview.png"
 	@echo "stores:         $(STORE_TRAIN) (with the object database), $(STORE_VAL)"
+	@echo "training run:   runs/demo (config.json, metrics.jsonl, checkpoint_last.pt)"
 	@echo "inspect:        $(OUT)/inspect/ (instantaneous.png, temporal.png, bev.png, summary.txt)"
 
 test: install

@@ -25,3 +25,7 @@ cli.add_command(simulate)
 cli.add_command(preprocess)
 cli.add_command(inspect)
 cli.add_command(train)
+
+
+if __name__ == "__main__":
+    cli()
