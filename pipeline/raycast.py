@@ -295,6 +295,13 @@ def _temporal_counts_kernel(points, offsets, origins, res, lo, dims, hits, misse
         for s in range(c, n_sweeps, n_chunks):
             _sweep_counts(points[offsets[s]:offsets[s + 1]], origins[s], res, lo, dims, stamp,
                           np.int8(2 * s + 1), np.int8(2 * s + 2), hits[c], misses[c])
+    if n_chunks > 1:  # fold the chunks into the first, in parallel over voxel ranges
+        step = 1 << 16
+        for b in nb.prange((n_vox + step - 1) // step):
+            for c in range(1, n_chunks):
+                for v in range(b * step, min(n_vox, (b + 1) * step)):
+                    hits[0, v] += hits[c, v]
+                    misses[0, v] += misses[c, v]
 
 
 @ngjit
@@ -494,9 +501,7 @@ def temporal_counts(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Gri
     hits = np.zeros((n_chunks, n_vox), dtype=np.uint8)
     misses = np.zeros((n_chunks, n_vox), dtype=np.uint8)
     _temporal_counts_kernel(pts, offsets, orig, res, lo, dims, hits, misses)
-    if n_chunks > 1:
-        hits, misses = hits.sum(axis=0, dtype=np.uint8), misses.sum(axis=0, dtype=np.uint8)
-    return TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape))
+    return TemporalCounts(hits[0].reshape(grid.shape), misses[0].reshape(grid.shape))
 
 
 def temporal_logodds(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Grid,
