@@ -58,17 +58,20 @@ _MODE_CODE = {"naive": 0, "culling": 1, "drilling": 2}
 NO_VOXEL = -1
 MAX_SWEEPS = 63  # per-sweep stamps 2s + 1 and 2s + 2 fit an int8
 
-ngjit = nb.njit(cache=True, nogil=True)
-ngjit_parallel = nb.njit(cache=True, nogil=True, parallel=True)
+# error_model="numpy": IEEE division (a zero length gives inf / nan, as in OctoMap's C++), and no
+# zero checks in the hot loop
+JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+ngjit = nb.njit(**JIT)
+ngjit_parallel = nb.njit(**JIT, parallel=True)
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@nb.njit(**JIT, inline="always")
 def _key(coord, inv_res):
     """OctoMap's coordToKey without the tree offset: floor(coordinate / resolution)."""
     return int(math.floor(inv_res * np.float64(coord)))
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@nb.njit(**JIT, inline="always")
 def _end_voxel(px, py, pz, inv_res, lo, dims):
     """Linear index of the voxel holding a point, NO_VOXEL outside the grid."""
     gx = _key(px, inv_res) - lo[0]
@@ -86,7 +89,7 @@ def _visit(idx, n, marks, occ_mark, free_mark, misses, buf):
     """
 
 
-@overload(_visit, inline="always")
+@overload(_visit, inline="always", jit_options={"error_model": "numpy"})
 def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, buf):
     if isinstance(marks, types.NoneType):
         def into_buffer(idx, n, marks, occ_mark, free_mark, misses, buf):
@@ -108,7 +111,7 @@ def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, buf):
     return mark_and_count
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@nb.njit(**JIT, inline="always")
 def _walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses, buf):
     """Walks one ray from the origin o to the point p over the voxels it marks free.
 
@@ -221,7 +224,7 @@ def _walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_
     return n
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@nb.njit(**JIT, inline="always")
 def _trace(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, buf):
     """The voxels a ray marks free, in order from the sensor, written to buf; returns their count."""
     return _walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, None, 0, 0, None, buf)

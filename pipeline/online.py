@@ -1,0 +1,364 @@
+"""The online pass: Alg. 1 applied to a cached sample's volume, re-tracing only what can change.
+
+The cache holds the original scene's unclamped counts (hits, misses over the sweeps). Pasting
+objects changes, per sweep, only the labels of voxels crossed by the rays that can meet a pasted
+voxel. All rays of a sweep start at its origin, so they are binned by direction (azimuth and
+elevation, 0.5 degree); a voxel can only be crossed by the rays of the bins its angular box
+overlaps. Per sweep:
+
+1. the window W: every ray in a bin that a pasted endpoint voxel overlaps (plus, in naive mode,
+   the rays of the removed points). Rays outside W cannot meet a pasted voxel: they are the
+   same before and after.
+2. W's rays are traced twice (original semantics, Alg. 1 semantics) and the pasted rays once;
+   U is every voxel they touch.
+3. A voxel of U whose label the traced rays leave undecided (no endpoint decides it and no traced
+   ray marks it free) may still be marked free by a ray outside W: the rays of the bins its
+   angular box overlaps are traced too (they are never stopped, being outside W).
+4. old and new labels of U give the change of the counts; the keep masks follow from the new
+   labels, as in Alg. 1.
+
+Every ray is walked by the same code as the full recompute (``raycast._trace``), so ties break
+the same way, and the counts are integers, so cached - old + new is exact: the result equals
+:func:`wysiwyg.pipeline.raycast.augmented_visibility` summed over the sweeps, voxel for voxel.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import namedtuple
+from dataclasses import dataclass
+
+import numpy as np
+from wysiwyg.pipeline.config import Grid
+from wysiwyg.pipeline.raycast import (
+    NO_VOXEL,
+    TemporalCounts,
+    _as_origin,
+    _as_points,
+    _end_voxel,
+    _grid_args,
+    _trace,
+    ngjit,
+)
+
+BIN = math.radians(0.5)
+N_AZ = int(round(2 * math.pi / BIN))
+N_EL = int(round(math.pi / BIN))
+_MODE = {"naive": 0, "culling": 1, "drilling": 2}
+
+
+@ngjit
+def _bin_of(dx, dy, dz):
+    az = math.atan2(dy, dx) + math.pi
+    el = math.atan2(dz, math.sqrt(dx * dx + dy * dy)) + math.pi / 2
+    a = min(int(az / BIN), N_AZ - 1)
+    e = min(int(el / BIN), N_EL - 1)
+    return e * N_AZ + a
+
+
+@ngjit
+def _ray_bins(points, origin):
+    """CSR of ray indices per direction bin: (ptr (N_EL * N_AZ + 1,), idx)."""
+    n = points.shape[0]
+    nb_ = N_EL * N_AZ
+    bins = np.empty(n, np.int64)
+    counts = np.zeros(nb_ + 1, np.int64)
+    for i in range(n):
+        b = _bin_of(np.float64(points[i, 0]) - np.float64(origin[0]), np.float64(points[i, 1]) - np.float64(origin[1]),
+                    np.float64(points[i, 2]) - np.float64(origin[2]))
+        bins[i] = b
+        counts[b + 1] += 1
+    ptr = np.cumsum(counts)
+    fill = ptr[:-1].copy()
+    idx = np.empty(n, np.int64)
+    for i in range(n):
+        idx[fill[bins[i]]] = i
+        fill[bins[i]] += 1
+    return ptr, idx
+
+
+@ngjit
+def _mark_voxel_bins(v, origin, res, lo, dims, bin_mark, mark):
+    """Marks the direction bins a voxel's box can be seen in from the origin (conservatively)."""
+    nx, ny = dims[0], dims[1]
+    gx = v % nx
+    gy = (v // nx) % ny
+    gz = v // (nx * ny)
+    x0 = (gx + lo[0]) * res - np.float64(origin[0])  # origin: float32, as the rays are walked
+    y0 = (gy + lo[1]) * res - np.float64(origin[1])
+    z0 = (gz + lo[2]) * res - np.float64(origin[2])
+    x1, y1, z1 = x0 + res, y0 + res, z0 + res
+    pad = 1e-6
+    if x0 - pad <= 0.0 <= x1 + pad and y0 - pad <= 0.0 <= y1 + pad and z0 - pad <= 0.0 <= z1 + pad:
+        # the origin's own voxel (or one it touches): every ray starts there
+        bin_mark[:] = mark
+        return
+    if x0 - pad <= 0.0 <= x1 + pad and y0 - pad <= 0.0 <= y1 + pad:
+        a_lo, a_hi = 0, N_AZ - 1  # above or below the origin: every azimuth
+        d_min = 0.0
+    else:
+        cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+        centre = math.atan2(cy, cx)
+        lo_rel, hi_rel = 0.0, 0.0
+        for px in (x0, x1):
+            for py in (y0, y1):
+                rel = math.atan2(py, px) - centre
+                rel = (rel + math.pi) % (2 * math.pi) - math.pi
+                lo_rel = min(lo_rel, rel)
+                hi_rel = max(hi_rel, rel)
+        a_lo = int(math.floor((centre + lo_rel + math.pi) / BIN)) - 1
+        a_hi = int(math.floor((centre + hi_rel + math.pi) / BIN)) + 1
+        nxp = min(max(0.0, x0), x1) if not (x0 <= 0.0 <= x1) else 0.0
+        nyp = min(max(0.0, y0), y1) if not (y0 <= 0.0 <= y1) else 0.0
+        d_min = math.sqrt(nxp * nxp + nyp * nyp)
+    d_max = math.sqrt(max(x0 * x0, x1 * x1) + max(y0 * y0, y1 * y1))
+    e_hi = math.atan2(z1, d_min if z1 >= 0 else d_max)
+    e_lo = math.atan2(z0, d_max if z0 >= 0 else d_min)
+    e0 = max(0, int(math.floor((e_lo + math.pi / 2) / BIN)) - 1)
+    e1 = min(N_EL - 1, int(math.floor((e_hi + math.pi / 2) / BIN)) + 1)
+    if a_hi - a_lo >= N_AZ:
+        a_lo, a_hi = 0, N_AZ - 1
+    for e in range(e0, e1 + 1):
+        for a in range(a_lo, a_hi + 1):
+            bin_mark[e * N_AZ + (a % N_AZ)] = mark
+
+
+@ngjit
+def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, mode, hits, misses,
+                keep_p, keep_q, scratch, buf):
+    """One sweep: updates hits / misses in place from the original to the augmented labels."""
+    inv_res = 1.0 / res
+    blocker_q = scratch.blocker_q
+    holds_p = scratch.holds_p
+    ends_old = scratch.ends_old
+    ends_new = scratch.ends_new
+    flags_old = scratch.flags_old
+    flags_new = scratch.flags_new
+    touched = scratch.touched
+    n_touched = 0
+    in_u = scratch.in_u
+    bin_mark = scratch.bin_mark
+    n_p, n_q = points.shape[0], pasted.shape[0]
+    end_p = np.empty(n_p, np.int64)
+    end_q = np.empty(n_q, np.int64)
+    # endpoint tables (cleared through the touched list at the end)
+    for i in range(n_q):
+        v = _end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+        end_q[i] = v
+        if v != NO_VOXEL:
+            k = pasted_object[i] + 1
+            if blocker_q[v] == 0:
+                blocker_q[v] = k
+            elif blocker_q[v] != k:
+                blocker_q[v] = -1
+            if not in_u[v]:
+                in_u[v] = True
+                touched[n_touched] = v
+                n_touched += 1
+    for i in range(n_p):
+        v = _end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
+        end_p[i] = v
+        if v != NO_VOXEL:
+            ends_old[v] += 1
+            if not removed[i]:
+                holds_p[v] = True
+    # the window: rays in the bins of the pasted voxels, and the removed points' rays
+    ptr, idx = _ray_bins(points, origin)
+    for j in range(n_touched):
+        _mark_voxel_bins(touched[j], origin, res, lo, dims, bin_mark, 1)
+    in_w = np.zeros(n_p, np.bool_)
+    for b in range(bin_mark.shape[0]):
+        if bin_mark[b] == 1:
+            for t in range(ptr[b], ptr[b + 1]):
+                in_w[idx[t]] = True
+    for i in range(n_p):
+        if removed[i]:
+            in_w[i] = True
+    stopped = np.zeros(n_p, np.bool_)
+    # 2. W's rays: original marks, and Alg. 1 marks (stopped at pasted voxels)
+    for i in range(n_p):
+        if not in_w[i]:
+            continue
+        m = _trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
+                   res, inv_res, lo, dims, buf)
+        alive = not removed[i]
+        for j in range(m):
+            v = buf[j]
+            if not in_u[v]:
+                in_u[v] = True
+                touched[n_touched] = v
+                n_touched += 1
+            flags_old[v] |= 1
+            if alive and blocker_q[v] != 0:
+                alive = False
+            if alive:
+                flags_new[v] |= 1
+        v = end_p[i]
+        if v != NO_VOXEL:
+            if not in_u[v]:
+                in_u[v] = True
+                touched[n_touched] = v
+                n_touched += 1
+            if alive and blocker_q[v] != 0:
+                alive = False
+        stopped[i] = not alive and not removed[i]
+        if alive and v != NO_VOXEL:
+            ends_new[v] += 1
+    # rays outside W keep their endpoint (a pasted voxel is never inside another bin's rays)
+    for i in range(n_p):
+        if not in_w[i] and end_p[i] != NO_VOXEL:
+            ends_new[end_p[i]] += 1
+    # the pasted rays
+    for i in range(n_q):
+        k = pasted_object[i] + 1
+        m = _trace(origin[0], origin[1], origin[2], pasted[i, 0], pasted[i, 1], pasted[i, 2],
+                   res, inv_res, lo, dims, buf)
+        alive = True
+        for j in range(m):
+            v = buf[j]
+            b = blocker_q[v]
+            if b != 0 and b != k:
+                alive = False
+                break
+            if holds_p[v] and b == 0:
+                if mode == 1:
+                    alive = False
+                    break
+                if mode == 2:
+                    flags_new[v] |= 4  # drilled
+            if not in_u[v]:
+                in_u[v] = True
+                touched[n_touched] = v
+                n_touched += 1
+            flags_new[v] |= 1
+        v = end_q[i]
+        if alive and v != NO_VOXEL:
+            flags_new[v] |= 2  # reached pasted endpoint
+        keep_q[i] = alive
+    # 3. voxels the traced rays leave undecided: rays outside W may still mark them free
+    n_u = n_touched
+    need = False
+    for j in range(n_u):
+        v = touched[j]
+        undecided_old = ends_old[v] == 0 and not (flags_old[v] & 1)
+        undecided_new = (not (flags_new[v] & 2)) and ends_new[v] == 0 and not (flags_new[v] & 5)
+        if undecided_old or undecided_new:
+            _mark_voxel_bins(v, origin, res, lo, dims, bin_mark, 2)
+            need = True
+    if need:
+        for b in range(bin_mark.shape[0]):
+            if bin_mark[b] == 2:
+                for t in range(ptr[b], ptr[b + 1]):
+                    i = idx[t]
+                    if in_w[i]:
+                        continue
+                    m = _trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
+                               res, inv_res, lo, dims, buf)
+                    for j in range(m):
+                        v = buf[j]
+                        if in_u[v]:
+                            flags_old[v] |= 8  # marked free by a ray outside W, the same after
+    # 4. old and new labels of U -> counts
+    for j in range(n_u):
+        v = touched[j]
+        outside = (flags_old[v] & 8) != 0
+        if ends_old[v] > 0:
+            old = 1
+        elif (flags_old[v] & 1) or outside:
+            old = -1
+        else:
+            old = 0
+        drilled = (flags_new[v] & 4) != 0
+        if (flags_new[v] & 2) or (ends_new[v] > 0 and not drilled):
+            new = 1
+        elif (flags_new[v] & 1) or drilled or outside:
+            new = -1
+        else:
+            new = 0
+        if old == 1:
+            hits[v] -= 1
+        elif old == -1:
+            misses[v] -= 1
+        if new == 1:
+            hits[v] += 1
+        elif new == -1:
+            misses[v] += 1
+        scratch.label[v] = new
+    for i in range(n_p):
+        v = end_p[i]
+        if removed[i]:
+            keep_p[i] = False
+        elif v != NO_VOXEL:
+            keep_p[i] = scratch.label[v] == 1 if in_u[v] else True
+        else:
+            keep_p[i] = not stopped[i]
+    for i in range(n_q):
+        v = end_q[i]
+        if v != NO_VOXEL:
+            keep_q[i] = scratch.label[v] == 1
+    # clear the scratch for the next sweep
+    for j in range(n_u):
+        v = touched[j]
+        blocker_q[v] = 0
+        holds_p[v] = False
+        ends_old[v] = 0
+        ends_new[v] = 0
+        flags_old[v] = 0
+        flags_new[v] = 0
+        in_u[v] = False
+        scratch.label[v] = 0
+    for i in range(n_p):
+        v = end_p[i]
+        if v != NO_VOXEL:
+            ends_old[v] = 0
+            ends_new[v] = 0
+            holds_p[v] = False
+    bin_mark[:] = 0
+
+
+_Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_new flags_old flags_new in_u touched label bin_mark")
+
+
+def _scratch(n_vox: int) -> _Scratch:
+    return _Scratch(np.zeros(n_vox, np.int32), np.zeros(n_vox, np.bool_), np.zeros(n_vox, np.int32),
+                    np.zeros(n_vox, np.int32), np.zeros(n_vox, np.uint8), np.zeros(n_vox, np.uint8),
+                    np.zeros(n_vox, np.bool_), np.zeros(n_vox, np.int32), np.zeros(n_vox, np.int8),
+                    np.zeros(N_EL * N_AZ, np.uint8))
+
+
+@dataclass(frozen=True)
+class OnlineResult:
+    counts: TemporalCounts  # the augmented sample's counts over every sweep
+    keep_points: list[np.ndarray]  # per sweep: original points that survive
+    keep_pasted: list[np.ndarray]  # per sweep: pasted points that survive
+
+
+def online_pass(cached: TemporalCounts, sweeps: list[np.ndarray], removed: list[np.ndarray],
+                pasted: list[np.ndarray], pasted_object: list[np.ndarray], origins: np.ndarray, grid: Grid,
+                mode: str = "drilling") -> OnlineResult:
+    """Alg. 1 on a cached sample: cached counts of the original sweeps -> the augmented counts.
+
+    sweeps[s] (N_s, >=3) are the original points of sweep s as cached (removed[s] marks those the
+    naive mode drops), pasted[s] (M_s, >=3) and pasted_object[s] the objects' points put in that
+    sweep, origins (S, 3); all in the grid's frame. Equal to a full recompute.
+    """
+    if mode not in _MODE:
+        raise ValueError(f"mode must be one of {tuple(_MODE)}, got {mode!r}")
+    res, lo, dims = _grid_args(grid)
+    n_vox = int(np.prod(grid.shape))
+    hits = cached.hits.reshape(-1).copy()
+    misses = cached.misses.reshape(-1).copy()
+    scratch = _scratch(n_vox)
+    buf = np.empty(int(dims.sum()) + 3, dtype=np.int64)
+    keep_p, keep_q = [], []
+    for s, origin in enumerate(np.asarray(origins)):
+        p = _as_points(sweeps[s], f"sweep {s}")
+        q = _as_points(pasted[s], f"pasted points of sweep {s}")
+        kp = np.zeros(len(p), np.bool_)
+        kq = np.zeros(len(q), np.bool_)
+        _sweep_pass(p, np.ascontiguousarray(removed[s], np.bool_), q,
+                    np.ascontiguousarray(pasted_object[s], np.int64), _as_origin(origin),
+                    res, lo, dims, _MODE[mode], hits, misses, kp, kq, scratch, buf)
+        keep_p.append(kp)
+        keep_q.append(kq)
+    return OnlineResult(TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape)), keep_p, keep_q)

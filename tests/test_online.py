@@ -1,0 +1,88 @@
+"""The online pass against the full recompute of Alg. 1: identical counts and keep masks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from wysiwyg.pipeline import raycast
+from wysiwyg.pipeline.config import Grid
+from wysiwyg.pipeline.online import online_pass
+
+GRID = Grid(x_min=-4.0, x_max=4.0, y_min=-4.0, y_max=4.0, z_min=-2.0, z_max=2.0, voxel=0.5)
+
+
+def full_recompute(sweeps, removed, pasted, objects, origins, grid, mode):
+    labels, keep_p, keep_q = [], [], []
+    for p, r, q, k, o in zip(sweeps, removed, pasted, objects, origins, strict=True):
+        out = raycast.augmented_visibility(p[~r], q, k, o, grid, mode)
+        labels.append(out.labels)
+        full_keep = np.zeros(len(p), bool)
+        full_keep[~r] = out.keep_points
+        keep_p.append(full_keep)
+        keep_q.append(out.keep_pasted)
+    hits = sum((lab == 1).astype(np.uint8) for lab in labels)
+    misses = sum((lab == -1).astype(np.uint8) for lab in labels)
+    return hits, misses, keep_p, keep_q
+
+
+def check(sweeps, removed, pasted, objects, origins, grid, mode) -> None:
+    cached = raycast.temporal_counts(sweeps, origins, grid)
+    out = online_pass(cached, sweeps, removed, pasted, objects, origins, grid, mode)
+    hits, misses, keep_p, keep_q = full_recompute(sweeps, removed, pasted, objects, origins, grid, mode)
+    np.testing.assert_array_equal(out.counts.hits, hits)
+    np.testing.assert_array_equal(out.counts.misses, misses)
+    for a, b in zip(out.keep_points, keep_p, strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(out.keep_pasted, keep_q, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+coord = st.one_of(st.floats(-6, 6, width=32), st.integers(-24, 24).map(lambda i: i * 0.25))
+point = st.tuples(coord, coord, st.one_of(st.floats(-3, 3, width=32), st.integers(-12, 12).map(lambda i: i * 0.25)))
+origin = st.tuples(st.floats(-1.5, 1.5, width=32), st.floats(-1.5, 1.5, width=32), st.floats(-1, 1, width=32))
+sweep = st.tuples(st.lists(point, max_size=30), st.lists(st.tuples(point, st.integers(0, 2)), max_size=12), origin,
+                  st.integers(0, 2**31 - 1))
+
+
+@settings(max_examples=120, deadline=None)
+@given(st.lists(sweep, min_size=1, max_size=3), st.sampled_from(["naive", "culling", "drilling"]))
+def test_online_equals_full_recompute_on_random_scenes(data, mode) -> None:
+    sweeps, removed, pasted, objects, origins = [], [], [], [], []
+    for pts, q, o, seed in data:
+        p = np.asarray(pts, np.float32).reshape(-1, 3)
+        sweeps.append(p)
+        rng = np.random.default_rng(seed)
+        removed.append(rng.random(len(p)) < 0.2 if mode == "naive" else np.zeros(len(p), bool))
+        pasted.append(np.asarray([x for x, _ in q], np.float32).reshape(-1, 3))
+        objects.append(np.asarray([k for _, k in q], np.int64))
+        origins.append(o)
+    check(sweeps, removed, pasted, objects, np.asarray(origins, np.float64), GRID, mode)
+
+
+def _wall_scene(rng):
+    """A wall in front of and a car behind the pasted object, the sensor moving between sweeps."""
+    sweeps, pasted, objects, origins = [], [], [], []
+    for s in range(4):
+        o = np.array([0.0, -0.4 * s, 0.1])
+        wall = np.stack([np.full(300, 2.1), rng.uniform(-3, 3, 300), rng.uniform(-1.5, 1.5, 300)], 1)
+        behind = np.stack([np.full(200, 5.3), rng.uniform(-2, 2, 200), rng.uniform(-1.5, 1.0, 200)], 1)
+        ground = np.stack([rng.uniform(-8, 8, 400), rng.uniform(-8, 8, 400), np.full(400, -1.8)], 1)
+        obj = np.stack([rng.uniform(3.2, 4.0, 150), rng.uniform(-1.0, 1.0, 150), rng.uniform(-1.5, 0.5, 150)], 1)
+        obj2 = np.stack([rng.uniform(-3.0, -2.5, 80), rng.uniform(1.0, 2.0, 80), rng.uniform(-1.5, 0.0, 80)], 1)
+        sweeps.append(np.concatenate([wall, behind, ground]).astype(np.float32))
+        pasted.append(np.concatenate([obj, obj2]).astype(np.float32))
+        objects.append(np.concatenate([np.zeros(150, np.int64), np.ones(80, np.int64)]))
+        origins.append(o)
+    return sweeps, pasted, objects, np.array(origins)
+
+
+@pytest.mark.parametrize("mode", ["naive", "culling", "drilling"])
+def test_online_equals_full_recompute_behind_walls(mode: str) -> None:
+    grid = Grid(x_min=-8, x_max=8, y_min=-8, y_max=8, z_min=-2, z_max=2, voxel=0.25)
+    sweeps, pasted, objects, origins = _wall_scene(np.random.default_rng(3))
+    removed = [np.zeros(len(p), bool) for p in sweeps]
+    if mode == "naive":
+        removed = [(p[:, 0] > 3.0) & (p[:, 0] < 4.1) & (np.abs(p[:, 1]) < 1.1) for p in sweeps]
+    check(sweeps, removed, pasted, objects, origins, grid, mode)
