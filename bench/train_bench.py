@@ -25,9 +25,9 @@ from wysiwyg.pipeline.config import load_config
 from wysiwyg.pipeline.store import VisibilityStore
 
 
-def loader_rate(store: Path, cfg, mode: str, n: int) -> float:
-    ds = StoreDataset(store, dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, mode=mode)),
-                      train=True)
+def loader_rate(store: Path, cfg, mode: str, n: int, exact: bool = False, per_class: int | None = None) -> float:
+    augment = dataclasses.replace(cfg.augment, mode=mode, max_per_class=per_class or cfg.augment.max_per_class)
+    ds = StoreDataset(store, dataclasses.replace(cfg, augment=augment), train=True, exact=exact)
     ds[0]  # compile
     start = time.perf_counter()
     for i in range(1, n + 1):
@@ -61,8 +61,12 @@ def main() -> None:
         sys.exit(f"{args.store} not found: run `make demo` first (or pass --store)")
     store_cfg_name = VisibilityStore.open(args.store).spec.grid
     cfg = load_config("tiny") if store_cfg_name == load_config("tiny").grid else load_config("paper")
-    rows = [(f"loader, augment {mode}", f"{loader_rate(args.store, cfg, mode, args.samples):.2f} samples/s")
-            for mode in ("none", "drilling")]
+    rows = [("loader, no augmentation", f"{loader_rate(args.store, cfg, 'none', args.samples):.2f} samples/s")]
+    for per_class, label in ((None, "config's objects (up to 2 per class)"), (1, "one object per class")):
+        for exact in (False, True):
+            rate = loader_rate(args.store, cfg, "drilling", args.samples, exact, per_class)
+            rows.append((f"loader, drilling, {label}, {'full recompute' if exact else 'online pass'}",
+                         f"{rate:.2f} samples/s"))
     ds = StoreDataset(args.store, dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, mode="none")),
                       train=False)
     for name in ("tiny", "paper"):

@@ -30,10 +30,13 @@ from wysiwyg.cli.common import config_option, resolve_config
 @click.option("--resume", is_flag=True, help="Continue from --out's last checkpoint at the same schedule position.")
 @click.option("--samples", "limit", type=click.IntRange(1), default=None,
               help="Train on the first N samples only (smoke runs, overfitting).")
+@click.option("--exact", is_flag=True,
+              help="Augment with the full Alg. 1 recompute over every sweep instead of the online pass "
+              "(the two agree exactly; for comparison).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def train(config_name: str, store: Path, out: Path, fusion: str | None, augment: str | None, sweeps: int | None,
           epochs: int | None, batch_size: int | None, device: str, workers: int | None, resume: bool,
-          limit: int | None, quiet: bool) -> None:
+          limit: int | None, exact: bool, quiet: bool) -> None:
     """Train on a store with Adam and the one-cycle schedule; a checkpoint per epoch and on Ctrl-C.
 
     Example: wysiwyg train --config tiny --store cache/v1.0-mini-mini_train-tiny.zarr --out runs/demo
@@ -53,7 +56,7 @@ def train(config_name: str, store: Path, out: Path, fusion: str | None, augment:
         if not torch.cuda.is_available():
             raise click.BadParameter("no CUDA device is available here", param_hint="--device")
     opts = TrainOptions(store, out, epochs or cfg.train.epochs, batch_size or cfg.train.batch_size, device, resume,
-                        cfg.train.num_workers if workers is None else workers, sweeps, limit=limit)
+                        cfg.train.num_workers if workers is None else workers, sweeps, limit=limit, exact=exact)
     bar = tqdm(unit="step", disable=quiet, desc="train")
 
     def on_step(s) -> None:

@@ -17,6 +17,9 @@ from wysiwyg.pipeline.config import AugmentConfig, Grid
 from wysiwyg.pipeline.objects import ObjectPart, points_in_box
 
 MODES = ("none", "naive", "culling", "drilling")
+# Both paths are exact; the online pass is faster than the full recompute for one or two objects
+# and slower beyond (bench/online_bench.py: 0.27x with one, 1.2x with four at the paper grid)
+ONLINE_MAX_OBJECTS = 2
 
 
 @dataclass(frozen=True)
@@ -35,7 +38,7 @@ class Pasted:
 
     scene: Scene
     counts: raycast.TemporalCounts  # over all sweeps, after Alg. 1
-    instantaneous: np.ndarray  # int8, keyframe sweep after Alg. 1
+    instantaneous: np.ndarray | None  # int8, the keyframe sweep after Alg. 1 (full recompute, or one sweep)
     keep_points: list[np.ndarray]  # per sweep: which original points survive
     keep_pasted: list[np.ndarray]  # per sweep: which pasted points survive
 
@@ -64,37 +67,59 @@ def sample_objects(db: ObjectPart, existing: np.ndarray, cfg: AugmentConfig, rng
     return np.asarray(chosen, dtype=np.int64)
 
 
-def paste(scene: Scene, db: ObjectPart, chosen: np.ndarray, grid: Grid, mode: str) -> Pasted:
-    """Pastes the chosen objects into every sweep (each point to the sweep nearest its dt) and
-    recasts every sweep from its own origin with Alg. 1 (the full recompute)."""
-    if mode not in MODES:
-        raise ValueError(f"augmentation mode must be one of {MODES}, got {mode!r}")
+def split_pasted(scene: Scene, db: ObjectPart, chosen: np.ndarray, mode: str
+                 ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """Per sweep: the scene points naive mode drops (inside a pasted box, as SECOND), the pasted
+    points (each to the sweep nearest its dt, keeping its dt) and their object numbers."""
     dts = np.array([s[0, 4] if len(s) else 0.0 for s in scene.sweeps])
     q_points = [db.object_points(int(k)) for k in chosen]
     q_all = np.concatenate(q_points) if q_points else np.zeros((0, 5), np.float32)
     q_obj = np.concatenate([np.full(len(p), j) for j, p in enumerate(q_points)]) if q_points else np.zeros(0, int)
     q_sweep = np.abs(q_all[:, 4][:, None] - dts[None, :]).argmin(axis=1) if len(q_all) else np.zeros(0, int)
-    boxes = db.box[chosen]
-    sweeps, keep_p, keep_q, labels_per_sweep = [], [], [], []
-    for s, (pts, origin) in enumerate(zip(scene.sweeps, scene.origins, strict=True)):
-        mine = q_sweep == s
-        q, obj = q_all[mine], q_obj[mine]
-        if mode == "naive":  # plain copy-paste, as SECOND: scene points inside pasted boxes go
-            inside = np.zeros(len(pts), bool)
-            for b in boxes:
+    removed = []
+    for pts in scene.sweeps:
+        inside = np.zeros(len(pts), bool)
+        if mode == "naive":
+            for b in db.box[chosen]:
                 inside |= points_in_box(pts, b)
-            pts = pts[~inside]
-        out = raycast.augmented_visibility(pts, q, obj, origin, grid, "naive" if mode == "naive" else mode)
-        keep_p.append(out.keep_points)
-        keep_q.append(out.keep_pasted)
-        labels_per_sweep.append(out.labels)
-        sweeps.append(np.concatenate([pts[out.keep_points], q[out.keep_pasted]]))  # pasted points keep their dt
-    hits = sum((lab == 1).astype(np.uint8) for lab in labels_per_sweep)
-    misses = sum((lab == -1).astype(np.uint8) for lab in labels_per_sweep)
+        removed.append(inside)
+    return removed, [q_all[q_sweep == s] for s in range(len(dts))], [q_obj[q_sweep == s] for s in range(len(dts))]
+
+
+def paste(scene: Scene, db: ObjectPart, chosen: np.ndarray, grid: Grid, mode: str,
+          cached: raycast.TemporalCounts | None = None) -> Pasted:
+    """Pastes the chosen objects into every sweep and applies Alg. 1 to every sweep, each cast
+    from its own origin: with ``cached`` (the scene's own counts, unclamped) and at most
+    ONLINE_MAX_OBJECTS objects, by the online pass; otherwise by the full recompute. The two agree
+    exactly."""
+    if mode not in MODES or mode == "none":
+        raise ValueError(f"augmentation mode must be one of {MODES[1:]}, got {mode!r}")
+    removed, pasted, objects = split_pasted(scene, db, chosen, mode)
+    if cached is not None and len(chosen) <= ONLINE_MAX_OBJECTS:
+        from wysiwyg.pipeline.online import online_pass
+
+        out = online_pass(cached, scene.sweeps, removed, pasted, objects, scene.origins, grid, mode)
+        counts, keep_p, keep_q = out.counts, out.keep_points, out.keep_pasted
+        keyframe = np.where(counts.hits > 0, 1, np.where(counts.misses > 0, -1, 0)).astype(np.int8) \
+            if len(scene.sweeps) == 1 else None
+    else:
+        keep_p, keep_q, labels = [], [], []
+        for pts, r, q, obj, origin in zip(scene.sweeps, removed, pasted, objects, scene.origins, strict=True):
+            out = raycast.augmented_visibility(pts[~r], q, obj, origin, grid, mode)
+            keep = np.zeros(len(pts), bool)
+            keep[~r] = out.keep_points
+            keep_p.append(keep)
+            keep_q.append(out.keep_pasted)
+            labels.append(out.labels)
+        counts = raycast.TemporalCounts(sum((lab == 1).astype(np.uint8) for lab in labels),
+                                        sum((lab == -1).astype(np.uint8) for lab in labels))
+        keyframe = labels[0]
+    sweeps = [np.concatenate([pts[kp], q[kq]]) for pts, q, kp, kq in zip(scene.sweeps, pasted, keep_p, keep_q,
+                                                                            strict=True)]
+    boxes = db.box[chosen]
     new_boxes = np.concatenate([scene.boxes, np.nan_to_num(np.concatenate([boxes[:, :7], db.velocity[chosen]], 1))])
     new_labels = np.concatenate([scene.labels, db.label[chosen]])
-    return Pasted(Scene(sweeps, scene.origins, new_boxes, new_labels), raycast.TemporalCounts(hits, misses),
-                  labels_per_sweep[0], keep_p, keep_q)
+    return Pasted(Scene(sweeps, scene.origins, new_boxes, new_labels), counts, keyframe, keep_p, keep_q)
 
 
 def flip(points: np.ndarray, boxes: np.ndarray, volume: np.ndarray, axis: str) -> tuple[np.ndarray, np.ndarray,

@@ -21,6 +21,7 @@ from wysiwyg.model.network import HeadAnchors, Pillars, pillarize
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Config
 from wysiwyg.pipeline.objects import ObjectPart, open_objects
+from wysiwyg.pipeline.raycast import TemporalCounts
 from wysiwyg.pipeline.store import StoreError, VisibilityStore
 from wysiwyg.pipeline.sweeps import load_sample_sweeps
 
@@ -69,7 +70,7 @@ class StoreDataset(Dataset):
     """Samples of a store. ``train`` turns on object augmentation (cfg.augment.mode) and flips."""
 
     def __init__(self, store_path: Path, cfg: Config, train: bool, sweeps: int | None = None, seed: int = 0,
-                 augment_mode: str | None = None, limit: int | None = None) -> None:
+                 augment_mode: str | None = None, limit: int | None = None, exact: bool = False) -> None:
         self.store = VisibilityStore.open(Path(store_path))
         check_grid(self.store, cfg)
         self.cfg = cfg
@@ -82,6 +83,8 @@ class StoreDataset(Dataset):
             raise StoreError(f"the store holds volumes over {stored} previous sweeps; train with --sweeps {stored} "
                              "(multi-frame) or --sweeps 0 (single-frame), or preprocess again")
         self.mode = augment_mode or cfg.augment.mode
+        # the online pass needs integer counts: a clamped store always takes the full recompute
+        self.exact = exact or self.store.spec.logodds.clamp
         self.db: ObjectPart | None = None
         if train and self.mode != "none":
             try:
@@ -117,7 +120,14 @@ class StoreDataset(Dataset):
         single = self.n_sweeps == 0
         if self.db is not None:
             chosen = sample_objects(self.db, scene.boxes, self.cfg.augment, rng, exclude_sample=None)
-            pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode)
+            cached = None
+            if not self.exact:
+                if single:
+                    inst = self.store.instantaneous(i)
+                    cached = TemporalCounts((inst == 1).astype(np.uint8), (inst == -1).astype(np.uint8))
+                else:
+                    cached = self.store.counts(i)
+            pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode, cached)
             scene = pasted.scene
             if single:
                 volume = pasted.instantaneous.astype(np.float32)

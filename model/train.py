@@ -48,6 +48,7 @@ class TrainOptions:
     sweeps: int | None = None  # None: the store's; 0: single-frame
     max_steps: int | None = None  # stop early (tests, smoke runs); the schedule still spans all epochs
     limit: int | None = None  # train on the first samples only (overfitting, smoke runs)
+    exact: bool = False  # augment with the full recompute instead of the online pass
 
 
 @dataclass(frozen=True)
@@ -107,7 +108,8 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.train.seed)
-    dataset = StoreDataset(opts.store, cfg, train=True, sweeps=opts.sweeps, seed=cfg.train.seed, limit=opts.limit)
+    dataset = StoreDataset(opts.store, cfg, train=True, sweeps=opts.sweeps, seed=cfg.train.seed, limit=opts.limit,
+                           exact=opts.exact)
     anchors = head_anchors(cfg.grid, cfg.detector)
     collate = Collate(cfg, anchors, train=True, seed=cfg.train.seed)
     model = build_model(cfg).to(device)

@@ -124,8 +124,34 @@ def _mark_voxel_bins(v, origin, res, lo, dims, bin_mark, mark):
 
 
 @ngjit
-def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, mode, hits, misses,
-                keep_p, keep_q, scratch, buf):
+def _mark_ray_disc(dx, dy, dz, d_min, half_diag, bin_mark, mark):
+    """Marks the bins within 2 asin(h / d_min) of a ray's direction: every voxel beyond distance
+    d_min that the ray crosses lies inside (h: a voxel's half diagonal)."""
+    if d_min <= 2.0 * half_diag:
+        bin_mark[:] = mark
+        return
+    r = 2.0 * math.asin(half_diag / d_min) + 1.5 * BIN
+    el = math.atan2(dz, math.sqrt(dx * dx + dy * dy))
+    az = math.atan2(dy, dx)
+    e0 = max(0, int(math.floor((el - r + math.pi / 2) / BIN)) - 1)
+    e1 = min(N_EL - 1, int(math.floor((el + r + math.pi / 2) / BIN)) + 1)
+    steepest = max(abs(el - r), abs(el + r))
+    if steepest >= math.pi / 2 - 2 * BIN:
+        a0, a1 = 0, N_AZ - 1
+    else:
+        daz = r / math.cos(steepest) + BIN
+        a0 = int(math.floor((az - daz + math.pi) / BIN)) - 1
+        a1 = int(math.floor((az + daz + math.pi) / BIN)) + 1
+        if a1 - a0 >= N_AZ:
+            a0, a1 = 0, N_AZ - 1
+    for e in range(e0, e1 + 1):
+        for a in range(a0, a1 + 1):
+            bin_mark[e * N_AZ + (a % N_AZ)] = mark
+
+
+@ngjit
+def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, mode, hits, misses, seen, n_sweeps,
+                stamp, keep_p, keep_q, scratch, buf):
     """One sweep: updates hits / misses in place from the original to the augmented labels."""
     inv_res = 1.0 / res
     blocker_q = scratch.blocker_q
@@ -138,6 +164,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     n_touched = 0
     in_u = scratch.in_u
     bin_mark = scratch.bin_mark
+    prefix = scratch.prefix  # == stamp: marked free by a W ray before any pasted voxel (old and new alike)
     n_p, n_q = points.shape[0], pasted.shape[0]
     end_p = np.empty(n_p, np.int64)
     end_q = np.empty(n_q, np.int64)
@@ -146,7 +173,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         v = _end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
         end_q[i] = v
         if v != NO_VOXEL:
-            k = pasted_object[i] + 1
+            k = np.int16(pasted_object[i] + 1)
             if blocker_q[v] == 0:
                 blocker_q[v] = k
             elif blocker_q[v] != k:
@@ -182,17 +209,22 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         m = _trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
                    res, inv_res, lo, dims, buf)
         alive = not removed[i]
+        stop_at = -1
         for j in range(m):
             v = buf[j]
+            if alive and blocker_q[v] != 0:
+                alive = False
+                stop_at = v
+            if alive:
+                prefix[v] = np.uint16(stamp)  # the same mark before and after: no need to look at v for this ray
+                continue
             if not in_u[v]:
                 in_u[v] = True
                 touched[n_touched] = v
                 n_touched += 1
             flags_old[v] |= 1
-            if alive and blocker_q[v] != 0:
-                alive = False
-            if alive:
-                flags_new[v] |= 1
+            if stop_at != v:
+                flags_new[v] |= 16  # on the ray's lost remainder
         v = end_p[i]
         if v != NO_VOXEL:
             if not in_u[v]:
@@ -201,6 +233,19 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                 n_touched += 1
             if alive and blocker_q[v] != 0:
                 alive = False
+            elif not alive and stop_at != v:
+                flags_new[v] |= 16
+        if stop_at != -1 or (removed[i] and m > 0):
+            # the voxels this ray no longer marks may be marked by rays near it, outside W
+            first = stop_at if stop_at != -1 else buf[0]
+            nx, ny = dims[0], dims[1]
+            cx = (first % nx + lo[0] + 0.5) * res - np.float64(origin[0])
+            cy = ((first // nx) % ny + lo[1] + 0.5) * res - np.float64(origin[1])
+            cz = (first // (nx * ny) + lo[2] + 0.5) * res - np.float64(origin[2])
+            h = 0.8660254037844386 * res
+            _mark_ray_disc(np.float64(points[i, 0]) - np.float64(origin[0]), np.float64(points[i, 1]) - np.float64(origin[1]),
+                           np.float64(points[i, 2]) - np.float64(origin[2]), math.sqrt(cx * cx + cy * cy + cz * cz) - 2 * h,
+                           h, bin_mark, 2)
         stopped[i] = not alive and not removed[i]
         if alive and v != NO_VOXEL:
             ends_new[v] += 1
@@ -210,7 +255,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             ends_new[end_p[i]] += 1
     # the pasted rays
     for i in range(n_q):
-        k = pasted_object[i] + 1
+        k = np.int16(pasted_object[i] + 1)
         m = _trace(origin[0], origin[1], origin[2], pasted[i, 0], pasted[i, 1], pasted[i, 2],
                    res, inv_res, lo, dims, buf)
         alive = True
@@ -240,9 +285,17 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     need = False
     for j in range(n_u):
         v = touched[j]
-        undecided_old = ends_old[v] == 0 and not (flags_old[v] & 1)
+        # seen: in how many sweeps the original scene observed v; all of them or none decides it
+        if prefix[v] == stamp:
+            flags_old[v] |= 1
+            flags_new[v] |= 1
+        undecided_old = ends_old[v] == 0 and not (flags_old[v] & 1) and 0 < seen[v] < n_sweeps
+        if ends_old[v] == 0 and not (flags_old[v] & 1) and seen[v] == n_sweeps:
+            flags_old[v] |= 32  # free in this sweep: observed in every sweep, no endpoint here
         undecided_new = (not (flags_new[v] & 2)) and ends_new[v] == 0 and not (flags_new[v] & 5)
-        if undecided_old or undecided_new:
+        if undecided_new and (flags_new[v] & 16) and not undecided_old:
+            need = True  # covered by its ray's disc
+        elif undecided_old or undecided_new:
             _mark_voxel_bins(v, origin, res, lo, dims, bin_mark, 2)
             need = True
     if need:
@@ -264,7 +317,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         outside = (flags_old[v] & 8) != 0
         if ends_old[v] > 0:
             old = 1
-        elif (flags_old[v] & 1) or outside:
+        elif (flags_old[v] & 1) or outside or (flags_old[v] & 32):
             old = -1
         else:
             old = 0
@@ -316,14 +369,28 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     bin_mark[:] = 0
 
 
-_Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_new flags_old flags_new in_u touched label bin_mark")
+_Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_new flags_old flags_new in_u touched label bin_mark "
+                                  "prefix")
+
+
+_SCRATCH: dict[int, _Scratch] = {}
+_STAMP = 0  # one value per swept sweep, so that the prefix marks never need clearing
 
 
 def _scratch(n_vox: int) -> _Scratch:
-    return _Scratch(np.zeros(n_vox, np.int32), np.zeros(n_vox, np.bool_), np.zeros(n_vox, np.int32),
-                    np.zeros(n_vox, np.int32), np.zeros(n_vox, np.uint8), np.zeros(n_vox, np.uint8),
+    """Per-process scratch arrays, reused between calls: the kernel leaves them cleared."""
+    if n_vox not in _SCRATCH:
+        _SCRATCH.clear()
+        _SCRATCH[n_vox] = _new_scratch(n_vox)
+    return _SCRATCH[n_vox]
+
+
+def _new_scratch(n_vox: int) -> _Scratch:
+    # small dtypes: the walks touch these arrays at random, so cache lines matter
+    return _Scratch(np.zeros(n_vox, np.int16), np.zeros(n_vox, np.bool_), np.zeros(n_vox, np.uint16),
+                    np.zeros(n_vox, np.uint16), np.zeros(n_vox, np.uint8), np.zeros(n_vox, np.uint8),
                     np.zeros(n_vox, np.bool_), np.zeros(n_vox, np.int32), np.zeros(n_vox, np.int8),
-                    np.zeros(N_EL * N_AZ, np.uint8))
+                    np.zeros(N_EL * N_AZ, np.uint8), np.zeros(n_vox, np.uint16))
 
 
 @dataclass(frozen=True)
@@ -348,17 +415,23 @@ def online_pass(cached: TemporalCounts, sweeps: list[np.ndarray], removed: list[
     n_vox = int(np.prod(grid.shape))
     hits = cached.hits.reshape(-1).copy()
     misses = cached.misses.reshape(-1).copy()
+    seen = hits + misses  # sweeps in which the original scene observed each voxel
     scratch = _scratch(n_vox)
     buf = np.empty(int(dims.sum()) + 3, dtype=np.int64)
     keep_p, keep_q = [], []
+    global _STAMP
     for s, origin in enumerate(np.asarray(origins)):
+        _STAMP += 1
+        if _STAMP > np.iinfo(np.uint16).max:  # wrapped: start the stamps again on a cleared array
+            scratch.prefix[:] = 0
+            _STAMP = 1
         p = _as_points(sweeps[s], f"sweep {s}")
         q = _as_points(pasted[s], f"pasted points of sweep {s}")
         kp = np.zeros(len(p), np.bool_)
         kq = np.zeros(len(q), np.bool_)
         _sweep_pass(p, np.ascontiguousarray(removed[s], np.bool_), q,
                     np.ascontiguousarray(pasted_object[s], np.int64), _as_origin(origin),
-                    res, lo, dims, _MODE[mode], hits, misses, kp, kq, scratch, buf)
+                    res, lo, dims, _MODE[mode], hits, misses, seen, len(origins), _STAMP, kp, kq, scratch, buf)
         keep_p.append(kp)
         keep_q.append(kq)
     return OnlineResult(TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape)), keep_p, keep_q)

@@ -216,6 +216,14 @@ class VisibilityStore:
     def logodds(self, i: int) -> np.ndarray:
         return decode_logodds(self.temporal_raw(i), self.spec.logodds)
 
+    def counts(self, i: int) -> TemporalCounts:
+        """The hit and miss counts of a sample (the unclamped ``counts`` encoding only)."""
+        if self.spec.logodds.clamp:
+            raise StoreError(f"{self.path} stores clamped log-odds, not counts: the online pass needs the "
+                             "unclamped rule (use the full recompute)")
+        raw = self.temporal_raw(i)
+        return TemporalCounts(raw >> _COUNT_BITS, raw & ((1 << _COUNT_BITS) - 1))
+
     def known(self, i: int) -> np.ndarray:
         return self.temporal_raw(i) > 0
 

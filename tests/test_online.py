@@ -86,3 +86,28 @@ def test_online_equals_full_recompute_behind_walls(mode: str) -> None:
     if mode == "naive":
         removed = [(p[:, 0] > 3.0) & (p[:, 0] < 4.1) & (np.abs(p[:, 1]) < 1.1) for p in sweeps]
     check(sweeps, removed, pasted, objects, origins, grid, mode)
+
+
+def test_loader_online_equals_exact_on_the_synthetic_store(mini_dataroot, tmp_path) -> None:
+    """Items of the train loader (drilling, 11 sweeps): the online pass equals the full recompute."""
+    import dataclasses
+
+    from wysiwyg.model.dataset import StoreDataset
+    from wysiwyg.pipeline.config import load_config
+    from wysiwyg.pipeline.preprocess import preprocess
+
+    cfg = load_config("tiny")
+    # at most ONLINE_MAX_OBJECTS objects, so that the loader takes the online pass
+    cfg = dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, classes=("car", "truck"), max_per_class=1,
+                                                               flip_x=False, flip_y=False))
+    store = tmp_path / "train.zarr"
+    preprocess(mini_dataroot, "train", cfg, store_path=store)
+    for mode in ("drilling", "culling", "naive"):
+        online = StoreDataset(store, cfg, train=True, augment_mode=mode, limit=6)
+        exact = StoreDataset(store, cfg, train=True, augment_mode=mode, limit=6, exact=True)
+        for k in (0, 3, 5):
+            a, b = online[k], exact[k]
+            assert len(a.boxes) > len(exact.scene(int(exact.samples[k])).boxes)  # something was pasted
+            np.testing.assert_array_equal(a.points, b.points)
+            np.testing.assert_array_equal(a.visibility, b.visibility)
+            np.testing.assert_array_equal(a.boxes, b.boxes)
