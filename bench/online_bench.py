@@ -60,7 +60,7 @@ def main() -> None:
         pasted, objects = object_points(origins, n)
         removed = [np.zeros(len(p), bool) for p in sweeps]
 
-        def full():
+        def full(pasted=pasted, objects=objects):
             labels, kp, kq = [], [], []
             for p, q, k, o in zip(sweeps, pasted, objects, origins, strict=True):
                 out = raycast.augmented_visibility(p, q, k, o, grid, "drilling")
@@ -71,7 +71,7 @@ def main() -> None:
             misses = sum((lab == -1).astype(np.uint8) for lab in labels)
             return hits, misses, kp, kq
 
-        def online():
+        def online(pasted=pasted, objects=objects, removed=removed):
             return online_pass(cached, sweeps, removed, pasted, objects, origins, grid, "drilling")
 
         hits, misses, kp, kq = full()

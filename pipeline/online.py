@@ -243,9 +243,10 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             cy = ((first // nx) % ny + lo[1] + 0.5) * res - np.float64(origin[1])
             cz = (first // (nx * ny) + lo[2] + 0.5) * res - np.float64(origin[2])
             h = 0.8660254037844386 * res
-            _mark_ray_disc(np.float64(points[i, 0]) - np.float64(origin[0]), np.float64(points[i, 1]) - np.float64(origin[1]),
-                           np.float64(points[i, 2]) - np.float64(origin[2]), math.sqrt(cx * cx + cy * cy + cz * cz) - 2 * h,
-                           h, bin_mark, 2)
+            dx = np.float64(points[i, 0]) - np.float64(origin[0])
+            dy = np.float64(points[i, 1]) - np.float64(origin[1])
+            dz = np.float64(points[i, 2]) - np.float64(origin[2])
+            _mark_ray_disc(dx, dy, dz, math.sqrt(cx * cx + cy * cy + cz * cz) - 2 * h, h, bin_mark, 2)
         stopped[i] = not alive and not removed[i]
         if alive and v != NO_VOXEL:
             ends_new[v] += 1

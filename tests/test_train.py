@@ -83,7 +83,8 @@ def test_a_store_of_another_grid_is_refused(small_store: Path, tmp_path: Path) -
 
 def test_train_help_explains_every_option() -> None:
     res = CliRunner().invoke(cli, ["train", "--help"])
-    for option in ("--config", "--store", "--out", "--fusion", "--augment", "--sweeps", "--epochs", "--batch-size", "--exact",
+    for option in ("--config", "--store", "--out", "--fusion", "--augment", "--sweeps", "--epochs", "--batch-size",
+                   "--exact",
                    "--device", "--resume", "--quiet"):
         assert option in res.output
 
