@@ -17,9 +17,11 @@ from wysiwyg.pipeline.config import AugmentConfig, Grid
 from wysiwyg.pipeline.objects import ObjectPart, points_in_box
 
 MODES = ("none", "naive", "culling", "drilling")
-# Both paths are exact; the online pass is faster than the full recompute for one or two objects
-# and slower beyond (bench/online_bench.py: 0.27x with one, 1.2x with four at the paper grid)
+# Both paths are exact; the online pass pays only on fine grids with one or two objects
+# (bench/online_bench.py, paper grid: 0.3x with one object, 1.1x with four; at the tiny grid the
+# full recompute is cheaper whatever the count, bench/train_bench.py)
 ONLINE_MAX_OBJECTS = 2
+ONLINE_MIN_VOXELS = 2_000_000
 
 
 @dataclass(frozen=True)
@@ -89,13 +91,13 @@ def split_pasted(scene: Scene, db: ObjectPart, chosen: np.ndarray, mode: str
 def paste(scene: Scene, db: ObjectPart, chosen: np.ndarray, grid: Grid, mode: str,
           cached: raycast.TemporalCounts | None = None) -> Pasted:
     """Pastes the chosen objects into every sweep and applies Alg. 1 to every sweep, each cast
-    from its own origin: with ``cached`` (the scene's own counts, unclamped) and at most
-    ONLINE_MAX_OBJECTS objects, by the online pass; otherwise by the full recompute. The two agree
-    exactly."""
+    from its own origin: with ``cached`` (the scene's own counts, unclamped), at most
+    ONLINE_MAX_OBJECTS objects and a grid of at least ONLINE_MIN_VOXELS, by the online pass;
+    otherwise by the full recompute. The two agree exactly."""
     if mode not in MODES or mode == "none":
         raise ValueError(f"augmentation mode must be one of {MODES[1:]}, got {mode!r}")
     removed, pasted, objects = split_pasted(scene, db, chosen, mode)
-    if cached is not None and len(chosen) <= ONLINE_MAX_OBJECTS:
+    if cached is not None and len(chosen) <= ONLINE_MAX_OBJECTS and np.prod(grid.shape) >= ONLINE_MIN_VOXELS:
         from wysiwyg.pipeline.online import online_pass
 
         out = online_pass(cached, scene.sweeps, removed, pasted, objects, scene.origins, grid, mode)

@@ -88,11 +88,14 @@ def test_online_equals_full_recompute_behind_walls(mode: str) -> None:
     check(sweeps, removed, pasted, objects, origins, grid, mode)
 
 
-def test_loader_online_equals_exact_on_the_synthetic_store(mini_dataroot, tmp_path) -> None:
+def test_loader_online_equals_exact_on_the_synthetic_store(mini_dataroot, tmp_path, monkeypatch) -> None:
     """Items of the train loader (drilling, 11 sweeps): the online pass equals the full recompute."""
     import dataclasses
 
+    from wysiwyg.model import augment
     from wysiwyg.model.dataset import StoreDataset
+
+    monkeypatch.setattr(augment, "ONLINE_MIN_VOXELS", 0)  # take the online pass on the tiny grid too
     from wysiwyg.pipeline.config import load_config
     from wysiwyg.pipeline.preprocess import preprocess
 
