@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.data import Dataset
-from wysiwyg.model.anchors import IGNORE, LARGE_HEAD, SMALL_HEAD, assign
+from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, assign
 from wysiwyg.model.augment import Scene, flip, paste, sample_objects
 from wysiwyg.model.network import HeadAnchors, Pillars, pillarize
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
@@ -187,5 +187,3 @@ class Collate:
                      self._head(items, a.small, a.small_class, SMALL_HEAD, self._small),
                      [it.boxes for it in items], [it.labels for it in items])
 
-
-__all__ = ["IGNORE", "Batch", "Collate", "HeadTargets", "Item", "StoreDataset", "check_grid"]
