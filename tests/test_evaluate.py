@@ -1,0 +1,48 @@
+"""The result JSON: the ground truth through the prediction-to-JSON path scores mAP 1.0."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from wysiwyg.model.evaluate import attribute_for, official_metrics, result_json, write_result
+from wysiwyg.model.predict import Detections
+from wysiwyg.pipeline.config import load_config
+from wysiwyg.pipeline.preprocess import preprocess
+from wysiwyg.pipeline.store import VisibilityStore
+
+
+def test_attributes_follow_velocity() -> None:
+    assert attribute_for("car", np.array([1.0, 0.0])) == "vehicle.moving"
+    assert attribute_for("car", np.array([0.1, 0.0])) == "vehicle.parked"
+    assert attribute_for("bus", np.array([0.0, 0.0])) == "vehicle.stopped"
+    assert attribute_for("bicycle", np.array([0.5, 0.5])) == "cycle.with_rider"
+    assert attribute_for("pedestrian", np.array([0.0, 0.0])) == "pedestrian.standing"
+    assert attribute_for("traffic_cone", np.array([3.0, 0.0])) == ""
+
+
+def test_ground_truth_through_the_prediction_path_scores_map_one(mini_dataroot: Path, mini_nusc,
+                                                                 tmp_path: Path) -> None:
+    from nuscenes.eval.common.loaders import load_prediction
+    from nuscenes.eval.detection.data_classes import DetectionBox
+
+    store = tmp_path / "val.zarr"
+    preprocess(mini_dataroot, "val", load_config("tiny"), store_path=store)
+    index = VisibilityStore.open(store).index
+    detections = {}
+    for i, token in enumerate(index.token):
+        b = index.boxes(i)
+        keep = b.num_points > 0
+        boxes = np.concatenate([b.box, np.nan_to_num(b.velocity)], 1)[keep]
+        detections[str(token)] = Detections(boxes, np.ones(int(keep.sum())), b.label[keep])
+    path = write_result(tmp_path / "result.json", result_json(index, detections))
+    # the devkit's own loader accepts it (every field valid, at most 500 boxes a sample)
+    boxes, meta = load_prediction(str(path), 500, DetectionBox, verbose=False)
+    assert meta["use_lidar"] and set(boxes.sample_tokens) == set(index.token.tolist())
+    metrics = official_metrics(path, mini_dataroot, "v1.0-mini", "mini_val", tmp_path / "eval")
+    assert metrics["mean_ap"] == pytest.approx(1.0)
+    assert metrics["nd_score"] > 0.95  # attributes come from the rule, not from the annotations
+    errors = metrics["tp_errors"]
+    assert errors["trans_err"] < 1e-3 and errors["scale_err"] < 1e-3 and errors["orient_err"] < 1e-3
+    assert errors["vel_err"] < 1e-3
