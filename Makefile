@@ -28,12 +28,14 @@ demo: install
 	$(BIN)/wysiwyg preprocess --split train --workers 2 --dataroot $(DATAROOT) --config $(CONFIG) --overwrite
 	$(BIN)/wysiwyg preprocess --split val --workers 2 --dataroot $(DATAROOT) --config $(CONFIG) --overwrite
 	$(BIN)/wysiwyg train --config $(CONFIG) --store $(STORE_TRAIN) --out runs/demo --epochs 1 --samples 40 --quiet
+	$(BIN)/wysiwyg evaluate --run runs/demo --store $(STORE_VAL)
 	$(BIN)/wysiwyg inspect --store $(STORE_VAL) --out $(OUT)/inspect
 	@echo
 	@echo "dataset:        $(DATAROOT) (synthetic v1.0-mini, 10 scenes)"
 	@echo "preview:        $(OUT)/simulate_preview.png"
 	@echo "stores:         $(STORE_TRAIN) (with the object database), $(STORE_VAL)"
 	@echo "training run:   runs/demo (config.json, metrics.jsonl, checkpoint_last.pt)"
+	@echo "evaluation:     runs/demo/eval-mini_val (results_nusc.json, metrics.json, metrics_table.txt)"
 	@echo "inspect:        $(OUT)/inspect/ (instantaneous.png, temporal.png, bev.png, summary.txt)"
 
 test: install

@@ -5,6 +5,7 @@ from __future__ import annotations
 from importlib.metadata import version as package_version
 
 import click
+from wysiwyg.cli.evaluate_cmd import evaluate
 from wysiwyg.cli.inspect_cmd import inspect
 from wysiwyg.cli.preprocess import preprocess
 from wysiwyg.cli.simulate import simulate
@@ -25,6 +26,7 @@ cli.add_command(simulate)
 cli.add_command(preprocess)
 cli.add_command(inspect)
 cli.add_command(train)
+cli.add_command(evaluate)
 
 
 if __name__ == "__main__":

@@ -99,7 +99,67 @@ def official_metrics(result_path: Path, dataroot: Path, version: str, split: str
     from nuscenes.eval.detection.config import config_factory
     from nuscenes.eval.detection.evaluate import DetectionEval
 
+    result = json.loads(Path(result_path).read_text())
+    if not any(result["results"].values()):
+        # the devkit cannot score an empty result (it looks for the class of the first box)
+        return {"mean_ap": 0.0, "nd_score": 0.0, "mean_dist_aps": {c: 0.0 for c in DETECTION_CLASSES},
+                "label_tp_errors": {c: {e: 1.0 for e in TP_ERRORS} for c in DETECTION_CLASSES},
+                "tp_errors": {e: 1.0 for e in TP_ERRORS}, "note": "no detections above the score threshold"}
     nusc = NuScenes(version, str(dataroot), verbose=False)
     evaluator = DetectionEval(nusc, config_factory("detection_cvpr_2019"), str(result_path), split, str(out_dir),
                               verbose=False)
     return evaluator.main(render_curves=render_curves)
+
+
+PAPER_COLUMNS = ("car", "pedestrian", "barrier", "traffic_cone", "truck", "bus", "trailer", "construction_vehicle",
+                 "motorcycle", "bicycle")  # the order of the paper's tables
+TP_ERRORS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
+
+
+def metrics_table(metrics: dict) -> str:
+    """Per-class AP and TP errors in the paper's column order, then mAP and NDS."""
+    lines = [f"{'class':<22}{'AP':>7}" + "".join(f"{e[:-4].upper():>8}" for e in TP_ERRORS)]
+    for name in PAPER_COLUMNS:
+        ap = metrics["mean_dist_aps"][name]
+        errs = metrics["label_tp_errors"][name]
+        lines.append(f"{name:<22}{ap:>7.3f}" + "".join(f"{errs[e]:>8.3f}" for e in TP_ERRORS))
+    lines.append(f"mAP {metrics['mean_ap']:.4f}   NDS {metrics['nd_score']:.4f}   "
+                 + "   ".join(f"m{e[:-4].upper()} {metrics['tp_errors'][e]:.3f}" for e in TP_ERRORS))
+    return "\n".join(lines)
+
+
+def load_run(run: Path):
+    """(config, model with the run's last weights) of a training run folder."""
+    import torch
+    from wysiwyg.model.train import build_model
+    from wysiwyg.pipeline.config import config_from_dict
+
+    saved = json.loads((Path(run) / "config.json").read_text())
+    cfg = config_from_dict(saved["config"], source=str(Path(run) / "config.json"), name=saved["config"]["name"])
+    model = build_model(cfg)
+    state = torch.load(Path(run) / "checkpoint_last.pt", map_location="cpu", weights_only=False)
+    model.load_state_dict(state["model"])
+    return cfg, model
+
+
+def predict_store(model, cfg, store: Path, batch_size: int = 2, device: str = "cpu",
+                  sweeps: int | None = None) -> dict[str, Detections]:
+    """Detections for every complete sample of a store (the model in eval mode)."""
+    import torch
+    from torch.utils.data import DataLoader
+    from wysiwyg.model.dataset import Collate, StoreDataset
+    from wysiwyg.model.network import head_anchors
+    from wysiwyg.model.predict import decode
+    from wysiwyg.model.train import _to
+
+    dataset = StoreDataset(store, cfg, train=False, sweeps=sweeps)
+    anchors = head_anchors(cfg.grid, cfg.detector)
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=Collate(cfg, anchors, train=False))
+    model = model.to(device).eval()
+    out: dict[str, Detections] = {}
+    with torch.no_grad():
+        for batch in loader:
+            output = model(_to(batch.pillars, torch.device(device)), batch.visibility.to(device), batch.size)
+            for token, det in zip(batch.tokens, decode(output, anchors), strict=True):
+                out[token] = det
+    return out

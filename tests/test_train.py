@@ -109,3 +109,14 @@ def test_torchrun_ddp_on_two_cpu_processes(small_store: Path, tmp_path: Path) ->
     assert res.stdout.count("steps 2") == 2  # 4 samples, 2 processes, batch 1: 2 steps each
     lines = (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == 2 and (tmp_path / "ddp" / "checkpoint_last.pt").exists()
+
+
+def test_evaluate_command_writes_the_result_and_the_table(small_store: Path, tmp_path: Path) -> None:
+    train(SMALL, TrainOptions(small_store, tmp_path / "run", epochs=1, batch_size=2, limit=2))
+    res = CliRunner().invoke(cli, ["evaluate", "--run", str(tmp_path / "run"), "--store", str(small_store),
+                                   "--out", str(tmp_path / "eval"), "--no-curves"])
+    assert res.exit_code == 0, res.output
+    assert "mAP" in res.output and "NDS" in res.output
+    result = json.loads((tmp_path / "eval" / "results_nusc.json").read_text())
+    assert len(result["results"]) == 8 and result["meta"]["use_lidar"]  # every sample of mini_val
+    assert (tmp_path / "eval" / "metrics_table.txt").read_text().startswith("class")
