@@ -48,6 +48,10 @@ def evaluate(run: Path, store: Path, out: Path | None, device: str, batch_size: 
     table = metrics_table(metrics)
     (out / "metrics_table.txt").write_text(table + "\n")
     click.echo(table)
+    if "note" not in metrics:
+        breakdown = visibility_breakdown(path, vis.index, Path(spec.dataroot), spec.version)
+        (out / "visibility.json").write_text(json.dumps(breakdown, indent=2))
+        click.echo("\nper visibility level (paper Table 3):\n" + visibility_table(breakdown))
     if "note" in metrics:
         click.echo(f"note: {metrics['note']}")
     click.echo(f"result JSON: {path}\nmetrics: {out / 'metrics.json'}"

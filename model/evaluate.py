@@ -163,3 +163,94 @@ def predict_store(model, cfg, store: Path, batch_size: int = 2, device: str = "c
             for token, det in zip(batch.tokens, decode(output, anchors), strict=True):
                 out[token] = det
     return out
+
+
+VISIBILITY_CLASSES = ("car", "pedestrian")
+MATCH_DISTANCE = 2.0  # m, centre distance under which a prediction counts as matching another level's box
+
+
+def _gt_boxes_by_level(index: SampleIndex, nusc) -> dict[int, object]:
+    """EvalBoxes of the ground truth per visibility level (1..4), with the devkit's filters."""
+    from nuscenes.eval.common.data_classes import EvalBoxes
+    from nuscenes.eval.common.loaders import add_center_dist, filter_eval_boxes
+    from nuscenes.eval.detection.config import config_factory
+    from nuscenes.eval.detection.data_classes import DetectionBox
+
+    cfg = config_factory("detection_cvpr_2019")
+    levels = {}
+    for level in (1, 2, 3, 4):
+        boxes = EvalBoxes()
+        for i, token in enumerate(index.token):
+            b = index.boxes(i)
+            keep = (b.visibility == level) & (b.num_points > 0)
+            g = to_global(np.concatenate([b.box, np.nan_to_num(b.velocity)], 1)[keep], index.lidar_to_ego[i],
+                          index.ego_to_global[i])
+            rows = [DetectionBox(sample_token=str(token), translation=tuple(g.translation[k]), size=tuple(g.size[k]),
+                                 rotation=tuple(g.rotation[k]), velocity=tuple(g.velocity[k]),
+                                 num_pts=int(b.num_points[keep][k]),
+                                 detection_name=DETECTION_CLASSES[int(b.label[keep][k])],
+                                 attribute_name=b.attribute[keep][k]) for k in range(int(keep.sum()))]
+            boxes.add_boxes(str(token), rows)
+        boxes = add_center_dist(nusc, boxes)
+        levels[level] = filter_eval_boxes(nusc, boxes, cfg.class_range, verbose=False)
+    return levels
+
+
+def visibility_breakdown(result_path: Path, index: SampleIndex, dataroot: Path, version: str) -> dict:
+    """Paper Table 3: AP of cars and pedestrians per visibility level, and each level's share.
+
+    Protocol: for level L, the ground truth is the boxes of level L; a prediction whose nearest
+    ground-truth box of its class lies within 2 m and has another level is set aside, neither a
+    true nor a false positive; the other predictions count as usual. AP is the devkit's (its
+    filters, its four distance thresholds averaged).
+    """
+    from nuscenes import NuScenes
+    from nuscenes.eval.common.data_classes import EvalBoxes
+    from nuscenes.eval.common.loaders import add_center_dist, filter_eval_boxes, load_prediction
+    from nuscenes.eval.detection.algo import accumulate, calc_ap
+    from nuscenes.eval.detection.config import config_factory
+    from nuscenes.eval.detection.data_classes import DetectionBox
+
+    cfg = config_factory("detection_cvpr_2019")
+    nusc = NuScenes(version, str(dataroot), verbose=False)
+    levels = _gt_boxes_by_level(index, nusc)
+    preds, _ = load_prediction(str(result_path), MAX_BOXES, DetectionBox, verbose=False)
+    preds = filter_eval_boxes(nusc, add_center_dist(nusc, preds), cfg.class_range, verbose=False)
+    out: dict = {"protocol": visibility_breakdown.__doc__.split("Protocol: ")[1].strip(), "classes": {}}
+    for name in VISIBILITY_CLASSES:
+        total = sum(sum(b.detection_name == name for b in levels[lv].all) for lv in levels)
+        rows = {}
+        for level in (1, 2, 3, 4):
+            kept = EvalBoxes()
+            for token in preds.sample_tokens:
+                near = [(g.translation[0], g.translation[1], lv) for lv, boxes in levels.items() for g in boxes[token]
+                        if g.detection_name == name]
+                mine = []
+                for p in preds[token]:
+                    if p.detection_name != name:
+                        continue
+                    if near:
+                        d = [np.hypot(p.translation[0] - x, p.translation[1] - y) for x, y, _ in near]
+                        j = int(np.argmin(d))
+                        if d[j] < MATCH_DISTANCE and near[j][2] != level:
+                            continue  # it found a box of another level: set aside
+                    mine.append(p)
+                kept.add_boxes(token, mine)
+            gt = levels[level]
+            n_gt = sum(b.detection_name == name for b in gt.all)
+            aps = [calc_ap(accumulate(gt, kept, name, cfg.dist_fcn_callable, th), cfg.min_recall, cfg.min_precision)
+                   for th in cfg.dist_ths] if n_gt else [float("nan")]
+            rows[str(level)] = {"ap": float(np.mean(aps)), "gt": int(n_gt),
+                                "share": float(n_gt / total) if total else 0.0}
+        out["classes"][name] = rows
+    return out
+
+
+def visibility_table(breakdown: dict) -> str:
+    levels = ("1", "2", "3", "4")
+    bins = ("0-40%", "40-60%", "60-80%", "80-100%")
+    lines = [f"{'':<12}" + "".join(f"{b:>10}" for b in bins)]
+    for name, rows in breakdown["classes"].items():
+        lines.append(f"{name + ' AP':<12}" + "".join(f"{rows[lv]['ap']:>10.3f}" for lv in levels))
+        lines.append(f"{'  share':<12}" + "".join(f"{rows[lv]['share']:>10.1%}" for lv in levels))
+    return "\n".join(lines)

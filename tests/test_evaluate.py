@@ -46,3 +46,28 @@ def test_ground_truth_through_the_prediction_path_scores_map_one(mini_dataroot: 
     errors = metrics["tp_errors"]
     assert errors["trans_err"] < 1e-3 and errors["scale_err"] < 1e-3 and errors["orient_err"] < 1e-3
     assert errors["vel_err"] < 1e-3
+
+
+def test_visibility_breakdown_by_hand(mini_dataroot: Path, tmp_path: Path) -> None:
+    """Predicting exactly the level-4 cars: AP 1 at level 4, and level 1-3 cars that were not
+    predicted give AP 0 there while the level-4 predictions are set aside, not counted as FPs."""
+    from wysiwyg.model.evaluate import visibility_breakdown, visibility_table
+
+    store = tmp_path / "val.zarr"
+    preprocess(mini_dataroot, "val", load_config("tiny"), store_path=store)
+    index = VisibilityStore.open(store).index
+    detections = {}
+    for i, token in enumerate(index.token):
+        b = index.boxes(i)
+        keep = (b.num_points > 0) & (b.label == 0) & (b.visibility == 4)  # cars, fully visible
+        boxes = np.concatenate([b.box, np.nan_to_num(b.velocity)], 1)[keep]
+        detections[str(token)] = Detections(boxes, np.ones(int(keep.sum())), b.label[keep])
+    path = write_result(tmp_path / "r.json", result_json(index, detections))
+    out = visibility_breakdown(path, index, mini_dataroot, "v1.0-mini")
+    car = out["classes"]["car"]
+    assert car["4"]["ap"] == pytest.approx(1.0)
+    for level in ("1", "2", "3"):
+        if car[level]["gt"]:
+            assert car[level]["ap"] == pytest.approx(0.0)
+    assert sum(car[lv]["share"] for lv in car) == pytest.approx(1.0)
+    assert "car AP" in visibility_table(out)
