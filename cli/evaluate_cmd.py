@@ -30,6 +30,8 @@ def evaluate(run: Path, store: Path, out: Path | None, device: str, batch_size: 
         official_metrics,
         predict_store,
         result_json,
+        visibility_breakdown,
+        visibility_table,
         write_result,
     )
     from wysiwyg.pipeline.store import StoreError, VisibilityStore
