@@ -5,6 +5,7 @@ from __future__ import annotations
 from importlib.metadata import version as package_version
 
 import click
+from wysiwyg.cli.ablate_cmd import ablate
 from wysiwyg.cli.evaluate_cmd import evaluate
 from wysiwyg.cli.inspect_cmd import inspect
 from wysiwyg.cli.preprocess import preprocess
@@ -27,6 +28,7 @@ cli.add_command(preprocess)
 cli.add_command(inspect)
 cli.add_command(train)
 cli.add_command(evaluate)
+cli.add_command(ablate)
 
 
 if __name__ == "__main__":

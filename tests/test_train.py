@@ -120,3 +120,26 @@ def test_evaluate_command_writes_the_result_and_the_table(small_store: Path, tmp
     result = json.loads((tmp_path / "eval" / "results_nusc.json").read_text())
     assert len(result["results"]) == 8 and result["meta"]["use_lidar"]  # every sample of mini_val
     assert (tmp_path / "eval" / "metrics_table.txt").read_text().startswith("class")
+
+
+def test_ablate_runs_rows_and_prints_table4(small_store: Path, mini_dataroot: Path, tmp_path: Path) -> None:
+    train_store = tmp_path / "train.zarr"
+    preprocess(mini_dataroot, "train", SMALL, store_path=train_store)
+    cfg_path = tmp_path / "small.toml"
+    grid = SMALL.grid
+    cfg_path.write_text(
+        f"name = 'small'\n[grid]\nx_min = {grid.x_min}\nx_max = {grid.x_max}\ny_min = {grid.y_min}\n"
+        f"y_max = {grid.y_max}\nz_min = {grid.z_min}\nz_max = {grid.z_max}\nvoxel = {grid.voxel}\n"
+        + "".join(f"[{sec}]\n" + "".join(f"{k} = {json.dumps(list(v) if isinstance(v, tuple) else v)}\n"
+                                         for k, v in dataclasses.asdict(getattr(SMALL, sec)).items())
+                  for sec in ("detector", "augment", "train")))
+    args = ["ablate", "--config", str(cfg_path), "--train-store", str(train_store), "--val-store", str(small_store),
+            "--out", str(tmp_path / "abl"), "--rows", "afk", "--epochs", "1", "--batch-size", "2", "--samples", "2"]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    table = (tmp_path / "abl" / "table4.txt").read_text()
+    assert "(a) Early" in table and "(f) Late" in table and "Single-frame" in table and "(k) No V" in table
+    assert "35.4" in table and "31.5" in table  # the paper's column
+    again = CliRunner().invoke(cli, args)  # finished rows are not trained again
+    assert again.exit_code == 0 and again.output.count("row (") == 3
+    assert not (tmp_path / "abl" / "a" / "checkpoint_epoch2.pt").exists()
