@@ -22,20 +22,31 @@ def test_attributes_follow_velocity() -> None:
     assert attribute_for("traffic_cone", np.array([3.0, 0.0])) == ""
 
 
-def test_ground_truth_through_the_prediction_path_scores_map_one(mini_dataroot: Path, mini_nusc,
+@pytest.fixture(scope="module")
+def val_index(mini_dataroot: Path, tmp_path_factory):
+    store = tmp_path_factory.mktemp("evaluate") / "val.zarr"
+    preprocess(mini_dataroot, "val", load_config("tiny"), store_path=store)
+    return VisibilityStore.open(store).index
+
+
+def ground_truth_as_detections(index, select) -> dict[str, Detections]:
+    """The annotated boxes that select(boxes) keeps, as detections of score 1."""
+    detections = {}
+    for i, token in enumerate(index.token):
+        b = index.boxes(i)
+        keep = select(b)
+        boxes = np.concatenate([b.box, np.nan_to_num(b.velocity)], 1)[keep]
+        detections[str(token)] = Detections(boxes, np.ones(int(keep.sum())), b.label[keep])
+    return detections
+
+
+def test_ground_truth_through_the_prediction_path_scores_map_one(val_index, mini_dataroot: Path,
                                                                  tmp_path: Path) -> None:
     from nuscenes.eval.common.loaders import load_prediction
     from nuscenes.eval.detection.data_classes import DetectionBox
 
-    store = tmp_path / "val.zarr"
-    preprocess(mini_dataroot, "val", load_config("tiny"), store_path=store)
-    index = VisibilityStore.open(store).index
-    detections = {}
-    for i, token in enumerate(index.token):
-        b = index.boxes(i)
-        keep = b.num_points > 0
-        boxes = np.concatenate([b.box, np.nan_to_num(b.velocity)], 1)[keep]
-        detections[str(token)] = Detections(boxes, np.ones(int(keep.sum())), b.label[keep])
+    index = val_index
+    detections = ground_truth_as_detections(index, lambda b: b.num_points > 0)
     path = write_result(tmp_path / "result.json", result_json(index, detections))
     # the devkit's own loader accepts it (every field valid, at most 500 boxes a sample)
     boxes, meta = load_prediction(str(path), 500, DetectionBox, verbose=False)
@@ -48,20 +59,14 @@ def test_ground_truth_through_the_prediction_path_scores_map_one(mini_dataroot: 
     assert errors["vel_err"] < 1e-3
 
 
-def test_visibility_breakdown_by_hand(mini_dataroot: Path, tmp_path: Path) -> None:
+def test_visibility_breakdown_by_hand(val_index, mini_dataroot: Path, tmp_path: Path) -> None:
     """Predicting exactly the level-4 cars: AP 1 at level 4, and level 1-3 cars that were not
     predicted give AP 0 there while the level-4 predictions are set aside, not counted as FPs."""
     from wysiwyg.model.evaluate import visibility_breakdown, visibility_table
 
-    store = tmp_path / "val.zarr"
-    preprocess(mini_dataroot, "val", load_config("tiny"), store_path=store)
-    index = VisibilityStore.open(store).index
-    detections = {}
-    for i, token in enumerate(index.token):
-        b = index.boxes(i)
-        keep = (b.num_points > 0) & (b.label == 0) & (b.visibility == 4)  # cars, fully visible
-        boxes = np.concatenate([b.box, np.nan_to_num(b.velocity)], 1)[keep]
-        detections[str(token)] = Detections(boxes, np.ones(int(keep.sum())), b.label[keep])
+    index = val_index
+    # cars, fully visible
+    detections = ground_truth_as_detections(index, lambda b: (b.num_points > 0) & (b.label == 0) & (b.visibility == 4))
     path = write_result(tmp_path / "r.json", result_json(index, detections))
     out = visibility_breakdown(path, index, mini_dataroot, "v1.0-mini")
     car = out["classes"]["car"]
