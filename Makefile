@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 DATAROOT ?= data/nuscenes
 OUT ?= outputs
 
-.PHONY: install demo test lint clean
+.PHONY: install demo result test lint clean
 
 install: $(VENV)/.installed
 
@@ -37,6 +37,34 @@ demo: install
 	@echo "training run:   runs/demo (config.json, metrics.jsonl, checkpoint_last.pt)"
 	@echo "evaluation:     runs/demo/eval-mini_val (results_nusc.json, metrics.json, metrics_table.txt)"
 	@echo "inspect:        $(OUT)/inspect/ (instantaneous.png, temporal.png, bev.png, summary.txt)"
+
+# The README's result: the tiny config as two-stream (paper Table 4 row a: early fusion, drilling)
+# and as vanilla PointPillars (row k: no visibility, naive pasting), both multi-frame, on a
+# 40-scene synthetic trainval set. The two runs train side by side, one core each (about 1 h 10
+# min in all on 2 cores).
+RESULT_DATAROOT ?= data/sim-trainval40
+RESULT_EPOCHS ?= 5
+RESULT_TRAIN := cache/sim-trainval40-train-tiny.zarr
+RESULT_VAL := cache/sim-trainval40-val-tiny.zarr
+ONE_CORE := OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1
+
+# The tables are written last, so their presence means a finished dataset; the stores and
+# the runs resume, so `make result` picks up where a stopped one left off.
+$(RESULT_DATAROOT)/v1.0-trainval/map.json: | install
+	$(BIN)/wysiwyg simulate --dataroot $(RESULT_DATAROOT) --version v1.0-trainval --scenes 40 --seed 1 --quiet
+
+result: install $(RESULT_DATAROOT)/v1.0-trainval/map.json
+	$(BIN)/wysiwyg preprocess --split train --workers 2 --dataroot $(RESULT_DATAROOT) --config tiny \
+		--store $(RESULT_TRAIN)
+	$(BIN)/wysiwyg preprocess --split val --workers 2 --dataroot $(RESULT_DATAROOT) --config tiny \
+		--store $(RESULT_VAL)
+	$(ONE_CORE) $(BIN)/wysiwyg train --config tiny --store $(RESULT_TRAIN) --out runs/result/two-stream \
+		--fusion early --augment drilling --epochs $(RESULT_EPOCHS) --resume --quiet & first=$$!; \
+	$(ONE_CORE) $(BIN)/wysiwyg train --config tiny --store $(RESULT_TRAIN) --out runs/result/vanilla \
+		--fusion none --augment naive --epochs $(RESULT_EPOCHS) --resume --quiet & second=$$!; \
+	wait $$first && wait $$second
+	$(BIN)/wysiwyg evaluate --run runs/result/two-stream --store $(RESULT_VAL)
+	$(BIN)/wysiwyg evaluate --run runs/result/vanilla --store $(RESULT_VAL)
 
 test: install
 	$(BIN)/python -m pytest -q

@@ -50,6 +50,10 @@ def preprocess(split: str, workers: int, dataroot: Path, version: str | None, co
         bars.append(tqdm(total=total, initial=total - todo, unit="sample", disable=quiet,
                          desc=f"preprocess {split}", smoothing=0.1))
 
+    def join_progress(samples):
+        bars[0].close()
+        return tqdm(samples, unit="sample", disable=quiet, desc="join object database")
+
     with contextlib.ExitStack() as stack:
         if workers == 0 and scheduler is None:
             executor = stage.execute_serial
@@ -69,7 +73,7 @@ def preprocess(split: str, workers: int, dataroot: Path, version: str | None, co
         try:
             summary = stage.preprocess(dataroot, split, cfg, store, version, executor, skip_bad, overwrite,
                                        objects=not no_objects, on_start=on_start,
-                                       on_result=lambda r: bars[0].update(1))
+                                       on_result=lambda r: bars[0].update(1), join_progress=join_progress)
         except (DatasetError, StoreError, stage.PreprocessError) as err:
             raise click.ClickException(str(err)) from err
         finally:

@@ -175,10 +175,11 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
                     optimizer.zero_grad(set_to_none=True)
                     losses.total.backward()
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+                    lr = float(schedule.get_last_lr()[0])  # the rate this step used
                     optimizer.step()
                     schedule.step()
                     global_step += 1
-                    entry = StepLog(epoch, global_step, float(schedule.get_last_lr()[0]), losses.total.item(),
+                    entry = StepLog(epoch, global_step, lr, losses.total.item(),
                                     losses.cls.item(), losses.loc.item(), losses.dir.item())
                     log.write(json.dumps({**dataclasses.asdict(entry), "time": time.time()}) + "\n")
                     log.flush()

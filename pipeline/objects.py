@@ -15,6 +15,7 @@ sample order.
 from __future__ import annotations
 
 import shutil
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, fields
 
 import numba as nb
@@ -134,10 +135,14 @@ def write_part(root: zarr.Group, sample: int, part: ObjectPart) -> None:
     _write(root.require_group("object_parts").require_group(str(sample)), part)
 
 
-def join_parts(root: zarr.Group, samples: np.ndarray) -> int:
-    """Client side: joins the parts of the given samples, in order, into objects/; returns K."""
+def join_parts(root: zarr.Group, samples: np.ndarray,
+               progress: Callable[[Iterable[int]], Iterable[int]] | None = None) -> int:
+    """Client side: joins the parts of the given samples, in order, into objects/; returns K.
+
+    ``progress`` wraps the samples as they are read (a progress bar: trainval has 28,000 parts).
+    """
     group = root["object_parts"] if "object_parts" in root else None
-    parts = [_read(group[str(i)]) for i in samples if group is not None and str(i) in group]
+    parts = [_read(group[str(i)]) for i in (progress or iter)(samples) if group is not None and str(i) in group]
     if not parts:
         parts = [ObjectPart(np.zeros((0, 5), np.float32), np.zeros(1, np.int64), np.zeros((0, 7)),
                             np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64),

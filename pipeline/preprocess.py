@@ -9,6 +9,7 @@ written, so a run killed at any moment redoes exactly the incomplete samples.
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -121,16 +122,28 @@ def execute_serial(jobs: Iterable[Job], settings: JobSettings) -> Iterable[JobRe
         yield run_job(job, settings)
 
 
-def execute_dask(jobs: list[Job], settings: JobSettings, client) -> Iterable[JobResult]:
-    """Runs the jobs on a dask.distributed client, yielding results as they finish."""
+def execute_dask(jobs: list[Job], settings: JobSettings, client, per_thread: int = 4) -> Iterable[JobResult]:
+    """Runs the jobs on a dask.distributed client, yielding results as they finish.
+
+    At most ``per_thread`` jobs per worker thread are in flight: the scheduler never holds the
+    whole split's records (tens of MB on trainval), and a stopped run leaves little queued work.
+    """
     from distributed import as_completed
 
-    futures = client.map(run_job, jobs, settings=settings, pure=False)
+    threads = sum(client.nthreads().values()) or 1
+    pending = iter(jobs)
+
+    def submit(n: int) -> list:
+        return [client.submit(run_job, job, settings, pure=False) for job in itertools.islice(pending, n)]
+
+    running = as_completed(submit(per_thread * threads))
     try:
-        for future in as_completed(futures):
-            yield future.result()
+        for future in running:
+            result = future.result()
+            running.update(submit(1))
+            yield result
     finally:
-        client.cancel(futures)
+        client.cancel(list(running.futures))
 
 
 @dataclass(frozen=True)
@@ -166,7 +179,8 @@ def preprocess(dataroot: Path, split: str, cfg: Config, store_path: Path | None 
                executor: Callable[[list[Job], JobSettings], Iterable[JobResult]] = execute_serial,
                skip_bad: bool = False, overwrite: bool = False, objects: bool = True,
                on_start: Callable[[int, int], None] | None = None,
-               on_result: Callable[[JobResult], None] | None = None) -> PreprocessSummary:
+               on_result: Callable[[JobResult], None] | None = None,
+               join_progress: Callable[[Iterable[int]], Iterable[int]] | None = None) -> PreprocessSummary:
     """Index the split, plan the missing samples, run them, join the object database."""
     start = time.perf_counter()
     dataroot = Path(dataroot).resolve()
@@ -194,7 +208,7 @@ def preprocess(dataroot: Path, split: str, cfg: Config, store_path: Path | None 
     status = store.status()
     n_objects = 0
     if with_objects and (status != 0).all():
-        n_objects = join_parts(store.group, np.flatnonzero(status == COMPLETE))
+        n_objects = join_parts(store.group, np.flatnonzero(status == COMPLETE), join_progress)
         drop_parts(store.group, store_path)
     return PreprocessSummary(store_path, version, split_name, len(index), len(jobs),
                              dict(store.group.attrs.get("bad_samples", {})),

@@ -15,7 +15,7 @@ from wysiwyg.cli.main import cli
 from wysiwyg.model.dataset import Collate, StoreDataset
 from wysiwyg.model.network import head_anchors
 from wysiwyg.model.predict import decode
-from wysiwyg.model.train import TrainOptions, build_model, train
+from wysiwyg.model.train import FINAL_LR, TrainOptions, build_model, train
 from wysiwyg.pipeline.config import Grid, load_config
 from wysiwyg.pipeline.preprocess import preprocess
 from wysiwyg.pipeline.store import StoreError
@@ -62,6 +62,9 @@ def test_overfits_two_samples(small_store: Path, tmp_path: Path) -> None:
 def test_resume_continues_where_it_stopped(small_store: Path, tmp_path: Path) -> None:
     whole = train(SMALL, TrainOptions(small_store, tmp_path / "a", epochs=2, batch_size=2, limit=4))
     assert len(whole) == 4
+    # the logged rate is the one each step used: one-cycle starts at max / div and ends at the final rate
+    assert whole[0].lr == pytest.approx(SMALL.train.lr_max / SMALL.train.div_factor)
+    assert whole[-1].lr == pytest.approx(FINAL_LR)
     first = train(SMALL, TrainOptions(small_store, tmp_path / "b", epochs=2, batch_size=2, limit=4, max_steps=3))
     assert len(first) == 3
     rest = train(SMALL, TrainOptions(small_store, tmp_path / "b", epochs=2, batch_size=2, limit=4, resume=True))
