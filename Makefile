@@ -41,7 +41,7 @@ demo: install
 # The README's result: the tiny config as two-stream (paper Table 4 row a: early fusion, drilling)
 # and as vanilla PointPillars (row k: no visibility, naive pasting), both multi-frame, on a
 # 40-scene synthetic trainval set. The two runs train side by side, one core each (about 1 h 10
-# min in all on 2 cores).
+# min in all on 2 cores) and the comparison goes to $(OUT)/result_compare.png and .md.
 RESULT_DATAROOT ?= data/sim-trainval40
 RESULT_EPOCHS ?= 5
 RESULT_TRAIN := cache/sim-trainval40-train-tiny.zarr
@@ -65,6 +65,7 @@ result: install $(RESULT_DATAROOT)/v1.0-trainval/map.json
 	wait $$first && wait $$second
 	$(BIN)/wysiwyg evaluate --run runs/result/two-stream --store $(RESULT_VAL)
 	$(BIN)/wysiwyg evaluate --run runs/result/vanilla --store $(RESULT_VAL)
+	$(BIN)/wysiwyg compare runs/result/two-stream runs/result/vanilla --out $(OUT)/result_compare.png
 
 test: install
 	$(BIN)/python -m pytest -q

@@ -6,6 +6,7 @@ from importlib.metadata import version as package_version
 
 import click
 from wysiwyg.cli.ablate_cmd import ablate
+from wysiwyg.cli.compare_cmd import compare
 from wysiwyg.cli.evaluate_cmd import evaluate
 from wysiwyg.cli.inspect_cmd import inspect
 from wysiwyg.cli.preprocess import preprocess
@@ -19,7 +20,7 @@ def cli() -> None:
     """Visibility-aware LiDAR 3D object detection (Hu et al., CVPR 2020) on nuScenes.
 
     Stages: simulate (a synthetic nuScenes-format dataset) -> preprocess (visibility store)
-    -> train -> evaluate; inspect shows one sample. Every command takes --help.
+    -> train -> evaluate -> compare; inspect shows one sample. Every command takes --help.
     """
 
 
@@ -29,6 +30,7 @@ cli.add_command(inspect)
 cli.add_command(train)
 cli.add_command(evaluate)
 cli.add_command(ablate)
+cli.add_command(compare)
 
 
 if __name__ == "__main__":

@@ -76,3 +76,38 @@ def test_visibility_breakdown_by_hand(val_index, mini_dataroot: Path, tmp_path: 
             assert car[level]["ap"] == pytest.approx(0.0)
     assert sum(car[lv]["share"] for lv in car) == pytest.approx(1.0)
     assert "car AP" in visibility_table(out)
+
+
+def test_compare_puts_evaluations_side_by_side(val_index, mini_dataroot: Path, tmp_path: Path) -> None:
+    """Two evaluations written as `wysiwyg evaluate` writes them: all the ground truth, and only
+    the fully visible cars; compare prints both rows and draws the picture."""
+    import json
+
+    from click.testing import CliRunner
+    from wysiwyg.cli.main import cli
+    from wysiwyg.model.evaluate import visibility_breakdown
+
+    index = val_index
+    cases = {"everything": lambda b: b.num_points > 0,
+             "visible-cars": lambda b: (b.num_points > 0) & (b.label == 0) & (b.visibility == 4)}
+    for name, select in cases.items():
+        out = tmp_path / name / "eval-mini_val"
+        path = write_result(out / "results_nusc.json", result_json(index, ground_truth_as_detections(index, select)))
+        metrics = official_metrics(path, mini_dataroot, "v1.0-mini", "mini_val", out, render_curves=False)
+        (out / "metrics.json").write_text(json.dumps(metrics))
+        (out / "visibility.json").write_text(json.dumps(visibility_breakdown(path, index, mini_dataroot, "v1.0-mini")))
+    picture = tmp_path / "compare.png"
+    res = CliRunner().invoke(cli, ["compare", str(tmp_path / "everything"), str(tmp_path / "visible-cars"),
+                                   "--out", str(picture)])
+    assert res.exit_code == 0, res.output
+    rows: dict[str, list[str]] = {}  # the first table: one row per run
+    for line in res.output.splitlines():
+        rows.setdefault(line.split(" | ")[0].strip("| "), line.split(" | "))
+    assert rows["everything"][1] == "100.0"  # mAP, %
+    assert float(rows["visible-cars"][1]) < 100.0
+    car_rows = [line.split(" | ") for line in res.output.splitlines() if line.startswith("| visible-cars | car |")]
+    assert [c.strip(" |") for c in car_rows[0][2:]][-1] == "100.0"  # AP at 80-100 %
+    assert picture.stat().st_size > 10_000 and picture.with_suffix(".md").read_text().startswith("| run |")
+    (tmp_path / "not-evaluated").mkdir()
+    res = CliRunner().invoke(cli, ["compare", str(tmp_path / "not-evaluated")])
+    assert res.exit_code != 0 and "wysiwyg evaluate --run" in res.output
