@@ -41,31 +41,34 @@ demo: install
 # The README's result: the tiny config as two-stream (paper Table 4 row a: early fusion, drilling)
 # and as vanilla PointPillars (row k: no visibility, naive pasting), both multi-frame, on a
 # 40-scene synthetic trainval set. The two runs train side by side, one core each (about 1 h 10
-# min in all on 2 cores) and the comparison goes to $(OUT)/result_compare.png and .md.
-RESULT_DATAROOT ?= data/sim-trainval40
+# min in all on 2 cores) and the comparison goes to $(OUT)/result_compare.png and .md. A quick
+# check of the chain: make result RESULT_SCENES=3 RESULT_EPOCHS=1 RESULT_RUNS=runs/result-check
+RESULT_SCENES ?= 40
 RESULT_EPOCHS ?= 5
-RESULT_TRAIN := cache/sim-trainval40-train-tiny.zarr
-RESULT_VAL := cache/sim-trainval40-val-tiny.zarr
+RESULT_DATAROOT ?= data/sim-trainval$(RESULT_SCENES)
+RESULT_RUNS ?= runs/result
+RESULT_TRAIN := cache/$(notdir $(RESULT_DATAROOT))-train-tiny.zarr
+RESULT_VAL := cache/$(notdir $(RESULT_DATAROOT))-val-tiny.zarr
 ONE_CORE := OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1
 
 # The tables are written last, so their presence means a finished dataset; the stores and
 # the runs resume, so `make result` picks up where a stopped one left off.
 $(RESULT_DATAROOT)/v1.0-trainval/map.json: | install
-	$(BIN)/wysiwyg simulate --dataroot $(RESULT_DATAROOT) --version v1.0-trainval --scenes 40 --seed 1 --quiet
+	$(BIN)/wysiwyg simulate --dataroot $(RESULT_DATAROOT) --version v1.0-trainval --scenes $(RESULT_SCENES) --seed 1 --quiet
 
 result: install $(RESULT_DATAROOT)/v1.0-trainval/map.json
 	$(BIN)/wysiwyg preprocess --split train --workers 2 --dataroot $(RESULT_DATAROOT) --config tiny \
 		--store $(RESULT_TRAIN)
 	$(BIN)/wysiwyg preprocess --split val --workers 2 --dataroot $(RESULT_DATAROOT) --config tiny \
 		--store $(RESULT_VAL)
-	$(ONE_CORE) $(BIN)/wysiwyg train --config tiny --store $(RESULT_TRAIN) --out runs/result/two-stream \
+	$(ONE_CORE) $(BIN)/wysiwyg train --config tiny --store $(RESULT_TRAIN) --out $(RESULT_RUNS)/two-stream \
 		--fusion early --augment drilling --epochs $(RESULT_EPOCHS) --resume --quiet & first=$$!; \
-	$(ONE_CORE) $(BIN)/wysiwyg train --config tiny --store $(RESULT_TRAIN) --out runs/result/vanilla \
+	$(ONE_CORE) $(BIN)/wysiwyg train --config tiny --store $(RESULT_TRAIN) --out $(RESULT_RUNS)/vanilla \
 		--fusion none --augment naive --epochs $(RESULT_EPOCHS) --resume --quiet & second=$$!; \
 	wait $$first && wait $$second
-	$(BIN)/wysiwyg evaluate --run runs/result/two-stream --store $(RESULT_VAL)
-	$(BIN)/wysiwyg evaluate --run runs/result/vanilla --store $(RESULT_VAL)
-	$(BIN)/wysiwyg compare runs/result/two-stream runs/result/vanilla --out $(OUT)/result_compare.png
+	$(BIN)/wysiwyg evaluate --run $(RESULT_RUNS)/two-stream --store $(RESULT_VAL)
+	$(BIN)/wysiwyg evaluate --run $(RESULT_RUNS)/vanilla --store $(RESULT_VAL)
+	$(BIN)/wysiwyg compare $(RESULT_RUNS)/two-stream $(RESULT_RUNS)/vanilla --out $(OUT)/result_compare.png
 
 test: install
 	$(BIN)/python -m pytest -q
