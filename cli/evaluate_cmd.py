@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
@@ -25,12 +24,13 @@ def evaluate(run: Path, store: Path, out: Path | None, device: str, batch_size: 
     Example: wysiwyg evaluate --run runs/demo --store cache/v1.0-mini-mini_val-tiny.zarr
     """
     from wysiwyg.model.evaluate import (
+        METRICS_FILE,
+        RESULT_FILE,
         load_run,
         metrics_table,
-        official_metrics,
         predict_store,
         result_json,
-        visibility_breakdown,
+        score_result,
         visibility_table,
         write_result,
     )
@@ -44,17 +44,12 @@ def evaluate(run: Path, store: Path, out: Path | None, device: str, batch_size: 
         raise click.ClickException(str(err)) from err
     spec = vis.spec
     out = Path(out or Path(run) / f"eval-{spec.split}")
-    path = write_result(out / "results_nusc.json", result_json(vis.index, detections))
-    metrics = official_metrics(path, Path(spec.dataroot), spec.version, spec.split, out, render_curves=curves)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    table = metrics_table(metrics)
-    (out / "metrics_table.txt").write_text(table + "\n")
-    click.echo(table)
-    if "note" not in metrics:
-        breakdown = visibility_breakdown(path, vis.index, Path(spec.dataroot), spec.version)
-        (out / "visibility.json").write_text(json.dumps(breakdown, indent=2))
+    path = write_result(out / RESULT_FILE, result_json(vis.index, detections))
+    metrics, breakdown = score_result(path, vis.index, Path(spec.dataroot), spec.version, spec.split, curves)
+    click.echo(metrics_table(metrics))
+    if breakdown is not None:
         click.echo("\nper visibility level (paper Table 3):\n" + visibility_table(breakdown))
     if "note" in metrics:
         click.echo(f"note: {metrics['note']}")
-    click.echo(f"result JSON: {path}\nmetrics: {out / 'metrics.json'}"
+    click.echo(f"result JSON: {path}\nmetrics: {out / METRICS_FILE}"
                + (f"\ncurves: {out / 'plots'}" if curves and "note" not in metrics else ""))

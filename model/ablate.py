@@ -12,7 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from wysiwyg.model.evaluate import official_metrics, predict_store, result_json, write_result
+from wysiwyg.model.evaluate import RESULT_FILE, predict_store, result_json, score_result, write_result
 from wysiwyg.model.train import TrainOptions, build_model, train
 from wysiwyg.pipeline.config import Config
 from wysiwyg.pipeline.store import VisibilityStore
@@ -65,9 +65,10 @@ def run_ablation(cfg: Config, train_store: Path, val_store: Path, out: Path, row
             import torch
 
             model.load_state_dict(torch.load(run / "checkpoint_last.pt", weights_only=False)["model"])
-            path = write_result(run / "results_nusc.json",
+            # the evaluation folder `wysiwyg evaluate` would write, so `wysiwyg compare` reads the rows too
+            path = write_result(run / f"eval-{spec.split}" / RESULT_FILE,
                                 result_json(val.index, predict_store(model, row_cfg, val_store, sweeps=sweeps)))
-            metrics = official_metrics(path, Path(spec.dataroot), spec.version, spec.split, run / "eval")
+            metrics, _ = score_result(path, val.index, Path(spec.dataroot), spec.version, spec.split)
             summary = {"mean_ap": metrics["mean_ap"], "nd_score": metrics["nd_score"]}
             done.write_text(json.dumps(summary))
         result = RowResult(row, summary["mean_ap"], summary["nd_score"])

@@ -16,10 +16,14 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from wysiwyg.model.evaluate import PAPER_COLUMNS  # noqa: E402
-
-LEVELS = ("1", "2", "3", "4")
-LEVEL_NAMES = ("0-40%", "40-60%", "60-80%", "80-100%")
+from wysiwyg.model.evaluate import (  # noqa: E402
+    METRICS_FILE,
+    PAPER_COLUMNS,
+    VISIBILITY_BINS,
+    VISIBILITY_CLASSES,
+    VISIBILITY_FILE,
+    VISIBILITY_LEVELS,
+)
 
 
 @dataclass(frozen=True)
@@ -27,7 +31,6 @@ class Evaluated:
     """One evaluation folder's numbers."""
 
     name: str
-    folder: Path
     metrics: dict  # the devkit's metrics summary
     visibility: dict | None  # the per-visibility breakdown, None where evaluate had nothing to score
 
@@ -35,9 +38,9 @@ class Evaluated:
 def find_eval_folder(path: Path) -> Path:
     """An evaluation folder itself, or the single eval-* folder of a run folder."""
     path = Path(path)
-    if (path / "metrics.json").exists():
+    if (path / METRICS_FILE).exists():
         return path
-    found = sorted(p for p in path.glob("eval-*") if (p / "metrics.json").exists())
+    found = sorted(p for p in path.glob("eval-*") if (p / METRICS_FILE).exists())
     if len(found) == 1:
         return found[0]
     if not found:
@@ -49,9 +52,9 @@ def find_eval_folder(path: Path) -> Path:
 
 def load_evaluated(path: Path, name: str | None = None) -> Evaluated:
     folder = find_eval_folder(path)
-    visibility = folder / "visibility.json"
+    visibility = folder / VISIBILITY_FILE
     run = folder.parent if folder.name.startswith("eval-") else folder
-    return Evaluated(name or run.name, folder, json.loads((folder / "metrics.json").read_text()),
+    return Evaluated(name or run.name, json.loads((folder / METRICS_FILE).read_text()),
                      json.loads(visibility.read_text()) if visibility.exists() else None)
 
 
@@ -72,18 +75,19 @@ def comparison_table(runs: list[Evaluated]) -> str:
                  f"{m['tp_errors']['orient_err']:.2f}"]
         cells += [f"{100 * m['mean_dist_aps'][c]:.1f}" for c in PAPER_COLUMNS]
         lines.append("| " + " | ".join(cells) + " |")
-    classes = [c for c in ("car", "pedestrian") if any(r.visibility and c in r.visibility["classes"] for r in runs)]
+    classes = [c for c in VISIBILITY_CLASSES if any(r.visibility and c in r.visibility["classes"] for r in runs)]
     if classes:
-        lines += ["", "| run | class | " + " | ".join(LEVEL_NAMES) + " |", "|---|---|" + "---|" * len(LEVELS)]
+        lines += ["", "| run | class | " + " | ".join(VISIBILITY_BINS) + " |",
+                  "|---|---|" + "---|" * len(VISIBILITY_BINS)]
         for name in classes:
             for run in runs:
-                lines.append(f"| {run.name} | {name} | "
-                             + " | ".join(f"{100 * _visibility_ap(run, name, lv):.1f}" for lv in LEVELS) + " |")
+                aps = [f"{100 * _visibility_ap(run, name, lv):.1f}" for lv in VISIBILITY_LEVELS]
+                lines.append(f"| {run.name} | {name} | " + " | ".join(aps) + " |")
         first = next(r for r in runs if r.visibility)
         for name in classes:
             shares = first.visibility["classes"][name]
             lines.append(f"| share of the ground truth | {name} | "
-                         + " | ".join(f"{100 * shares[lv]['share']:.1f}%" for lv in LEVELS) + " |")
+                         + " | ".join(f"{100 * shares[lv]['share']:.1f}%" for lv in VISIBILITY_LEVELS) + " |")
     return "\n".join(lines)
 
 
@@ -100,11 +104,11 @@ def comparison_figure(runs: list[Evaluated], path: Path) -> Path:
     axes[0].set_ylabel("AP")
     axes[0].set_title("AP per class")
     axes[0].legend(fontsize=8)
-    for ax, name in zip(axes[1:], ("car", "pedestrian"), strict=True):
-        xs = np.arange(len(LEVELS))
+    for ax, name in zip(axes[1:], VISIBILITY_CLASSES, strict=True):
+        xs = np.arange(len(VISIBILITY_LEVELS))
         for k, run in enumerate(runs):
-            ax.bar(xs + k * width, [_visibility_ap(run, name, lv) for lv in LEVELS], width, label=run.name)
-        ax.set_xticks(xs + width * (len(runs) - 1) / 2, LEVEL_NAMES, rotation=30, ha="right")
+            ax.bar(xs + k * width, [_visibility_ap(run, name, lv) for lv in VISIBILITY_LEVELS], width, label=run.name)
+        ax.set_xticks(xs + width * (len(runs) - 1) / 2, VISIBILITY_BINS, rotation=30, ha="right")
         ax.set_title(f"{name} AP per visibility level")
     for ax in axes:
         ax.set_ylim(0, 1)

@@ -166,6 +166,8 @@ def predict_store(model, cfg, store: Path, batch_size: int = 2, device: str = "c
 
 
 VISIBILITY_CLASSES = ("car", "pedestrian")
+VISIBILITY_LEVELS = ("1", "2", "3", "4")  # the nuScenes visibility tokens, as the breakdown's keys
+VISIBILITY_BINS = ("0-40%", "40-60%", "60-80%", "80-100%")
 MATCH_DISTANCE = 2.0  # m, centre distance under which a prediction counts as matching another level's box
 
 
@@ -247,10 +249,30 @@ def visibility_breakdown(result_path: Path, index: SampleIndex, dataroot: Path, 
 
 
 def visibility_table(breakdown: dict) -> str:
-    levels = ("1", "2", "3", "4")
-    bins = ("0-40%", "40-60%", "60-80%", "80-100%")
-    lines = [f"{'':<12}" + "".join(f"{b:>10}" for b in bins)]
+    lines = [f"{'':<12}" + "".join(f"{b:>10}" for b in VISIBILITY_BINS)]
     for name, rows in breakdown["classes"].items():
-        lines.append(f"{name + ' AP':<12}" + "".join(f"{rows[lv]['ap']:>10.3f}" for lv in levels))
-        lines.append(f"{'  share':<12}" + "".join(f"{rows[lv]['share']:>10.1%}" for lv in levels))
+        lines.append(f"{name + ' AP':<12}" + "".join(f"{rows[lv]['ap']:>10.3f}" for lv in VISIBILITY_LEVELS))
+        lines.append(f"{'  share':<12}" + "".join(f"{rows[lv]['share']:>10.1%}" for lv in VISIBILITY_LEVELS))
     return "\n".join(lines)
+
+
+# An evaluation folder: the result JSON, and what score_result writes beside it (read by compare).
+RESULT_FILE = "results_nusc.json"
+METRICS_FILE = "metrics.json"
+METRICS_TABLE_FILE = "metrics_table.txt"
+VISIBILITY_FILE = "visibility.json"
+
+
+def score_result(result_path: Path, index: SampleIndex, dataroot: Path, version: str, split: str,
+                 render_curves: bool = False) -> tuple[dict, dict | None]:
+    """Scores a result file and writes the metrics, their table and the per-visibility breakdown
+    beside it; returns (metrics, breakdown), the breakdown None when there was nothing to score."""
+    out = Path(result_path).parent
+    metrics = official_metrics(result_path, dataroot, version, split, out, render_curves)
+    (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2))
+    (out / METRICS_TABLE_FILE).write_text(metrics_table(metrics) + "\n")
+    if "note" in metrics:
+        return metrics, None
+    breakdown = visibility_breakdown(result_path, index, dataroot, version)
+    (out / VISIBILITY_FILE).write_text(json.dumps(breakdown, indent=2))
+    return metrics, breakdown

@@ -79,23 +79,19 @@ def test_visibility_breakdown_by_hand(val_index, mini_dataroot: Path, tmp_path: 
 
 
 def test_compare_puts_evaluations_side_by_side(val_index, mini_dataroot: Path, tmp_path: Path) -> None:
-    """Two evaluations written as `wysiwyg evaluate` writes them: all the ground truth, and only
+    """Two evaluation folders as `wysiwyg evaluate` writes them: all the ground truth, and only
     the fully visible cars; compare prints both rows and draws the picture."""
-    import json
-
     from click.testing import CliRunner
     from wysiwyg.cli.main import cli
-    from wysiwyg.model.evaluate import visibility_breakdown
+    from wysiwyg.model.evaluate import RESULT_FILE, score_result
 
     index = val_index
     cases = {"everything": lambda b: b.num_points > 0,
              "visible-cars": lambda b: (b.num_points > 0) & (b.label == 0) & (b.visibility == 4)}
     for name, select in cases.items():
-        out = tmp_path / name / "eval-mini_val"
-        path = write_result(out / "results_nusc.json", result_json(index, ground_truth_as_detections(index, select)))
-        metrics = official_metrics(path, mini_dataroot, "v1.0-mini", "mini_val", out, render_curves=False)
-        (out / "metrics.json").write_text(json.dumps(metrics))
-        (out / "visibility.json").write_text(json.dumps(visibility_breakdown(path, index, mini_dataroot, "v1.0-mini")))
+        path = write_result(tmp_path / name / "eval-mini_val" / RESULT_FILE,
+                            result_json(index, ground_truth_as_detections(index, select)))
+        score_result(path, index, mini_dataroot, "v1.0-mini", "mini_val")
     picture = tmp_path / "compare.png"
     res = CliRunner().invoke(cli, ["compare", str(tmp_path / "everything"), str(tmp_path / "visible-cars"),
                                    "--out", str(picture)])

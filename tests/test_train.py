@@ -146,3 +146,7 @@ def test_ablate_runs_rows_and_prints_table4(small_store: Path, mini_dataroot: Pa
     again = CliRunner().invoke(cli, args)  # finished rows are not trained again
     assert again.exit_code == 0 and again.output.count("row (") == 3
     assert not (tmp_path / "abl" / "a" / "checkpoint_epoch2.pt").exists()
+    # each row holds the evaluation folder `wysiwyg evaluate` writes, so compare reads the rows
+    res = CliRunner().invoke(cli, ["compare", *(str(tmp_path / "abl" / k) for k in "ak"),
+                                   "--out", str(tmp_path / "rows.png")])
+    assert res.exit_code == 0 and "| a |" in res.output and "| k |" in res.output, res.output
