@@ -18,9 +18,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from common import machine, table
+from wysiwyg.model.anchors import head_anchors
 from wysiwyg.model.dataset import Collate, StoreDataset
-from wysiwyg.model.network import head_anchors
-from wysiwyg.model.train import batch_loss, build_model
+from wysiwyg.model.run import build_model
+from wysiwyg.model.train import batch_loss
 from wysiwyg.pipeline.config import load_config
 from wysiwyg.pipeline.store import VisibilityStore
 

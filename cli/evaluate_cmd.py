@@ -9,7 +9,7 @@ import click
 
 @click.command()
 @click.option("--run", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True,
-              help="Training run folder (config.json, checkpoint_last.pt).")
+              help="Training run folder (config.json, checkpoint_last.pt); the run's config and sweeps are used.")
 @click.option("--store", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True,
               help="Visibility store of the split to evaluate (from `wysiwyg preprocess --split val`).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
@@ -23,33 +23,19 @@ def evaluate(run: Path, store: Path, out: Path | None, device: str, batch_size: 
 
     Example: wysiwyg evaluate --run runs/demo --store cache/v1.0-mini-mini_val-tiny.zarr
     """
-    from wysiwyg.model.evaluate import (
-        METRICS_FILE,
-        RESULT_FILE,
-        load_run,
-        metrics_table,
-        predict_store,
-        result_json,
-        score_result,
-        visibility_table,
-        write_result,
-    )
-    from wysiwyg.pipeline.store import StoreError, VisibilityStore
+    from wysiwyg.model.evaluate import evaluate_run
+    from wysiwyg.model.run import RunError
+    from wysiwyg.model.scoring import METRICS_FILE, metrics_table, visibility_table
+    from wysiwyg.pipeline.store import StoreError
 
     try:
-        vis = VisibilityStore.open(store)
-        cfg, model = load_run(run)
-        detections = predict_store(model, cfg, store, batch_size, device)
-    except (StoreError, FileNotFoundError) as err:
+        ev = evaluate_run(run, store, out, batch_size, device, curves)
+    except (StoreError, RunError) as err:
         raise click.ClickException(str(err)) from err
-    spec = vis.spec
-    out = Path(out or Path(run) / f"eval-{spec.split}")
-    path = write_result(out / RESULT_FILE, result_json(vis.index, detections))
-    metrics, breakdown = score_result(path, vis.index, Path(spec.dataroot), spec.version, spec.split, curves)
-    click.echo(metrics_table(metrics))
-    if breakdown is not None:
-        click.echo("\nper visibility level (paper Table 3):\n" + visibility_table(breakdown))
-    if "note" in metrics:
-        click.echo(f"note: {metrics['note']}")
-    click.echo(f"result JSON: {path}\nmetrics: {out / METRICS_FILE}"
-               + (f"\ncurves: {out / 'plots'}" if curves and "note" not in metrics else ""))
+    click.echo(metrics_table(ev.scores))
+    if ev.visibility is not None:
+        click.echo("\nper visibility level (paper Table 3):\n" + visibility_table(ev.visibility))
+    if not ev.scores.scored:
+        click.echo("note: no detections above the score threshold")
+    click.echo(f"result JSON: {ev.result}\nmetrics: {ev.folder / METRICS_FILE}"
+               + (f"\ncurves: {ev.folder / 'plots'}" if curves and ev.scores.scored else ""))

@@ -27,7 +27,8 @@ from wysiwyg.cli.common import config_option, dataroot_option, resolve_config
               help="Use the dask cluster at this scheduler address (tcp://host:8786) instead of a local one.")
 @click.option("--skip-bad", is_flag=True,
               help="Record samples with missing or truncated sweep files in the store and go on.")
-@click.option("--no-objects", is_flag=True, help="Do not build the object database (train split).")
+@click.option("--no-objects", is_flag=True,
+              help="Do not build the object database (train split); such a store trains only with --augment none.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing store instead of resuming it.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def preprocess(split: str, workers: int, dataroot: Path, version: str | None, config_name: str,
@@ -50,10 +51,6 @@ def preprocess(split: str, workers: int, dataroot: Path, version: str | None, co
         bars.append(tqdm(total=total, initial=total - todo, unit="sample", disable=quiet,
                          desc=f"preprocess {split}", smoothing=0.1))
 
-    def join_progress(samples):
-        bars[0].close()
-        return tqdm(samples, unit="sample", disable=quiet, desc="join object database")
-
     with contextlib.ExitStack() as stack:
         if workers == 0 and scheduler is None:
             executor = stage.execute_serial
@@ -73,7 +70,7 @@ def preprocess(split: str, workers: int, dataroot: Path, version: str | None, co
         try:
             summary = stage.preprocess(dataroot, split, cfg, store, version, executor, skip_bad, overwrite,
                                        objects=not no_objects, on_start=on_start,
-                                       on_result=lambda r: bars[0].update(1), join_progress=join_progress)
+                                       on_result=lambda r: bars[0].update(1))
         except (DatasetError, StoreError, stage.PreprocessError) as err:
             raise click.ClickException(str(err)) from err
         finally:
@@ -83,4 +80,4 @@ def preprocess(split: str, workers: int, dataroot: Path, version: str | None, co
                f"{summary.computed} computed now, {len(summary.skipped_bad)} bad, "
                f"{summary.nonfinite} non-finite points dropped) in {summary.seconds:.1f} s")
     if summary.objects:
-        click.echo(f"object database: {summary.objects} objects in {summary.store}/objects")
+        click.echo(f"object database: {summary.objects} objects in {summary.store}")

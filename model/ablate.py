@@ -12,10 +12,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from wysiwyg.model.evaluate import RESULT_FILE, predict_store, result_json, score_result, write_result
-from wysiwyg.model.train import TrainOptions, build_model, train
+from wysiwyg.model.evaluate import evaluate_run
+from wysiwyg.model.train import TrainOptions, train
 from wysiwyg.pipeline.config import Config
-from wysiwyg.pipeline.store import VisibilityStore
 
 
 @dataclass(frozen=True)
@@ -48,8 +47,6 @@ def run_ablation(cfg: Config, train_store: Path, val_store: Path, out: Path, row
                  batch_size: int, limit: int | None = None, on_row: Callable[[RowResult], None] | None = None
                  ) -> list[RowResult]:
     """Trains and evaluates every row into out/<key>; resumes rows already finished."""
-    val = VisibilityStore.open(val_store)
-    spec = val.spec
     results = []
     for row in rows:
         run = Path(out) / row.key
@@ -61,15 +58,9 @@ def run_ablation(cfg: Config, train_store: Path, val_store: Path, out: Path, row
                                           augment=dataclasses.replace(cfg.augment, mode=row.augment))
             sweeps = None if row.multi_frame else 0
             train(row_cfg, TrainOptions(train_store, run, epochs, batch_size, limit=limit, sweeps=sweeps, resume=True))
-            model = build_model(row_cfg)
-            import torch
-
-            model.load_state_dict(torch.load(run / "checkpoint_last.pt", weights_only=False)["model"])
-            # the evaluation folder `wysiwyg evaluate` would write, so `wysiwyg compare` reads the rows too
-            path = write_result(run / f"eval-{spec.split}" / RESULT_FILE,
-                                result_json(val.index, predict_store(model, row_cfg, val_store, sweeps=sweeps)))
-            metrics, _ = score_result(path, val.index, Path(spec.dataroot), spec.version, spec.split)
-            summary = {"mean_ap": metrics["mean_ap"], "nd_score": metrics["nd_score"]}
+            # the evaluation folder `wysiwyg evaluate` writes, so `wysiwyg compare` reads the rows too
+            scores = evaluate_run(run, val_store).scores
+            summary = {"mean_ap": scores.mean_ap, "nd_score": scores.nd_score}
             done.write_text(json.dumps(summary))
         result = RowResult(row, summary["mean_ap"], summary["nd_score"])
         results.append(result)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 from wysiwyg.model.boxes import BoxCoder, nearest_bev_iou
+from wysiwyg.pipeline.config import DetectorConfig, Grid
 
 IGNORE, NEGATIVE = -1, 0  # label sentinels; positives are 1 + class index within the head
 
@@ -132,3 +133,36 @@ def assign(anchors: Tensor, anchor_class: Tensor, classes: tuple[str, ...], gt_b
 def direction_bin(yaw_difference: Tensor) -> Tensor:
     """1 when the box faces away from the anchor's heading (the sin loss cannot tell), else 0."""
     return (torch.remainder(yaw_difference + math.pi / 2, 2 * math.pi) > math.pi).long()
+
+
+def small_head_window(grid: Grid, cfg: DetectorConfig) -> tuple[slice, slice, tuple[float, float], tuple[float, float]]:
+    """Rows, columns of block 1's map kept for the small head, and the x and y ranges they cover."""
+    ny, nx = grid.shape[1] // cfg.layer_strides[0], grid.shape[2] // cfg.layer_strides[0]
+    cell_x, cell_y = (grid.x_max - grid.x_min) / nx, (grid.y_max - grid.y_min) / ny
+    r = cfg.small_head_range
+    cols = slice(max(0, int(round((-r - grid.x_min) / cell_x))), min(nx, int(round((r - grid.x_min) / cell_x))))
+    rows = slice(max(0, int(round((-r - grid.y_min) / cell_y))), min(ny, int(round((r - grid.y_min) / cell_y))))
+    x_range = (grid.x_min + cols.start * cell_x, grid.x_min + cols.stop * cell_x)
+    y_range = (grid.y_min + rows.start * cell_y, grid.y_min + rows.stop * cell_y)
+    return rows, cols, x_range, y_range
+
+
+@dataclass(frozen=True)
+class HeadAnchors:
+    """Anchors of both heads, in the order of the heads' outputs."""
+
+    large: Tensor  # (A_large, 7)
+    large_class: Tensor  # (A_large,) index into LARGE_HEAD
+    small: Tensor
+    small_class: Tensor
+
+
+def head_anchors(grid: Grid, cfg: DetectorConfig) -> HeadAnchors:
+    """The anchors the network's heads predict for, from the grid and the strides alone."""
+    _, ny, nx = grid.shape
+    stride = cfg.layer_strides[0] / cfg.upsample_strides[0]  # every block is resampled to this stride
+    large, large_class = anchor_grid(LARGE_HEAD, (grid.x_min, grid.x_max), (grid.y_min, grid.y_max),
+                                     (int(round(ny / stride)), int(round(nx / stride))))
+    rows, cols, x_range, y_range = small_head_window(grid, cfg)
+    small, small_class = anchor_grid(SMALL_HEAD, x_range, y_range, (rows.stop - rows.start, cols.stop - cols.start))
+    return HeadAnchors(large, large_class, small, small_class)

@@ -14,7 +14,7 @@ from wysiwyg.model.boxes import nearest_bev_iou
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import AugmentConfig, Grid
-from wysiwyg.pipeline.objects import ObjectPart, points_in_box
+from wysiwyg.pipeline.objects import ObjectDatabase, points_in_box
 
 MODES = ("none", "naive", "culling", "drilling")
 # Both paths are exact; the online pass pays only on fine grids with one or two objects
@@ -45,8 +45,8 @@ class Pasted:
     keep_pasted: list[np.ndarray]  # per sweep: which pasted points survive
 
 
-def sample_objects(db: ObjectPart, existing: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator,
-                   exclude_sample: int | None = None) -> np.ndarray:
+def sample_objects(db: ObjectDatabase, existing: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator
+                   ) -> np.ndarray:
     """Indices of database objects to paste: up to max_per_class of each configured class, at their
     original pose, none overlapping (BEV) an existing box or each other."""
     chosen: list[int] = []
@@ -54,8 +54,6 @@ def sample_objects(db: ObjectPart, existing: np.ndarray, cfg: AugmentConfig, rng
     for name in cfg.classes:
         label = DETECTION_CLASSES.index(name)
         pool = np.flatnonzero((db.label == label) & (db.num_points >= cfg.min_points))
-        if exclude_sample is not None:
-            pool = pool[db.sample[pool] != exclude_sample]
         if pool.size == 0:
             continue
         for k in rng.permutation(pool)[: cfg.max_per_class * 3]:  # a few tries per slot
@@ -69,7 +67,7 @@ def sample_objects(db: ObjectPart, existing: np.ndarray, cfg: AugmentConfig, rng
     return np.asarray(chosen, dtype=np.int64)
 
 
-def split_pasted(scene: Scene, db: ObjectPart, chosen: np.ndarray, mode: str
+def split_pasted(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, mode: str
                  ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """Per sweep: the scene points naive mode drops (inside a pasted box, as SECOND), the pasted
     points (each to the sweep nearest its dt, keeping its dt) and their object numbers."""
@@ -88,7 +86,7 @@ def split_pasted(scene: Scene, db: ObjectPart, chosen: np.ndarray, mode: str
     return removed, [q_all[q_sweep == s] for s in range(len(dts))], [q_obj[q_sweep == s] for s in range(len(dts))]
 
 
-def paste(scene: Scene, db: ObjectPart, chosen: np.ndarray, grid: Grid, mode: str,
+def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode: str,
           cached: raycast.TemporalCounts | None = None) -> Pasted:
     """Pastes the chosen objects into every sweep and applies Alg. 1 to every sweep, each cast
     from its own origin: with ``cached`` (the scene's own counts, unclamped), at most

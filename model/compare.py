@@ -16,13 +16,15 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from wysiwyg.model.evaluate import (  # noqa: E402
+from wysiwyg.model.scoring import (  # noqa: E402
     METRICS_FILE,
     PAPER_COLUMNS,
     VISIBILITY_BINS,
     VISIBILITY_CLASSES,
     VISIBILITY_FILE,
     VISIBILITY_LEVELS,
+    Scores,
+    VisibilityBreakdown,
 )
 
 
@@ -31,8 +33,8 @@ class Evaluated:
     """One evaluation folder's numbers."""
 
     name: str
-    metrics: dict  # the devkit's metrics summary
-    visibility: dict | None  # the per-visibility breakdown, None where evaluate had nothing to score
+    metrics: Scores
+    visibility: VisibilityBreakdown | None  # None where evaluate had nothing to score
 
 
 def find_eval_folder(path: Path) -> Path:
@@ -54,14 +56,14 @@ def load_evaluated(path: Path, name: str | None = None) -> Evaluated:
     folder = find_eval_folder(path)
     visibility = folder / VISIBILITY_FILE
     run = folder.parent if folder.name.startswith("eval-") else folder
-    return Evaluated(name or run.name, json.loads((folder / METRICS_FILE).read_text()),
-                     json.loads(visibility.read_text()) if visibility.exists() else None)
+    return Evaluated(name or run.name, Scores.from_json(json.loads((folder / METRICS_FILE).read_text())),
+                     VisibilityBreakdown.from_json(json.loads(visibility.read_text())) if visibility.exists() else None)
 
 
 def _visibility_ap(run: Evaluated, name: str, level: str) -> float:
-    if run.visibility is None or name not in run.visibility["classes"]:
+    if run.visibility is None or name not in run.visibility.classes:
         return float("nan")
-    return run.visibility["classes"][name][level]["ap"]
+    return run.visibility.classes[name][level].ap
 
 
 def comparison_table(runs: list[Evaluated]) -> str:
@@ -71,11 +73,10 @@ def comparison_table(runs: list[Evaluated]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for run in runs:
         m = run.metrics
-        cells = [run.name, f"{100 * m['mean_ap']:.1f}", f"{100 * m['nd_score']:.1f}",
-                 f"{m['tp_errors']['orient_err']:.2f}"]
-        cells += [f"{100 * m['mean_dist_aps'][c]:.1f}" for c in PAPER_COLUMNS]
+        cells = [run.name, f"{100 * m.mean_ap:.1f}", f"{100 * m.nd_score:.1f}", f"{m.tp_errors['orient_err']:.2f}"]
+        cells += [f"{100 * m.class_ap[c]:.1f}" for c in PAPER_COLUMNS]
         lines.append("| " + " | ".join(cells) + " |")
-    classes = [c for c in VISIBILITY_CLASSES if any(r.visibility and c in r.visibility["classes"] for r in runs)]
+    classes = [c for c in VISIBILITY_CLASSES if any(r.visibility and c in r.visibility.classes for r in runs)]
     if classes:
         lines += ["", "| run | class | " + " | ".join(VISIBILITY_BINS) + " |",
                   "|---|---|" + "---|" * len(VISIBILITY_BINS)]
@@ -85,9 +86,9 @@ def comparison_table(runs: list[Evaluated]) -> str:
                 lines.append(f"| {run.name} | {name} | " + " | ".join(aps) + " |")
         first = next(r for r in runs if r.visibility)
         for name in classes:
-            shares = first.visibility["classes"][name]
+            shares = first.visibility.classes[name]
             lines.append(f"| share of the ground truth | {name} | "
-                         + " | ".join(f"{100 * shares[lv]['share']:.1f}%" for lv in VISIBILITY_LEVELS) + " |")
+                         + " | ".join(f"{100 * shares[lv].share:.1f}%" for lv in VISIBILITY_LEVELS) + " |")
     return "\n".join(lines)
 
 
@@ -98,8 +99,8 @@ def comparison_figure(runs: list[Evaluated], path: Path) -> Path:
     x = np.arange(len(PAPER_COLUMNS))
     for k, run in enumerate(runs):
         m = run.metrics
-        axes[0].bar(x + k * width, [m["mean_dist_aps"][c] for c in PAPER_COLUMNS], width,
-                    label=f"{run.name} (mAP {100 * m['mean_ap']:.1f}, NDS {100 * m['nd_score']:.1f})")
+        axes[0].bar(x + k * width, [m.class_ap[c] for c in PAPER_COLUMNS], width,
+                    label=f"{run.name} (mAP {100 * m.mean_ap:.1f}, NDS {100 * m.nd_score:.1f})")
     axes[0].set_xticks(x + width * (len(runs) - 1) / 2, PAPER_COLUMNS, rotation=30, ha="right")
     axes[0].set_ylabel("AP")
     axes[0].set_title("AP per class")

@@ -15,14 +15,14 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.data import Dataset
-from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, assign
+from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, HeadAnchors, assign
 from wysiwyg.model.augment import Scene, flip, paste, sample_objects
-from wysiwyg.model.network import HeadAnchors, Pillars, pillarize
+from wysiwyg.model.pillars import Pillars, pillarize
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Config
-from wysiwyg.pipeline.objects import ObjectPart, open_objects
+from wysiwyg.pipeline.objects import ObjectDatabase, ObjectDatabaseError, open_objects
 from wysiwyg.pipeline.raycast import TemporalCounts
-from wysiwyg.pipeline.store import StoreError, VisibilityStore
+from wysiwyg.pipeline.store import COMPLETE, StoreError, VisibilityStore
 from wysiwyg.pipeline.sweeps import load_sample_sweeps
 
 
@@ -45,7 +45,34 @@ class HeadTargets:
 
 
 @dataclass(frozen=True)
+class Inputs:
+    """What the network reads of a batch."""
+
+    tokens: list[str]
+    pillars: Pillars
+    visibility: torch.Tensor  # (B, Z, Y, X)
+
+    @property
+    def size(self) -> int:
+        return len(self.tokens)
+
+
+def collate_inputs(items: list[Item], cfg: Config, train: bool, seed: int = 0) -> Inputs:
+    """Items -> the network's inputs: pillars of all items' points, stacked visibility."""
+    det = cfg.detector
+    max_pillars = det.max_pillars_train if train else det.max_pillars_eval
+    points = np.concatenate([np.concatenate([np.full((len(it.points), 1), b, np.float32), it.points], 1)
+                             for b, it in enumerate(items)])
+    rng = np.random.default_rng([seed, len(points)])
+    pillars = pillarize(points, cfg.grid, det.max_points_per_pillar, max_pillars, rng)
+    visibility = torch.from_numpy(np.stack([it.visibility for it in items]))
+    return Inputs([it.token for it in items], pillars, visibility)
+
+
+@dataclass(frozen=True)
 class Batch:
+    """A training batch: the inputs and the targets of both heads."""
+
     tokens: list[str]
     pillars: Pillars
     visibility: torch.Tensor  # (B, Z, Y, X)
@@ -85,16 +112,16 @@ class StoreDataset(Dataset):
         self.mode = augment_mode or cfg.augment.mode
         # the online pass needs integer counts: a clamped store always takes the full recompute
         self.exact = exact or self.store.spec.logodds.clamp
-        self.db: ObjectPart | None = None
-        if train and self.mode != "none":
-            try:
-                self.db = open_objects(self.store.group)
-            except KeyError as err:
-                raise StoreError(f"{store_path} has no object database for --augment {self.mode}: preprocess "
-                                 "the train split, or pass --augment none") from err
         self.index = self.store.index
         self.status = self.store.status()
-        self.samples = np.flatnonzero(self.status == 1)[:limit]
+        self.samples = np.flatnonzero(self.status == COMPLETE)[:limit]
+        self.db: ObjectDatabase | None = None
+        if train and self.mode != "none":
+            try:
+                self.db = open_objects(self.store.group, self.index, np.flatnonzero(self.status == COMPLETE),
+                                       self.store.path, self.store.rebuild_command())
+            except ObjectDatabaseError as err:
+                raise StoreError(f"{err} (or train with --augment none)") from err
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -119,7 +146,7 @@ class StoreDataset(Dataset):
         scene = self.scene(i)
         single = self.n_sweeps == 0
         if self.db is not None:
-            chosen = sample_objects(self.db, scene.boxes, self.cfg.augment, rng, exclude_sample=None)
+            chosen = sample_objects(self.db, scene.boxes, self.cfg.augment, rng)
             cached = None
             if not self.exact:
                 if single:
@@ -152,7 +179,7 @@ def _probability(logodds: np.ndarray) -> np.ndarray:
 
 
 class Collate:
-    """Items -> a Batch: pillars, stacked visibility, and the targets of both heads."""
+    """Items -> a training Batch: the inputs and the targets of both heads."""
 
     def __init__(self, cfg: Config, anchors: HeadAnchors, train: bool, seed: int = 0) -> None:
         self.cfg, self.anchors, self.train, self.seed = cfg, anchors, train, seed
@@ -174,15 +201,9 @@ class Collate:
         return HeadTargets(torch.stack(labels), torch.stack(codes), torch.stack(direction))
 
     def __call__(self, items: list[Item]) -> Batch:
-        det = self.cfg.detector
-        max_pillars = det.max_pillars_train if self.train else det.max_pillars_eval
-        points = np.concatenate([np.concatenate([np.full((len(it.points), 1), b, np.float32), it.points], 1)
-                                 for b, it in enumerate(items)])
-        rng = np.random.default_rng([self.seed, len(points)])
-        pillars = pillarize(points, self.cfg.grid, det.max_points_per_pillar, max_pillars, rng)
-        visibility = torch.from_numpy(np.stack([it.visibility for it in items]))
+        inputs = collate_inputs(items, self.cfg, self.train, self.seed)
         a = self.anchors
-        return Batch([it.token for it in items], pillars, visibility,
+        return Batch(inputs.tokens, inputs.pillars, inputs.visibility,
                      self._head(items, a.large, a.large_class, LARGE_HEAD, self._large),
                      self._head(items, a.small, a.small_class, SMALL_HEAD, self._small),
                      [it.boxes for it in items], [it.labels for it in items])

@@ -23,76 +23,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor, nn
-from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchor_grid, anchors_per_cell
+from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchors_per_cell, small_head_window
 from wysiwyg.model.boxes import CODE_DIMS
+from wysiwyg.model.pillars import POINT_FEATURES, Pillars
 from wysiwyg.pipeline.config import DetectorConfig, Grid
 
 FUSIONS = ("early", "late", "none", "only")
-POINT_FEATURES = 8
-
-
-@dataclass(frozen=True)
-class Pillars:
-    """A batch of pillars: per-point features, validity, and where each pillar goes."""
-
-    features: Tensor  # (P, M, 8)
-    mask: Tensor  # (P, M) bool: real points
-    coords: Tensor  # (P, 3) long: batch, row (y), column (x)
-
-
-def pillarize(points: np.ndarray, grid: Grid, max_points: int, max_pillars: int,
-              rng: np.random.Generator) -> Pillars:
-    """Groups points (N, 5: batch, x, y, z, dt) into pillars of the grid's x-y cells.
-
-    Points outside the grid's x, y, z range are dropped; a pillar keeps a random max_points of
-    its points and a sample keeps a random max_pillars of its pillars (the resampling is seeded).
-    """
-    nz, ny, nx = grid.shape
-    inside = ((points[:, 1] >= grid.x_min) & (points[:, 1] < grid.x_max) & (points[:, 2] >= grid.y_min)
-              & (points[:, 2] < grid.y_max) & (points[:, 3] >= grid.z_min) & (points[:, 3] < grid.z_max))
-    pts = points[inside]
-    ix = np.clip(((pts[:, 1] - grid.x_min) / grid.voxel).astype(np.int64), 0, nx - 1)
-    iy = np.clip(((pts[:, 2] - grid.y_min) / grid.voxel).astype(np.int64), 0, ny - 1)
-    batch = pts[:, 0].astype(np.int64)
-    key = (batch * ny + iy) * nx + ix
-    shuffled = rng.permutation(len(key))  # a stable sort of shuffled points: random order within pillars
-    order = shuffled[np.argsort(key[shuffled], kind="stable")]
-    key, pts = key[order], pts[order]
-    uniq, start, inverse = np.unique(key, return_index=True, return_inverse=True)
-    # pillars kept: all, or a random max_pillars of each sample's
-    sample_of = uniq // (ny * nx)
-    keep = np.ones(len(uniq), bool)
-    for b in np.unique(sample_of):
-        mine = np.flatnonzero(sample_of == b)
-        if len(mine) > max_pillars:
-            keep[mine] = False
-            keep[rng.choice(mine, max_pillars, replace=False)] = True
-    row_of = np.cumsum(keep) - 1  # pillar -> row in the output
-    rank = np.arange(len(key)) - start[inverse]  # position of each point within its pillar
-    use = keep[inverse] & (rank < max_points)
-    p = int(keep.sum())
-    rows, slots, chunk = row_of[inverse[use]], rank[use], pts[use]
-    counts = np.bincount(rows, minlength=p).astype(np.float64)
-    sums = np.stack([np.bincount(rows, chunk[:, c], minlength=p) for c in (1, 2, 3)], 1)
-    mean = sums / np.maximum(counts, 1)[:, None]
-    k = uniq[keep]
-    cy, cx = (k // nx) % ny, k % nx
-    centre_x = grid.x_min + (cx + 0.5) * grid.voxel
-    centre_y = grid.y_min + (cy + 0.5) * grid.voxel
-    feats = np.zeros((p, max_points, POINT_FEATURES), np.float32)
-    mask = np.zeros((p, max_points), bool)
-    feats[rows, slots, 0] = np.hypot(chunk[:, 1], chunk[:, 2])
-    feats[rows, slots, 1] = chunk[:, 3]
-    feats[rows, slots, 2] = chunk[:, 4]
-    feats[rows, slots, 3:6] = chunk[:, 1:4] - mean[rows]
-    feats[rows, slots, 6] = chunk[:, 1] - centre_x[rows]
-    feats[rows, slots, 7] = chunk[:, 2] - centre_y[rows]
-    mask[rows, slots] = True
-    coords = np.stack([k // (ny * nx), cy, cx], 1).astype(np.int64)
-    return Pillars(torch.from_numpy(feats), torch.from_numpy(mask), torch.from_numpy(coords))
 
 
 class PillarFeatureNet(nn.Module):
@@ -226,7 +164,8 @@ class TwoStreamPointPillars(nn.Module):
         return rows, cols
 
     def forward(self, pillars: Pillars | None, visibility: Tensor | None, batch_size: int) -> DetectorOutput:
-        """pillars from :func:`pillarize`, visibility (B, Z, Y, X) float; either may be None if unused."""
+        """pillars from :func:`~wysiwyg.model.pillars.pillarize`, visibility (B, Z, Y, X) float; either
+        may be None if unused."""
         streams = []
         if self.pfn is not None:
             assert pillars is not None, "this fusion mode needs the points"
@@ -243,36 +182,3 @@ class TwoStreamPointPillars(nn.Module):
         rows, cols = self.small_crop()
         small = self.small_tower(first[:, :, rows, cols])
         return DetectorOutput(HeadOutput(*self.large_head(merged)), HeadOutput(*self.small_head(small)))
-
-
-def small_head_window(grid: Grid, cfg: DetectorConfig) -> tuple[slice, slice, tuple[float, float], tuple[float, float]]:
-    """Rows, columns of block 1's map kept for the small head, and the x and y ranges they cover."""
-    ny, nx = grid.shape[1] // cfg.layer_strides[0], grid.shape[2] // cfg.layer_strides[0]
-    cell_x, cell_y = (grid.x_max - grid.x_min) / nx, (grid.y_max - grid.y_min) / ny
-    r = cfg.small_head_range
-    cols = slice(max(0, int(round((-r - grid.x_min) / cell_x))), min(nx, int(round((r - grid.x_min) / cell_x))))
-    rows = slice(max(0, int(round((-r - grid.y_min) / cell_y))), min(ny, int(round((r - grid.y_min) / cell_y))))
-    x_range = (grid.x_min + cols.start * cell_x, grid.x_min + cols.stop * cell_x)
-    y_range = (grid.y_min + rows.start * cell_y, grid.y_min + rows.stop * cell_y)
-    return rows, cols, x_range, y_range
-
-
-@dataclass(frozen=True)
-class HeadAnchors:
-    """Anchors of both heads, in the order of the heads' outputs."""
-
-    large: Tensor  # (A_large, 7)
-    large_class: Tensor  # (A_large,) index into LARGE_HEAD
-    small: Tensor
-    small_class: Tensor
-
-
-def head_anchors(grid: Grid, cfg: DetectorConfig) -> HeadAnchors:
-    """The anchors the network's heads predict for, from the grid and the strides alone."""
-    _, ny, nx = grid.shape
-    stride = cfg.layer_strides[0] / cfg.upsample_strides[0]  # every block is resampled to this stride
-    large, large_class = anchor_grid(LARGE_HEAD, (grid.x_min, grid.x_max), (grid.y_min, grid.y_max),
-                                     (int(round(ny / stride)), int(round(nx / stride))))
-    rows, cols, x_range, y_range = small_head_window(grid, cfg)
-    small, small_class = anchor_grid(SMALL_HEAD, x_range, y_range, (rows.stop - rows.start, cols.stop - cols.start))
-    return HeadAnchors(large, large_class, small, small_class)

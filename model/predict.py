@@ -7,9 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD
+from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, HeadAnchors
 from wysiwyg.model.boxes import BoxCoder, nms
-from wysiwyg.model.network import DetectorOutput, HeadAnchors, HeadOutput
+from wysiwyg.model.network import DetectorOutput, HeadOutput
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 
 

@@ -5,10 +5,11 @@ Multi-GPU: launched by ``torchrun --nproc_per_node N`` (WORLD_SIZE > 1), each pr
 its share of every epoch (DistributedSampler) with DistributedDataParallel (NCCL on CUDA, gloo on
 the CPU), and only rank 0 writes the run folder. The batch size is per process.
 
-A run folder holds ``config.json`` (the config and options it was started with),
+The run folder (:mod:`wysiwyg.model.run`) holds ``config.json`` (what the run is trained with),
 ``metrics.jsonl`` (one line per step: epoch, step, lr, losses), ``checkpoint_last.pt`` (after every
 epoch and on interrupt) and ``checkpoint_epoch<N>.pt``. Resuming restores the model, optimizer,
-schedule position and the place in the epoch (the shuffle order is a function of the epoch).
+schedule position and the place in the epoch (the shuffle order is a function of the epoch), and
+refuses settings other than the run's own.
 """
 
 from __future__ import annotations
@@ -23,9 +24,20 @@ from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
+from wysiwyg.model.anchors import head_anchors
 from wysiwyg.model.dataset import Batch, Collate, StoreDataset
 from wysiwyg.model.losses import Losses, detection_loss
-from wysiwyg.model.network import TwoStreamPointPillars, head_anchors
+from wysiwyg.model.run import (
+    LAST_CHECKPOINT,
+    METRICS_LOG,
+    RunError,
+    RunSettings,
+    build_model,
+    load_checkpoint,
+    read_settings,
+    save_checkpoint,
+    write_settings,
+)
 from wysiwyg.pipeline.config import Config
 
 FINAL_LR = 3e-7
@@ -62,28 +74,13 @@ class StepLog:
     dir: float
 
 
-def build_model(cfg: Config) -> TwoStreamPointPillars:
-    return TwoStreamPointPillars(cfg.grid, cfg.detector)
-
-
 def batch_loss(model: torch.nn.Module, batch: Batch, device: torch.device) -> Losses:
-    out = model(_to(batch.pillars, device), batch.visibility.to(device), batch.size)
+    out = model(batch.pillars.to(device), batch.visibility.to(device), batch.size)
     large = detection_loss(out.large.cls, out.large.box, out.large.dir, batch.large.labels.to(device),
                            batch.large.codes.to(device), batch.large.direction.to(device))
     small = detection_loss(out.small.cls, out.small.box, out.small.dir, batch.small.labels.to(device),
                            batch.small.codes.to(device), batch.small.direction.to(device))
     return Losses(large.total + small.total, large.cls + small.cls, large.loc + small.loc, large.dir + small.dir)
-
-
-def _to(pillars, device: torch.device):
-    return dataclasses.replace(pillars, features=pillars.features.to(device), mask=pillars.mask.to(device),
-                               coords=pillars.coords.to(device))
-
-
-def _save(path: Path, state: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
 
 
 def _distributed(opts: TrainOptions) -> tuple[int, int, torch.device]:
@@ -110,6 +107,17 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
     torch.manual_seed(cfg.train.seed)
     dataset = StoreDataset(opts.store, cfg, train=True, sweeps=opts.sweeps, seed=cfg.train.seed, limit=opts.limit,
                            exact=opts.exact)
+    settings = RunSettings(cfg, dataset.n_sweeps, str(opts.store), opts.epochs, opts.batch_size, opts.exact,
+                           opts.limit)
+    last = out / LAST_CHECKPOINT
+    resuming = opts.resume and last.exists()
+    if resuming:
+        differ = read_settings(out).differences(settings)
+        if differ:
+            raise RunError(f"{out} was trained with other settings ({', '.join(differ)}); resume it with its own "
+                           f"(see {out / 'config.json'}), or pass another --out")
+    elif rank == 0:
+        write_settings(out, settings)
     anchors = head_anchors(cfg.grid, cfg.detector)
     collate = Collate(cfg, anchors, train=True, seed=cfg.train.seed)
     model = build_model(cfg).to(device)
@@ -125,16 +133,12 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
         div_factor=cfg.train.div_factor, final_div_factor=cfg.train.lr_max / cfg.train.div_factor / FINAL_LR,
         base_momentum=0.85, max_momentum=0.95, cycle_momentum=True)
     start_epoch, skip, global_step = 0, 0, 0
-    last = out / "checkpoint_last.pt"
-    if opts.resume and last.exists():
-        state = torch.load(last, map_location=device, weights_only=False)
+    if resuming:
+        state = load_checkpoint(last, device)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         schedule.load_state_dict(state["schedule"])
         start_epoch, skip, global_step = state["epoch"], state["batch_in_epoch"], state["global_step"]
-    elif rank == 0:
-        (out / "config.json").write_text(json.dumps({"config": cfg.as_dict(), "options": {
-            k: str(v) for k, v in dataclasses.asdict(opts).items()}}, indent=2))
     logs: list[StepLog] = []
 
     def checkpoint(epoch: int, batch_in_epoch: int) -> None:
@@ -143,14 +147,14 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
         state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
                  "epoch": epoch, "batch_in_epoch": batch_in_epoch, "global_step": global_step,
                  "config": cfg.as_dict()}
-        _save(last, state)
+        save_checkpoint(last, state)
         if batch_in_epoch == 0 and epoch > 0:
-            _save(out / f"checkpoint_epoch{epoch}.pt", state)
+            save_checkpoint(out / f"checkpoint_epoch{epoch}.pt", state)
             (out / f"checkpoint_epoch{epoch - KEEP_EPOCH_CHECKPOINTS}.pt").unlink(missing_ok=True)
 
     epoch, i = start_epoch, skip
     try:
-        with open(out / "metrics.jsonl" if rank == 0 else os.devnull, "a") as log:
+        with open(out / METRICS_LOG if rank == 0 else os.devnull, "a") as log:
             for epoch in range(start_epoch, opts.epochs):
                 dataset.set_epoch(epoch)
                 order = torch.Generator().manual_seed(cfg.train.seed * 1000 + epoch)

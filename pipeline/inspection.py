@@ -43,9 +43,10 @@ def slice_index(grid: Grid, z: float | None) -> int:
     nz = grid.shape[0]
     if z is None:
         z = 0.0 if grid.z_min <= 0.0 < grid.z_max else (grid.z_min + grid.z_max) / 2
-    if not grid.z_min <= z < grid.z_max:
+    k = int(grid.voxel_index(np.array([[0.0, 0.0, z]]))[0, 2])
+    if not 0 <= k < nz:
         raise ValueError(f"--z {z} m lies outside the grid's [{grid.z_min}, {grid.z_max}) m")
-    return min(nz - 1, int(np.floor((z - grid.z_min) / grid.voxel)))
+    return k
 
 
 def _box_outline(box: np.ndarray) -> np.ndarray:

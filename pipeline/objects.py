@@ -1,49 +1,51 @@
 """The object database: the points of each annotated object, for object augmentation.
 
-Per object with at least ``min_points`` points: the points of the keyframe and its sweeps that
-lie in its box, in the keyframe lidar frame with their time lag (x, y, z, intensity, dt). A
-moving object is cropped per sweep with that sweep's box (the keyframe box moved back along its
-velocity by dt); a static one from the merged cloud with the keyframe box (SPEC section 4).
+Per annotated box with at least one point: the points of the keyframe and its sweeps that lie in
+it, in the keyframe lidar frame with their time lag (x, y, z, intensity, dt). A moving object is
+cropped per sweep with that sweep's box (the keyframe box moved back along its velocity by dt);
+a static one from the merged cloud with the keyframe box (SPEC section 4).
 
-Stored in the visibility store under ``objects/``: ``points`` (P, 5) float32 flat, ``offsets``
-(K + 1,) so that object k is ``points[offsets[k]:offsets[k+1]]``, and per object ``box`` (K, 7),
-``velocity`` (K, 2), ``label`` (K,), ``num_points`` (K,), ``sample`` (K,) and ``token`` (K,).
-Workers write one part per sample under ``object_parts/<sample>``; the client joins them in
-sample order.
+It lives in the visibility store and is written by the same job that writes a sample's volumes,
+before the sample is marked complete, so there is nothing to join and nothing to lose on a
+rerun or a kill:
+
+- ``object_points`` int32 (N, M), one-sample chunks: per box of the sample (in the index's box
+  order, M the most boxes of any sample), how many of its points the database holds (0: none);
+- ``objects/<i>`` float32 (P_i, 5): sample i's objects' points, box after box in that order,
+  chunked by rows so that one object is read without the rest of its sample.
+
+An object is named by (sample, box number); its box, velocity, label and token are the index's.
+Reading the database (:class:`ObjectDatabase`) keeps that small index in memory and reads the
+points of the objects chosen for pasting on demand.
 """
 
 from __future__ import annotations
 
-import shutil
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass, fields
+import os
+from dataclasses import dataclass
+from pathlib import Path
 
 import numba as nb
 import numpy as np
 import zarr
-from wysiwyg.pipeline.nuscenes_index import Boxes
+from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex
 
 MOVING_SPEED = 0.5  # m/s: above it an object is cropped per sweep
+COUNTS_ARRAY = "object_points"
+POINTS_GROUP = "objects"
+ROWS_PER_CHUNK = 4096  # points per chunk of a sample's object points (80 KB)
+
+
+class ObjectDatabaseError(ValueError):
+    """A store whose object database cannot be used; the message says how to rebuild it."""
 
 
 @dataclass(frozen=True)
-class ObjectPart:
-    """The database objects of one sample (or, joined, of all samples)."""
+class SampleObjects:
+    """The database objects of one sample."""
 
-    points: np.ndarray  # (P, 5) float32: x, y, z, intensity, dt
-    offsets: np.ndarray  # (K + 1,) int64
-    box: np.ndarray  # (K, 7) float64
-    velocity: np.ndarray  # (K, 2) float64
-    label: np.ndarray  # (K,) int64
-    num_points: np.ndarray  # (K,) int64
-    sample: np.ndarray  # (K,) int64
-    token: np.ndarray  # (K,) str
-
-    def __len__(self) -> int:
-        return int(self.box.shape[0])
-
-    def object_points(self, k: int) -> np.ndarray:
-        return self.points[self.offsets[k]:self.offsets[k + 1]]
+    points: np.ndarray  # (P, 5) float32: x, y, z, intensity, dt; box after box
+    num_points: np.ndarray  # (B,) int32: per box of the sample, its points in ``points``
 
 
 def points_in_box(points: np.ndarray, box: np.ndarray, margin: float = 0.0) -> np.ndarray:
@@ -78,93 +80,98 @@ def _in_boxes(points, boxes):
     return out
 
 
-def extract_objects(sweeps: list[np.ndarray], boxes: Boxes, sample: int, min_points: int) -> ObjectPart:
-    """Crops the objects of one sample from its sweeps ((N, 5) each, keyframe frame, dt last)."""
+def extract_objects(sweeps: list[np.ndarray], boxes: Boxes) -> SampleObjects:
+    """Crops every box of one sample from its sweeps ((N, 5) each, keyframe frame, dt last)."""
     merged = np.concatenate(sweeps) if sweeps else np.zeros((0, 5), np.float32)
     velocity = np.nan_to_num(boxes.velocity)
-    candidates = np.flatnonzero(boxes.num_points >= min_points)
-    moving = candidates[np.hypot(velocity[candidates, 0], velocity[candidates, 1]) > MOVING_SPEED]
-    static = np.setdiff1d(candidates, moving)
-    found: dict[int, list[np.ndarray]] = {int(k): [] for k in candidates}
+    everyone = np.arange(len(boxes))
+    moving = everyone[np.hypot(velocity[:, 0], velocity[:, 1]) > MOVING_SPEED]
+    static = np.setdiff1d(everyone, moving)
+    found: list[list[np.ndarray]] = [[] for _ in everyone]
     if static.size:
         for k, mask in zip(static, _in_boxes(merged, boxes.box[static]), strict=True):
-            found[int(k)].append(merged[mask])
+            found[k].append(merged[mask])
     for pts in sweeps if moving.size else []:
         moved = boxes.box[moving].copy()
         moved[:, :2] -= velocity[moving] * (pts[0, 4] if len(pts) else 0.0)
         for k, mask in zip(moving, _in_boxes(pts, moved), strict=True):
-            found[int(k)].append(pts[mask])
-    chunks, offsets, keep = [], [0], []
-    for k in candidates:
-        inside = np.concatenate(found[int(k)]) if found[int(k)] else np.zeros((0, 5), np.float32)
-        if len(inside) < min_points:
-            continue
-        chunks.append(inside.astype(np.float32))
-        offsets.append(offsets[-1] + len(inside))
-        keep.append(int(k))
-    keep_idx = np.asarray(keep, dtype=np.int64)
-    return ObjectPart(
-        points=np.concatenate(chunks) if chunks else np.zeros((0, 5), np.float32),
-        offsets=np.asarray(offsets, np.int64), box=boxes.box[keep_idx].reshape(-1, 7),
-        velocity=boxes.velocity[keep_idx].reshape(-1, 2), label=boxes.label[keep_idx],
-        num_points=np.diff(np.asarray(offsets, np.int64)), sample=np.full(len(keep), sample, np.int64),
-        token=boxes.token[keep_idx].astype(str))
+            found[k].append(pts[mask])
+    chunks = [np.concatenate(f) if f else np.zeros((0, 5), np.float32) for f in found]
+    return SampleObjects(np.concatenate(chunks).astype(np.float32) if chunks else np.zeros((0, 5), np.float32),
+                         np.array([len(c) for c in chunks], np.int32))
 
 
-def _write(group: zarr.Group, part: ObjectPart) -> None:
-    for f in fields(ObjectPart):
-        data = np.asarray(getattr(part, f.name))
-        if data.dtype.kind in "UO":
-            arr = group.create_array(f.name, shape=data.shape, dtype=str, chunks=(max(1, data.shape[0]),),
-                                     overwrite=True)
-        else:
-            arr = group.create_array(f.name, shape=data.shape, dtype=data.dtype,
-                                     chunks=tuple(max(1, s) for s in data.shape), overwrite=True)
-        if data.size:
-            arr[...] = data.astype(object) if data.dtype.kind in "UO" else data
+def create_arrays(root: zarr.Group, n_samples: int, max_boxes: int) -> None:
+    """The database's arrays in a new store (empty: every sample's job fills its own row)."""
+    root.create_array(COUNTS_ARRAY, shape=(n_samples, max(1, max_boxes)), dtype="int32",
+                      chunks=(1, max(1, max_boxes)), fill_value=0)
+    root.create_group(POINTS_GROUP)
 
 
-def _read(group: zarr.Group) -> ObjectPart:
-    values = {f.name: group[f.name][...] for f in fields(ObjectPart)}
-    values["token"] = values["token"].astype(str)
-    return ObjectPart(**values)
+def write_sample(root: zarr.Group, i: int, part: SampleObjects) -> None:
+    """Worker side: sample i's objects (points first, then the counts that point at them)."""
+    if len(part.points):
+        arr = root[POINTS_GROUP].create_array(str(i), shape=part.points.shape, dtype="float32",
+                                              chunks=(ROWS_PER_CHUNK, 5), overwrite=True)
+        arr[...] = part.points
+    root[COUNTS_ARRAY][i, :len(part.num_points)] = part.num_points
 
 
-def write_part(root: zarr.Group, sample: int, part: ObjectPart) -> None:
-    """Worker side: one sample's objects under object_parts/<sample>."""
-    _write(root.require_group("object_parts").require_group(str(sample)), part)
+def missing_samples(root: zarr.Group, path: Path, samples: np.ndarray) -> np.ndarray:
+    """Of the given samples, those whose counts name points that are not in the store."""
+    if not len(samples):
+        return samples
+    present = set(os.listdir(Path(path) / POINTS_GROUP)) if (Path(path) / POINTS_GROUP).is_dir() else set()
+    has_points = root[COUNTS_ARRAY][...][samples].sum(axis=1) > 0
+    return np.asarray([i for i, h in zip(samples, has_points, strict=True) if h and str(i) not in present],
+                      dtype=np.int64)
 
 
-def join_parts(root: zarr.Group, samples: np.ndarray,
-               progress: Callable[[Iterable[int]], Iterable[int]] | None = None) -> int:
-    """Client side: joins the parts of the given samples, in order, into objects/; returns K.
+class ObjectDatabase:
+    """The objects of a store: their index in memory, their points read on demand.
 
-    ``progress`` wraps the samples as they are read (a progress bar: trainval has 28,000 parts).
+    Objects are numbered in (sample, box) order. ``box`` (K, 7), ``velocity`` (K, 2, NaN where
+    unknown), ``label`` (K,), ``num_points`` (K,), ``sample`` (K,), ``token`` (K,) str.
     """
-    group = root["object_parts"] if "object_parts" in root else None
-    parts = [_read(group[str(i)]) for i in (progress or iter)(samples) if group is not None and str(i) in group]
-    if not parts:
-        parts = [ObjectPart(np.zeros((0, 5), np.float32), np.zeros(1, np.int64), np.zeros((0, 7)),
-                            np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64),
-                            np.zeros(0, str))]
-    bases = np.cumsum([0] + [p.offsets[-1] for p in parts[:-1]])
-    joined = ObjectPart(
-        points=np.concatenate([p.points for p in parts]),
-        offsets=np.concatenate([[0]] + [p.offsets[1:] + b for p, b in zip(parts, bases, strict=True)]).astype(np.int64),
-        **{f: np.concatenate([getattr(p, f) for p in parts]) for f in
-           ("box", "velocity", "label", "num_points", "sample", "token")})
-    _write(root.require_group("objects"), joined)
-    return len(joined)
+
+    def __init__(self, root: zarr.Group, index: SampleIndex, samples: np.ndarray) -> None:
+        counts = root[COUNTS_ARRAY][...]
+        counts[np.setdiff1d(np.arange(len(counts)), samples)] = 0  # pending or bad samples hold nothing
+        sample, box_no = np.nonzero(counts > 0)  # row-major: sample order, then box order
+        self.sample = sample.astype(np.int64)
+        self.num_points = counts[sample, box_no].astype(np.int64)
+        # where each object starts within its sample's points
+        before = np.cumsum(counts, axis=1) - counts
+        self.start = before[sample, box_no].astype(np.int64)
+        rows = index.box_offsets[sample] + box_no
+        b = index.boxes_all
+        self.box, self.velocity, self.label, self.token = b.box[rows], b.velocity[rows], b.label[rows], b.token[rows]
+        self._points = root[POINTS_GROUP]
+
+    def __len__(self) -> int:
+        return int(self.sample.shape[0])
+
+    def object_points(self, k: int) -> np.ndarray:
+        """(n, 5) float32 points of object k (reads only the chunks that hold them)."""
+        a = int(self.start[k])
+        return self._points[str(int(self.sample[k]))][a:a + int(self.num_points[k])]
 
 
-def drop_parts(root: zarr.Group, path) -> None:
-    """Removes object_parts/ once joined (its files live under the store's folder)."""
-    if "object_parts" in root:
-        shutil.rmtree(path / "object_parts", ignore_errors=True)
+def open_objects(root: zarr.Group, index: SampleIndex, samples: np.ndarray, store_path: Path,
+                 rebuild: str) -> ObjectDatabase:
+    """The database of a store's complete ``samples``; refuses one that is missing or empty.
 
-
-def open_objects(root: zarr.Group) -> ObjectPart:
-    """The joined database of a store."""
-    if "objects" not in root:
-        raise KeyError("this store has no object database: preprocess the train split")
-    return _read(root["objects"])
+    ``rebuild`` is the command that rebuilds it, for the message.
+    """
+    if COUNTS_ARRAY not in root or not root.attrs.get("objects", False):
+        raise ObjectDatabaseError(f"{store_path} has no object database (it was preprocessed with --no-objects, "
+                                  f"or is not a train split); rebuild it with: {rebuild}")
+    lost = missing_samples(root, store_path, samples)
+    if len(lost):
+        raise ObjectDatabaseError(f"{store_path}: the object points of {len(lost)} samples are missing (first: "
+                                  f"objects/{lost[0]}); rerun the same command to rebuild them: {rebuild}")
+    db = ObjectDatabase(root, index, samples)
+    if len(db) == 0:
+        raise ObjectDatabaseError(f"{store_path}: the object database is empty over {len(samples)} samples; "
+                                  f"rebuild it with: {rebuild}")
+    return db

@@ -3,8 +3,10 @@
 Planning is pure (:func:`plan`: which samples still need work); execution is swappable
 (:func:`execute_serial` in-process, :func:`execute_dask` on a dask.distributed client). Each job
 reads its sweeps from the dataroot, runs the kernels and writes its own chunks to the store, so
-nothing large goes through the scheduler. A sample is marked complete after its volumes are
-written, so a run killed at any moment redoes exactly the incomplete samples.
+nothing large goes through the scheduler. On the train split the same job crops the sample's
+objects for the object database. A sample is marked complete after its volumes and objects are
+written, so a run killed at any moment redoes exactly the incomplete samples, and a rerun of a
+finished run writes nothing.
 """
 
 from __future__ import annotations
@@ -16,10 +18,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from wysiwyg.pipeline import objects as object_db
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import Config, Grid, LogOddsConfig, SweepConfig
 from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex, load_index
-from wysiwyg.pipeline.objects import drop_parts, extract_objects, join_parts, write_part
 from wysiwyg.pipeline.store import (
     BAD,
     COMPLETE,
@@ -58,7 +60,6 @@ class JobSettings:
     grid: Grid
     sweeps: SweepConfig
     logodds: LogOddsConfig
-    min_object_points: int
     threads: int = 1
 
 
@@ -73,10 +74,10 @@ class JobResult:
     seconds: float
 
 
-def plan(index: SampleIndex, status: np.ndarray, dataroot: Path, with_objects: bool) -> list[Job]:
-    """The samples whose status is not complete, as jobs."""
+def plan(index: SampleIndex, todo: np.ndarray, dataroot: Path, with_objects: bool) -> list[Job]:
+    """The samples of ``todo`` (indices), as jobs."""
     jobs = []
-    for i in np.flatnonzero(status != COMPLETE):
+    for i in todo:
         n = int(index.sweep_count[i])
         jobs.append(Job(int(i), str(index.token[i]), tuple(str(Path(dataroot) / p) for p in index.sweep_path[i, :n]),
                         index.sweep_transform[i, :n], index.sweep_dt[i, :n],
@@ -108,12 +109,9 @@ def run_job(job: Job, settings: JobSettings) -> JobResult:
         return JobResult(job.index, job.token, BAD, str(err), 0, 0, time.perf_counter() - start)
     inst, temporal = compute_volumes(sweeps, origins, settings.grid, settings.logodds, settings.threads)
     store = VisibilityStore.open(Path(settings.store), mode="r+")
-    n_objects = 0
-    if job.boxes is not None:
-        part = extract_objects(sweeps, job.boxes, job.index, settings.min_object_points)
-        write_part(store.group, job.index, part)
-        n_objects = len(part)
-    store.write_sample(job.index, inst, temporal, nonfinite)
+    part = object_db.extract_objects(sweeps, job.boxes) if job.boxes is not None else None
+    n_objects = int((part.num_points > 0).sum()) if part is not None else 0
+    store.write_sample(job.index, inst, temporal, nonfinite, part)
     return JobResult(job.index, job.token, COMPLETE, "", nonfinite, n_objects, time.perf_counter() - start)
 
 
@@ -179,20 +177,29 @@ def preprocess(dataroot: Path, split: str, cfg: Config, store_path: Path | None 
                executor: Callable[[list[Job], JobSettings], Iterable[JobResult]] = execute_serial,
                skip_bad: bool = False, overwrite: bool = False, objects: bool = True,
                on_start: Callable[[int, int], None] | None = None,
-               on_result: Callable[[JobResult], None] | None = None,
-               join_progress: Callable[[Iterable[int]], Iterable[int]] | None = None) -> PreprocessSummary:
-    """Index the split, plan the missing samples, run them, join the object database."""
+               on_result: Callable[[JobResult], None] | None = None) -> PreprocessSummary:
+    """Index the split, plan the missing samples, run them.
+
+    The samples to run are the incomplete ones, and complete ones whose object points were
+    removed from the store (so a damaged database is rebuilt, never trained on silently).
+    """
     start = time.perf_counter()
     dataroot = Path(dataroot).resolve()
     version, split_name, index = load_index(dataroot, version, split, cfg.sweeps.n_sweeps)
     store_path = Path(store_path or default_store_path(version, split_name, cfg.name))
-    spec = StoreSpec(cfg.grid, cfg.sweeps, cfg.logodds, str(dataroot), version, split_name)
-    store = open_or_create(store_path, spec, index, overwrite)
     with_objects = objects and split_name in TRAIN_SPLITS
-    jobs = plan(index, store.status(), dataroot, with_objects)
+    spec = StoreSpec(cfg.grid, cfg.sweeps, cfg.logodds, str(dataroot), version, split_name, with_objects,
+                     cfg.name)
+    store = open_or_create(store_path, spec, index, overwrite)
+    status = store.status()
+    todo = np.flatnonzero(status != COMPLETE)
+    if with_objects:
+        lost = object_db.missing_samples(store.group, store_path, np.flatnonzero(status == COMPLETE))
+        todo = np.union1d(todo, lost).astype(np.int64)
+    jobs = plan(index, todo, dataroot, with_objects)
     if on_start:
         on_start(len(index), len(jobs))
-    settings = JobSettings(str(store_path.resolve()), cfg.grid, cfg.sweeps, cfg.logodds, cfg.augment.min_points)
+    settings = JobSettings(str(store_path.resolve()), cfg.grid, cfg.sweeps, cfg.logodds)
     bad: dict[str, str] = {}
     for result in executor(jobs, settings):
         if result.status == BAD:
@@ -205,11 +212,9 @@ def preprocess(dataroot: Path, split: str, cfg: Config, store_path: Path | None 
             on_result(result)
     if bad:
         store.record_bad(bad)
-    status = store.status()
     n_objects = 0
-    if with_objects and (status != 0).all():
-        n_objects = join_parts(store.group, np.flatnonzero(status == COMPLETE), join_progress)
-        drop_parts(store.group, store_path)
+    if with_objects:
+        n_objects = int((store.group[object_db.COUNTS_ARRAY][...][store.status() == COMPLETE] > 0).sum())
     return PreprocessSummary(store_path, version, split_name, len(index), len(jobs),
                              dict(store.group.attrs.get("bad_samples", {})),
                              int(store.group["nonfinite"][...].sum()), n_objects, time.perf_counter() - start)

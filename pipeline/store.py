@@ -11,10 +11,12 @@ A store is a zarr v3 group (see data/README.md for the layout and a five-line re
 - ``status`` int8 (N,): 0 pending, 1 complete, -1 bad input (skipped); written last per sample;
 - ``nonfinite`` int32 (N,): non-finite points dropped per sample;
 - ``index/``: the per-sample records of :class:`~wysiwyg.pipeline.nuscenes_index.SampleIndex`;
-- ``objects/``: the object database (train split), see :mod:`wysiwyg.pipeline.objects`.
+- ``object_points`` and ``objects/``: the object database (train split, ``attrs["objects"]``),
+  written by each sample's job with its volumes, see :mod:`wysiwyg.pipeline.objects`.
 
 Volumes are chunked one sample per chunk and compressed with zstd. Every per-sample array has
-one-sample chunks, so that workers write their own samples without touching anyone else's.
+one-sample chunks, so that workers write their own samples without touching anyone else's; a
+sample's status is written last, so a sample is complete with all of its arrays or not at all.
 """
 
 from __future__ import annotations
@@ -27,13 +29,14 @@ from typing import Any
 
 import numpy as np
 import zarr
+from wysiwyg.pipeline import objects
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Grid, LogOddsConfig, SweepConfig
 from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex
 from wysiwyg.pipeline.raycast import TemporalCounts
 from zarr.codecs import ZstdCodec
 
-STORE_FORMAT = 1
+STORE_FORMAT = 2  # 2: the object database written per sample, no join
 PENDING, COMPLETE, BAD = 0, 1, -1
 _COMPRESSOR = ZstdCodec(level=3)
 _COUNT_BITS = 4  # hits and misses, one nibble each: at most 15 sweeps
@@ -53,6 +56,8 @@ class StoreSpec:
     dataroot: str
     version: str
     split: str
+    objects: bool = False  # holds the object database
+    config_name: str = ""  # the config it was made with (for messages; not compared)
 
     @property
     def temporal_encoding(self) -> str:
@@ -66,13 +71,16 @@ class StoreSpec:
             "dataroot": self.dataroot,
             "version": self.version,
             "split": self.split,
+            "objects": self.objects,
+            "config_name": self.config_name,
             "temporal_encoding": self.temporal_encoding,
         }
 
     @classmethod
     def from_attrs(cls, attrs: dict[str, Any]) -> StoreSpec:
         return cls(Grid(**attrs["grid"]), SweepConfig(**attrs["sweeps"]), LogOddsConfig(**attrs["logodds"]),
-                   attrs["dataroot"], attrs["version"], attrs["split"])
+                   attrs["dataroot"], attrs["version"], attrs["split"], bool(attrs.get("objects", False)),
+                   str(attrs.get("config_name", "")))
 
 
 def encode_counts(counts: TemporalCounts) -> np.ndarray:
@@ -141,6 +149,8 @@ class VisibilityStore:
                            compressors=_COMPRESSOR, fill_value=0)
         group.create_array("status", shape=(n,), dtype="int8", chunks=(1,), fill_value=PENDING)
         group.create_array("nonfinite", shape=(n,), dtype="int32", chunks=(1,), fill_value=0)
+        if spec.objects:
+            objects.create_arrays(group, n, int(np.diff(index.box_offsets).max(initial=0)))
         idx = group.create_group("index")
         for name in _INDEX_ARRAYS:
             _write_array(idx, name, getattr(index, name))
@@ -156,8 +166,10 @@ class VisibilityStore:
         if not (path / "zarr.json").exists():
             raise StoreError(f"no visibility store at {path}: run `wysiwyg preprocess` first (or pass --store)")
         group = zarr.open_group(str(path), mode=mode)
-        if group.attrs.get("wysiwyg_store_format") != STORE_FORMAT:
-            raise StoreError(f"{path} is not a wysiwyg store of format {STORE_FORMAT}; delete it and preprocess again")
+        found = group.attrs.get("wysiwyg_store_format")
+        if found != STORE_FORMAT:
+            raise StoreError(f"{path} is a store of format {found}, this version reads format {STORE_FORMAT}: "
+                             "preprocess again with --overwrite")
         return cls(path, group)
 
     @property
@@ -167,11 +179,18 @@ class VisibilityStore:
     def check_compatible(self, spec: StoreSpec) -> None:
         """Refuses a store made with another grid, sweeps, log-odds rule or dataset."""
         mine = self.spec
-        for field in ("grid", "sweeps", "logodds", "dataroot", "version", "split"):
+        for field in ("grid", "sweeps", "logodds", "dataroot", "version", "split", "objects"):
             if getattr(mine, field) != getattr(spec, field):
                 raise StoreError(
                     f"{self.path} was made with another {field} ({getattr(mine, field)}, asked for "
                     f"{getattr(spec, field)}); pass another --store, or --overwrite to replace it")
+
+    def rebuild_command(self) -> str:
+        """The command that makes this store again from its dataset."""
+        spec = self.spec
+        config = f" --config {spec.config_name}" if spec.config_name else ""
+        return (f"wysiwyg preprocess --split {spec.split} --dataroot {spec.dataroot}{config} "
+                f"--store {self.path} --overwrite")
 
     @property
     def index(self) -> SampleIndex:
@@ -191,8 +210,13 @@ class VisibilityStore:
     def status(self) -> np.ndarray:
         return self.group["status"][...]
 
-    def write_sample(self, i: int, instantaneous: np.ndarray, temporal: np.ndarray, nonfinite: int) -> None:
-        """Writes one sample's volumes, then marks it complete (so a killed write is redone)."""
+    def write_sample(self, i: int, instantaneous: np.ndarray, temporal: np.ndarray, nonfinite: int,
+                     sample_objects: objects.SampleObjects | None = None) -> None:
+        """Writes one sample's volumes (and objects), then marks it complete (so a killed write is redone)."""
+        if self.spec.objects:
+            if sample_objects is None:
+                raise StoreError(f"{self.path} holds an object database: sample {i} needs its objects")
+            objects.write_sample(self.group, i, sample_objects)
         self.group["instantaneous"][i] = instantaneous
         self.group["temporal"][i] = temporal
         self.group["nonfinite"][i] = nonfinite

@@ -6,8 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from wysiwyg.model.evaluate import attribute_for, official_metrics, result_json, write_result
 from wysiwyg.model.predict import Detections
+from wysiwyg.model.scoring import official_metrics
+from wysiwyg.model.submission import attribute_for, result_json, write_result
 from wysiwyg.pipeline.config import load_config
 from wysiwyg.pipeline.preprocess import preprocess
 from wysiwyg.pipeline.store import VisibilityStore
@@ -52,9 +53,9 @@ def test_ground_truth_through_the_prediction_path_scores_map_one(val_index, mini
     boxes, meta = load_prediction(str(path), 500, DetectionBox, verbose=False)
     assert meta["use_lidar"] and set(boxes.sample_tokens) == set(index.token.tolist())
     metrics = official_metrics(path, mini_dataroot, "v1.0-mini", "mini_val", tmp_path / "eval")
-    assert metrics["mean_ap"] == pytest.approx(1.0)
-    assert metrics["nd_score"] > 0.95  # attributes come from the rule, not from the annotations
-    errors = metrics["tp_errors"]
+    assert metrics.mean_ap == pytest.approx(1.0)
+    assert metrics.nd_score > 0.95  # attributes come from the rule, not from the annotations
+    errors = metrics.tp_errors
     assert errors["trans_err"] < 1e-3 and errors["scale_err"] < 1e-3 and errors["orient_err"] < 1e-3
     assert errors["vel_err"] < 1e-3
 
@@ -62,19 +63,19 @@ def test_ground_truth_through_the_prediction_path_scores_map_one(val_index, mini
 def test_visibility_breakdown_by_hand(val_index, mini_dataroot: Path, tmp_path: Path) -> None:
     """Predicting exactly the level-4 cars: AP 1 at level 4, and level 1-3 cars that were not
     predicted give AP 0 there while the level-4 predictions are set aside, not counted as FPs."""
-    from wysiwyg.model.evaluate import visibility_breakdown, visibility_table
+    from wysiwyg.model.scoring import visibility_breakdown, visibility_table
 
     index = val_index
     # cars, fully visible
     detections = ground_truth_as_detections(index, lambda b: (b.num_points > 0) & (b.label == 0) & (b.visibility == 4))
     path = write_result(tmp_path / "r.json", result_json(index, detections))
     out = visibility_breakdown(path, index, mini_dataroot, "v1.0-mini")
-    car = out["classes"]["car"]
-    assert car["4"]["ap"] == pytest.approx(1.0)
+    car = out.classes["car"]
+    assert car["4"].ap == pytest.approx(1.0)
     for level in ("1", "2", "3"):
-        if car[level]["gt"]:
-            assert car[level]["ap"] == pytest.approx(0.0)
-    assert sum(car[lv]["share"] for lv in car) == pytest.approx(1.0)
+        if car[level].gt:
+            assert car[level].ap == pytest.approx(0.0)
+    assert sum(car[lv].share for lv in car) == pytest.approx(1.0)
     assert "car AP" in visibility_table(out)
 
 
@@ -83,7 +84,7 @@ def test_compare_puts_evaluations_side_by_side(val_index, mini_dataroot: Path, t
     the fully visible cars; compare prints both rows and draws the picture."""
     from click.testing import CliRunner
     from wysiwyg.cli.main import cli
-    from wysiwyg.model.evaluate import RESULT_FILE, score_result
+    from wysiwyg.model.scoring import RESULT_FILE, score_result
 
     index = val_index
     cases = {"everything": lambda b: b.num_points > 0,

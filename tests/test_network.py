@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchor_grid
-from wysiwyg.model.network import FUSIONS, TwoStreamPointPillars, head_anchors, pillarize, scatter
+from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchor_grid, head_anchors
+from wysiwyg.model.network import FUSIONS, TwoStreamPointPillars, scatter
+from wysiwyg.model.pillars import pillarize
 from wysiwyg.pipeline.config import load_config
 
 TINY = load_config("tiny")

@@ -17,11 +17,11 @@ from click.testing import CliRunner
 from wysiwyg.cli.main import cli
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import LogOddsConfig, load_config
-from wysiwyg.pipeline.objects import open_objects, points_in_box
+from wysiwyg.pipeline.objects import ObjectDatabaseError, open_objects, points_in_box
 from wysiwyg.pipeline.preprocess import compute_volumes, preprocess
 from wysiwyg.pipeline.simulate.writer import simulate_dataset
 from wysiwyg.pipeline.store import BAD, COMPLETE, StoreError, VisibilityStore
-from wysiwyg.pipeline.sweeps import load_sample_sweeps
+from wysiwyg.pipeline.sweeps import drop_near_sensor, load_sample_sweeps, load_sweep
 
 TINY = load_config("tiny")
 
@@ -77,17 +77,22 @@ def test_store_round_trips_the_kernels_output(train_store: Path) -> None:
         np.testing.assert_array_equal(store.known(i), counts.known)
 
 
-def test_readable_with_zarr_alone(train_store: Path) -> None:
-    """The five-line example of data/README.md."""
+def test_readable_with_zarr_alone(train_store: Path, mini_nusc) -> None:
+    """The five-line example of data/README.md, looking up a token taken from the devkit."""
+    scene = next(s for s in mini_nusc.scene if s["name"] == VisibilityStore.open(train_store).index.scene[-1])
+    token = mini_nusc.get("sample", scene["first_sample_token"])["next"]  # the scene's second keyframe
     root = zarr.open_group(str(train_store), mode="r")
-    i = list(root["index/token"][:]).index(str(root["index/token"][3]))
+    i = list(root["index/token"][:]).index(token)
     inst = root["instantaneous"][i]
     t = root["temporal"][i]
     hits, misses = t >> 4, t & 15
     logodds = hits * root.attrs["logodds"]["hit"] + misses * root.attrs["logodds"]["miss"]
+    # the volume of that sample's own keyframe file, read through the devkit
+    lidar = mini_nusc.get("sample_data", mini_nusc.get("sample", token)["data"]["LIDAR_TOP"])
+    points = drop_near_sensor(load_sweep(Path(mini_nusc.dataroot) / lidar["filename"]), 1.0)
+    np.testing.assert_array_equal(inst, raycast.instantaneous_visibility(points, np.zeros(3), TINY.grid))
     store = VisibilityStore.open(train_store)
-    np.testing.assert_array_equal(inst, store.instantaneous(3))
-    np.testing.assert_allclose(logodds, store.logodds(3), atol=1e-5)
+    np.testing.assert_allclose(logodds, store.logodds(i), atol=1e-5)
 
 
 def test_clamped_store_is_within_its_stated_bound(mini_dataroot: Path, tmp_path: Path) -> None:
@@ -113,9 +118,59 @@ def test_same_inputs_give_identical_arrays(train_store: Path, mini_dataroot: Pat
 
 def _assert_same_store(a: Path, b: Path) -> None:
     ga, gb = zarr.open_group(str(a), mode="r"), zarr.open_group(str(b), mode="r")
-    for name in ("instantaneous", "temporal", "status", "nonfinite", "index/token", "index/box",
-                 "objects/points", "objects/offsets", "objects/box", "objects/label"):
+    for name in ("instantaneous", "temporal", "status", "nonfinite", "index/token", "index/box", "object_points"):
         np.testing.assert_array_equal(ga[name][...], gb[name][...], err_msg=name)
+    assert sorted(ga["objects"].array_keys()) == sorted(gb["objects"].array_keys())
+    for name in ga["objects"].array_keys():
+        np.testing.assert_array_equal(ga["objects"][name][...], gb["objects"][name][...], err_msg=name)
+
+
+def _checksums(path: Path) -> dict[str, str]:
+    import hashlib
+
+    return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def test_a_rerun_of_a_finished_store_changes_no_byte(train_store: Path, mini_dataroot: Path, tmp_path: Path) -> None:
+    path = tmp_path / "rerun.zarr"
+    shutil.copytree(train_store, path)
+    before = _checksums(path)
+    res = CliRunner().invoke(cli, ["preprocess", "--split", "train", "--workers", "0", "--dataroot",
+                                   str(mini_dataroot), "--config", "tiny", "--store", str(path), "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert "32 of 32 samples already in the store" in res.output and " 0 computed now" in res.output
+    assert _checksums(path) == before
+    store = VisibilityStore.open(path)
+    db = open_objects(store.group, store.index, np.arange(32), path, "x")
+    assert len(db) > 100 and f"object database: {len(db)} objects" in res.output
+
+
+def test_lost_object_points_are_refused_then_rebuilt(train_store: Path, mini_dataroot: Path, tmp_path: Path) -> None:
+    path = tmp_path / "damaged.zarr"
+    shutil.copytree(train_store, path)
+    store = VisibilityStore.open(path)
+    victim = int(np.flatnonzero(store.group["object_points"][...].sum(axis=1) > 0)[7])
+    shutil.rmtree(path / "objects" / str(victim))
+    with pytest.raises(ObjectDatabaseError, match=f"objects/{victim}.*wysiwyg preprocess --split mini_train"):
+        open_objects(store.group, store.index, np.arange(32), path, store.rebuild_command())
+    summary = preprocess(mini_dataroot, "train", TINY, store_path=path)
+    assert summary.computed == 1
+    _assert_same_store(train_store, path)
+
+
+def test_a_store_without_objects_is_refused_for_pasting(mini_dataroot: Path, tmp_path: Path) -> None:
+    from wysiwyg.model.dataset import StoreDataset
+
+    path = tmp_path / "no-objects.zarr"
+    summary = preprocess(mini_dataroot, "train", TINY, store_path=path, objects=False)
+    assert summary.objects == 0
+    with pytest.raises(StoreError, match="--no-objects.*wysiwyg preprocess --split mini_train .*--overwrite"):
+        StoreDataset(path, TINY, train=True, augment_mode="drilling")
+    assert len(StoreDataset(path, TINY, train=True, augment_mode="none")) == 32
+    # and resuming it asking for objects is refused, not half-built
+    with pytest.raises(StoreError, match="objects.*--overwrite"):
+        preprocess(mini_dataroot, "train", TINY, store_path=path)
 
 
 def _cli(*args: str) -> list[str]:
@@ -209,20 +264,26 @@ def test_external_scheduler(mini_dataroot: Path, tmp_path: Path) -> None:
 
 def test_object_database(train_store: Path) -> None:
     store = VisibilityStore.open(train_store)
-    db = open_objects(store.group)
+    db = open_objects(store.group, store.index, np.arange(32), train_store, "x")
     assert len(db) > 100
-    assert (db.num_points >= TINY.augment.min_points).all()
+    assert (db.num_points >= 1).all()
     assert set(np.unique(db.label)) >= {0, 5}  # cars and pedestrians at least
+    index = store.index
     multi_sweep = 0
     for k in range(0, len(db), 37):
+        i = int(db.sample[k])
+        row = int(np.flatnonzero(index.boxes(i).token == db.token[k])[0])
+        np.testing.assert_array_equal(db.box[k], index.boxes(i).box[row])  # the index's own box
         pts = db.object_points(k)
         assert len(pts) == db.num_points[k]
         moving = np.hypot(*np.nan_to_num(db.velocity[k])) > 0.5
         if not moving:
-            assert points_in_box(pts, db.box[k], margin=1e-4).all()
+            # exactly the points of the sample's sweeps inside its box
+            sweeps, _, _ = _sample_inputs(store, i)
+            merged = np.concatenate(sweeps)
+            np.testing.assert_array_equal(pts, merged[points_in_box(merged, db.box[k])].astype(np.float32))
         multi_sweep += len(np.unique(pts[:, 4])) > 1
     assert multi_sweep > 0
-    assert "object_parts" not in store.group  # the parts were joined
 
 
 def test_inspect_writes_pictures_and_refuses_bad_tokens(train_store: Path, tmp_path: Path) -> None:

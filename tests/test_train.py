@@ -12,10 +12,11 @@ import pytest
 import torch
 from click.testing import CliRunner
 from wysiwyg.cli.main import cli
+from wysiwyg.model.anchors import head_anchors
 from wysiwyg.model.dataset import Collate, StoreDataset
-from wysiwyg.model.network import head_anchors
 from wysiwyg.model.predict import decode
-from wysiwyg.model.train import FINAL_LR, TrainOptions, build_model, train
+from wysiwyg.model.run import build_model, load_checkpoint
+from wysiwyg.model.train import FINAL_LR, TrainOptions, train
 from wysiwyg.pipeline.config import Grid, load_config
 from wysiwyg.pipeline.preprocess import preprocess
 from wysiwyg.pipeline.store import StoreError
@@ -39,7 +40,7 @@ def test_overfits_two_samples(small_store: Path, tmp_path: Path) -> None:
     first, last = np.mean([s.loss for s in logs[:3]]), np.mean([s.loss for s in logs[-3:]])
     assert last < 0.05 * first, (first, last)
     model = build_model(SMALL)
-    model.load_state_dict(torch.load(tmp_path / "run" / "checkpoint_last.pt", weights_only=False)["model"])
+    model.load_state_dict(load_checkpoint(tmp_path / "run" / "checkpoint_last.pt")["model"])
     # batch statistics: 120 steps are too few for BatchNorm's slow running averages (momentum 0.01)
     model.train()
     dataset = StoreDataset(small_store, SMALL, train=False, limit=2)
