@@ -157,6 +157,9 @@ class TwoStreamPointPillars(nn.Module):
                                            for i in range(3)])
         self.large_head = Head(merged, anchors_per_cell(LARGE_HEAD)[0].shape[0])
         self.small_head = Head(cfg.small_head_channels, anchors_per_cell(SMALL_HEAD)[0].shape[0])
+        for m in self.modules():
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                m.momentum = cfg.norm_momentum
 
     def small_crop(self) -> tuple[slice, slice]:
         """Rows and columns of block 1's map kept for the small head (the central +-range)."""

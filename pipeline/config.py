@@ -134,7 +134,7 @@ class DetectorConfig:
     small_head_channels: int = 64
     small_head_range: float = 40.0
     fusion: str = "early"  # early | late | none | only
-    visibility_input: str = "temporal"  # temporal (sigmoid log-odds) | instantaneous
+    norm_momentum: float = 0.01  # BatchNorm's running-statistics momentum (the release's 0.01)
 
 
 @dataclass(frozen=True)

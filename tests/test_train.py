@@ -14,7 +14,7 @@ from click.testing import CliRunner
 from wysiwyg.cli.main import cli
 from wysiwyg.model.anchors import head_anchors
 from wysiwyg.model.dataset import Collate, StoreDataset
-from wysiwyg.model.predict import decode
+from wysiwyg.model.predict import DecodeSettings, decode
 from wysiwyg.model.run import build_model, load_checkpoint
 from wysiwyg.model.train import FINAL_LR, TrainOptions, train
 from wysiwyg.pipeline.config import Grid, load_config
@@ -24,7 +24,8 @@ from wysiwyg.pipeline.store import StoreError
 TINY = load_config("tiny")
 SMALL = dataclasses.replace(
     TINY, name="small", grid=Grid(x_min=-16, x_max=16, y_min=-16, y_max=16, z_min=-5, z_max=3, voxel=0.5),
-    detector=dataclasses.replace(TINY.detector, small_head_range=16.0),
+    # BatchNorm statistics that settle within the overfit test's 120 steps (0.9^120 of the initial ones left)
+    detector=dataclasses.replace(TINY.detector, small_head_range=16.0, norm_momentum=0.1),
     augment=dataclasses.replace(TINY.augment, mode="none", flip_x=False, flip_y=False))
 
 
@@ -41,8 +42,7 @@ def test_overfits_two_samples(small_store: Path, tmp_path: Path) -> None:
     assert last < 0.05 * first, (first, last)
     model = build_model(SMALL)
     model.load_state_dict(load_checkpoint(tmp_path / "run" / "checkpoint_last.pt")["model"])
-    # batch statistics: 120 steps are too few for BatchNorm's slow running averages (momentum 0.01)
-    model.train()
+    model.eval()  # as inference runs: BatchNorm with its running statistics
     dataset = StoreDataset(small_store, SMALL, train=False, limit=2)
     anchors = head_anchors(SMALL.grid, SMALL.detector)
     batch = Collate(SMALL, anchors, train=False)([dataset[0], dataset[1]])
@@ -151,3 +151,72 @@ def test_ablate_runs_rows_and_prints_table4(small_store: Path, mini_dataroot: Pa
     res = CliRunner().invoke(cli, ["compare", *(str(tmp_path / "abl" / k) for k in "ak"),
                                    "--out", str(tmp_path / "rows.png")])
     assert res.exit_code == 0 and "| a |" in res.output and "| k |" in res.output, res.output
+
+
+@pytest.fixture(scope="module")
+def single_frame_run(small_store: Path, tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("runs") / "single"
+    train(SMALL, TrainOptions(small_store, run, epochs=1, batch_size=2, limit=2, sweeps=0))
+    return run
+
+
+EVERY_SCORE = DecodeSettings(score_threshold=0.0)  # an untrained model scores under the default threshold
+
+
+def _detections(model, dataset, anchors):
+    from wysiwyg.model.dataset import collate_inputs
+
+    inputs = collate_inputs([dataset[0], dataset[1]], SMALL, train=False)
+    with torch.no_grad():
+        return decode(model.eval()(inputs.pillars, inputs.visibility, 2), anchors, EVERY_SCORE)
+
+
+def test_evaluation_reads_the_runs_sweeps(single_frame_run: Path, small_store: Path) -> None:
+    """A single-frame run (paper Table 4 rows f, g) is predicted on single-frame inputs."""
+    from wysiwyg.model.inference import predict_store
+    from wysiwyg.model.run import load_run
+
+    run = load_run(single_frame_run)
+    assert run.settings.sweeps == 0 and run.settings.fusion == "early" and run.settings.config.name == "small"
+    predicted = predict_store(run, small_store, settings=EVERY_SCORE)
+    anchors = head_anchors(SMALL.grid, SMALL.detector)
+    model = run.model()
+    single = _detections(model, StoreDataset(small_store, SMALL, train=False, sweeps=0), anchors)
+    multi = _detections(model, StoreDataset(small_store, SMALL, train=False), anchors)
+    tokens = StoreDataset(small_store, SMALL, train=False).index.token
+    for b in range(2):
+        assert len(single[b].scores) > 100
+        np.testing.assert_array_equal(predicted[str(tokens[b])].scores, single[b].scores)
+        assert not np.array_equal(multi[b].scores, single[b].scores)
+
+
+def test_a_folder_that_is_not_a_run_is_refused(small_store: Path, tmp_path: Path) -> None:
+    res = CliRunner().invoke(cli, ["evaluate", "--run", str(tmp_path), "--store", str(small_store)])
+    assert res.exit_code == 1
+    assert "is not a training run" in res.output and "config.json" in res.output
+    assert "checkpoint_last.pt" in res.output and "wysiwyg train" in res.output
+
+
+def test_a_checkpoint_carrying_pickled_objects_is_refused(single_frame_run: Path, small_store: Path,
+                                                          tmp_path: Path) -> None:
+    import shutil
+    from fractions import Fraction
+
+    run = tmp_path / "tampered"
+    shutil.copytree(single_frame_run, run)
+    state = load_checkpoint(run / "checkpoint_last.pt")
+    torch.save({**state, "payload": Fraction(1, 3)}, run / "checkpoint_last.pt")  # any non-tensor object
+    res = CliRunner().invoke(cli, ["evaluate", "--run", str(run), "--store", str(small_store), "--no-curves"])
+    assert res.exit_code == 1 and "pickled Python objects" in res.output and "could run code" in res.output
+
+
+def test_resume_refuses_other_settings(single_frame_run: Path, small_store: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from wysiwyg.model.run import RunError
+
+    run = tmp_path / "run"
+    shutil.copytree(single_frame_run, run)
+    other = dataclasses.replace(SMALL, detector=dataclasses.replace(SMALL.detector, fusion="none"))
+    with pytest.raises(RunError, match=r"config \[detector\].*sweeps"):
+        train(other, TrainOptions(small_store, run, epochs=1, batch_size=2, limit=2, resume=True))
