@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import os
 from pathlib import Path
 
@@ -20,10 +21,25 @@ def shared_file(name: str) -> Path:
     """A file of ../shared/data/real; skips when shared/ is absent, except on CI where it fails."""
     path = SHARED / "data" / "real" / name
     if not path.exists():
-        if os.environ.get("CI", "").lower() == "true":
+        if on_ci():
             pytest.fail(f"{path} is missing: CI must provide ../shared (set WYSIWYG_SHARED to move it)")
         pytest.skip(f"{path} not present (../shared is not part of the repository)")
     return path
+
+
+def on_ci() -> bool:
+    return os.environ.get("CI", "").lower() == "true"
+
+
+def required_module(name: str):
+    """Imports a test dependency; skips the module without it, except on CI where it fails."""
+    try:
+        return importlib.import_module(name)
+    except ImportError as err:
+        if on_ci():
+            pytest.fail(f"{name} is not installed: CI installs the test extras (pip install -e '.[test]')",
+                        pytrace=False)
+        pytest.skip(f"{name} is not installed ({err})", allow_module_level=True)
 
 
 @pytest.fixture(scope="session")

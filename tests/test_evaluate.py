@@ -108,3 +108,39 @@ def test_compare_puts_evaluations_side_by_side(val_index, mini_dataroot: Path, t
     (tmp_path / "not-evaluated").mkdir()
     res = CliRunner().invoke(cli, ["compare", str(tmp_path / "not-evaluated")])
     assert res.exit_code != 0 and "wysiwyg evaluate --run" in res.output
+
+
+def test_predictions_of_other_levels_are_set_aside(val_index, mini_dataroot: Path, tmp_path: Path) -> None:
+    """Every car predicted, those of the other levels scored higher: counted as false positives
+    they would come first and pull each level's AP under 1; set aside, each level scores 1."""
+    from wysiwyg.model.scoring import visibility_breakdown
+
+    index = val_index
+    for level in (1, 4):
+        detections = {}
+        for i, token in enumerate(index.token):
+            b = index.boxes(i)
+            keep = (b.num_points > 0) & (b.label == 0)
+            boxes = np.concatenate([b.box, np.nan_to_num(b.velocity)], 1)[keep]
+            scores = np.where(b.visibility[keep] == level, 0.5, 0.9)
+            detections[str(token)] = Detections(boxes, scores, b.label[keep])
+        path = write_result(tmp_path / f"level{level}.json", result_json(index, detections))
+        out = visibility_breakdown(path, index, mini_dataroot, "v1.0-mini")
+        car = out.classes["car"][str(level)]
+        assert car.gt > 0 and car.ap == pytest.approx(1.0), (level, car)
+
+
+def test_set_aside_by_hand() -> None:
+    from types import SimpleNamespace
+
+    from wysiwyg.model.scoring import set_aside
+
+    def at(x, y):
+        return SimpleNamespace(translation=(x, y, 0.0))
+
+    gt = [(0.0, 0.0, 1), (10.0, 0.0, 4)]  # (x, y, level)
+    preds = [at(0.5, 0.0), at(9.0, 0.5), at(30.0, 0.0), at(5.0, 0.0)]
+    # at level 4: the one near the level-1 box goes; the far one and the one 5 m from both stay
+    assert set_aside(preds, gt, 4) == [preds[1], preds[2], preds[3]]
+    assert set_aside(preds, gt, 1) == [preds[0], preds[2], preds[3]]
+    assert set_aside(preds, [], 2) == preds

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import required_module
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import LogOddsConfig, load_config
 from wysiwyg.pipeline.sweeps import drop_near_sensor, load_sweep, moved_copies
 
-pyoctomap = pytest.importorskip("pyoctomap")
+pyoctomap = required_module("pyoctomap")
 GRID = load_config("paper").grid
 SEQUENCE = 11
 
@@ -65,5 +66,4 @@ def test_eleven_sweeps_equal_octomap_logodds(real_points, clamp: bool) -> None:
     # so the two may differ in the last bits; clamped: the same order and arithmetic, exactly
     atol = 0.0 if clamp else 2e-6
     equal = np.abs(ours[known] - theirs[known]) <= atol
-    assert equal.mean() >= 0.9999
     assert equal.all(), f"{(~equal).sum()} of {known.sum()} known voxels differ"

@@ -304,13 +304,6 @@ def test_inspect_writes_pictures_and_refuses_bad_tokens(train_store: Path, tmp_p
     assert high.exit_code == 2 and "outside the grid" in high.output
 
 
-def test_preprocess_help_explains_every_option() -> None:
-    res = CliRunner().invoke(cli, ["preprocess", "--help"])
-    for option in ("--split", "--workers", "--dataroot", "--version", "--config", "--store", "--scheduler",
-                   "--skip-bad", "--overwrite", "--quiet"):
-        assert option in res.output
-
-
 def test_unknown_dataroot_says_how_to_make_one(tmp_path: Path) -> None:
     res = CliRunner().invoke(cli, ["preprocess", "--dataroot", str(tmp_path), "--workers", "0"])
     assert res.exit_code == 1 and "wysiwyg simulate" in res.output

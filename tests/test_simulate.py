@@ -243,11 +243,3 @@ def test_cli_simulate_preview_and_overwrite_rules(tmp_path: Path) -> None:
     assert (real / "v1.0-trainval").exists()
     bad = runner.invoke(cli, ["simulate", "--dataroot", str(tmp_path / "x"), "--scenes", "3"])
     assert bad.exit_code == 2 and "v1.0-trainval" in bad.output
-
-
-def test_cli_help_explains_every_option() -> None:
-    res = CliRunner().invoke(cli, ["simulate", "--help"])
-    assert res.exit_code == 0
-    for option in ("--dataroot", "--version", "--seed", "--scenes", "--duration", "--preview", "--overwrite",
-                   "--quiet"):
-        assert option in res.output

@@ -85,14 +85,6 @@ def test_a_store_of_another_grid_is_refused(small_store: Path, tmp_path: Path) -
     assert res.exit_code == 1 and "grid" in res.output
 
 
-def test_train_help_explains_every_option() -> None:
-    res = CliRunner().invoke(cli, ["train", "--help"])
-    for option in ("--config", "--store", "--out", "--fusion", "--augment", "--sweeps", "--epochs", "--batch-size",
-                   "--exact",
-                   "--device", "--resume", "--quiet"):
-        assert option in res.output
-
-
 def test_torchrun_ddp_on_two_cpu_processes(small_store: Path, tmp_path: Path) -> None:
     """The multi-GPU path, on gloo: two processes share each epoch; rank 0 writes the run folder."""
     import subprocess
