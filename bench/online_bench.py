@@ -5,7 +5,8 @@
 Input: the real nuScenes sweep moved along a path (11 sweeps, as bench/raycast_bench.py) at the
 paper grid; pasted objects: buses, trucks and trailers (sizes of SPEC section 5) placed around the
 sensor, their points cast by the simulator's LiDAR model from every sweep's origin, drilling mode.
-Both paths are checked to agree (counts and keep masks) before timing.
+Both paths are checked to agree (counts and keep masks) before timing; the benchmark exits non-zero
+when they do not.
 """
 
 from __future__ import annotations
@@ -34,15 +35,7 @@ def object_points(origins: np.ndarray, n: int) -> tuple[list[np.ndarray], list[n
         w, l, h = SIZES[names[k % 3]]
         x, y, yaw = PLACES[k]
         boxes.append([x, y, -1.84 + h / 2, w, l, h, yaw])  # standing on the ground, 1.84 m below the sensor
-    boxes = np.array(boxes)
-    pasted, objects = [], []
-    for origin in origins:
-        trace = lidar.trace_sweep(origin, 0.0, 0.0, boxes, ground_z=-100.0)
-        hit = trace.hit >= 0
-        pts = origin + trace.world_dirs[hit] * trace.dist[hit][:, None]
-        pasted.append(pts.astype(np.float32))
-        objects.append(trace.hit[hit].astype(np.int64))
-    return pasted, objects
+    return lidar.box_returns(origins, np.array(boxes))
 
 
 def main() -> None:
@@ -56,6 +49,7 @@ def main() -> None:
     sweeps, origins = moved_copies(points, 11)
     cached = raycast.temporal_counts(sweeps, origins, grid)
     rows = []
+    exact = True
     for n in (1, 4, 8):
         pasted, objects = object_points(origins, n)
         removed = [np.zeros(len(p), bool) for p in sweeps]
@@ -84,6 +78,7 @@ def main() -> None:
         dropped = sum(int((~a).sum()) for a in out.keep_points)
         rows.append((n, sum(len(q) for q in pasted), dropped, f"{t_full:.0f}", f"{t_online:.0f}",
                      f"{t_online / t_full:.2f}x", "yes" if same else "NO"))
+        exact &= same
     print(f"machine: {machine()}")
     print(f"input: {REAL_SWEEP.name} x 11 sweeps (moved 0.5 m, 0.5 deg each), grid {grid.shape} at {grid.voxel} m, "
           "drilling, one thread")
@@ -92,6 +87,8 @@ def main() -> None:
                        "online / full", "identical")))
     print("\ntargets: exact, at most 0.15x with one object and 0.25x with four "
           "(SPEC prototype: 0.14x / 0.31x / 0.41x with a per-sweep mask, 0.43x / 0.60x without)")
+    if not exact:
+        sys.exit("the online pass differs from the full recompute: see the 'identical' column")
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 from tqdm import tqdm
 from wysiwyg.cli.common import config_option, resolve_config
+from wysiwyg.pipeline.config import Augment, Fusion
 
 
 @click.command()
@@ -16,9 +17,9 @@ from wysiwyg.cli.common import config_option, resolve_config
               help="Visibility store of the train split (from `wysiwyg preprocess --split train`).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
               help="Run folder: config.json, metrics.jsonl, checkpoints.")
-@click.option("--fusion", type=click.Choice(["early", "late", "none", "only"]), default=None,
+@click.option("--fusion", type=click.Choice([f.value for f in Fusion]), default=None,
               help="Visibility fusion (paper Table 4): early (default), late, none (vanilla PointPillars), only.")
-@click.option("--augment", type=click.Choice(["none", "naive", "culling", "drilling"]), default=None,
+@click.option("--augment", type=click.Choice([a.value for a in Augment]), default=None,
               help="Object augmentation mode (default: the config's, drilling).")
 @click.option("--sweeps", type=int, default=None,
               help="Previous sweeps: the store's (default, multi-frame) or 0 (single-frame: keyframe points, "

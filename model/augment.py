@@ -13,10 +13,10 @@ import torch
 from wysiwyg.model.boxes import nearest_bev_iou
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
-from wysiwyg.pipeline.config import AugmentConfig, Grid
+from wysiwyg.pipeline.config import Augment, AugmentConfig, Grid
 from wysiwyg.pipeline.objects import ObjectDatabase, points_in_box
+from wysiwyg.pipeline.online import OnlineScratch, online_pass
 
-MODES = ("none", "naive", "culling", "drilling")
 # Both paths are exact; the online pass pays only on fine grids with one or two objects
 # (bench/online_bench.py, paper grid: 0.3x with one object, 1.1x with four; at the tiny grid the
 # full recompute is cheaper whatever the count, bench/train_bench.py)
@@ -87,18 +87,16 @@ def split_pasted(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, mode: str
 
 
 def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode: str,
-          cached: raycast.TemporalCounts | None = None) -> Pasted:
+          cached: raycast.TemporalCounts | None = None, scratch: OnlineScratch | None = None) -> Pasted:
     """Pastes the chosen objects into every sweep and applies Alg. 1 to every sweep, each cast
     from its own origin: with ``cached`` (the scene's own counts, unclamped), at most
-    ONLINE_MAX_OBJECTS objects and a grid of at least ONLINE_MIN_VOXELS, by the online pass;
-    otherwise by the full recompute. The two agree exactly."""
-    if mode not in MODES or mode == "none":
-        raise ValueError(f"augmentation mode must be one of {MODES[1:]}, got {mode!r}")
+    ONLINE_MAX_OBJECTS objects and a grid of at least ONLINE_MIN_VOXELS, by the online pass (in
+    the caller's ``scratch``); otherwise by the full recompute. The two agree exactly."""
+    if mode == Augment.NONE.value:
+        raise ValueError("paste needs a pasting mode: naive, culling or drilling")
     removed, pasted, objects = split_pasted(scene, db, chosen, mode)
     if cached is not None and len(chosen) <= ONLINE_MAX_OBJECTS and np.prod(grid.shape) >= ONLINE_MIN_VOXELS:
-        from wysiwyg.pipeline.online import online_pass
-
-        out = online_pass(cached, scene.sweeps, removed, pasted, objects, scene.origins, grid, mode)
+        out = online_pass(cached, scene.sweeps, removed, pasted, objects, scene.origins, grid, mode, scratch)
         counts, keep_p, keep_q = out.counts, out.keep_points, out.keep_pasted
         keyframe = np.where(counts.hits > 0, 1, np.where(counts.misses > 0, -1, 0)).astype(np.int8) \
             if len(scene.sweeps) == 1 else None

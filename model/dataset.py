@@ -9,6 +9,7 @@ are the same whatever the number of DataLoader workers.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from wysiwyg.model.pillars import Pillars, pillarize
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Config
 from wysiwyg.pipeline.objects import ObjectDatabase, ObjectDatabaseError, open_objects
+from wysiwyg.pipeline.online import OnlineScratch
 from wysiwyg.pipeline.raycast import TemporalCounts
 from wysiwyg.pipeline.store import COMPLETE, StoreError, VisibilityStore
 from wysiwyg.pipeline.sweeps import load_sample_sweeps
@@ -115,6 +117,8 @@ class StoreDataset(Dataset):
         self.index = self.store.index
         self.status = self.store.status()
         self.samples = np.flatnonzero(self.status == COMPLETE)[:limit]
+        self._scratch: OnlineScratch | None = None
+        self._scratch_pid = 0
         self.db: ObjectDatabase | None = None
         if train and self.mode != "none":
             try:
@@ -125,6 +129,12 @@ class StoreDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.samples)
+
+    def _online_scratch(self) -> OnlineScratch:
+        """The online pass's working arrays, one set per process (DataLoader workers make their own)."""
+        if self._scratch is None or self._scratch_pid != os.getpid():
+            self._scratch, self._scratch_pid = OnlineScratch(self.cfg.grid), os.getpid()
+        return self._scratch
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -154,7 +164,7 @@ class StoreDataset(Dataset):
                     cached = TemporalCounts((inst == 1).astype(np.uint8), (inst == -1).astype(np.uint8))
                 else:
                     cached = self.store.counts(i)
-            pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode, cached)
+            pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode, cached, self._online_scratch())
             scene = pasted.scene
             if single:
                 volume = pasted.instantaneous.astype(np.float32)

@@ -30,8 +30,6 @@ from wysiwyg.model.boxes import CODE_DIMS
 from wysiwyg.model.pillars import POINT_FEATURES, Pillars
 from wysiwyg.pipeline.config import DetectorConfig, Grid
 
-FUSIONS = ("early", "late", "none", "only")
-
 
 class PillarFeatureNet(nn.Module):
     """Linear -> BatchNorm -> ReLU on every point, max over the pillar's points: (P, C)."""
@@ -138,8 +136,6 @@ class TwoStreamPointPillars(nn.Module):
 
     def __init__(self, grid: Grid, cfg: DetectorConfig) -> None:
         super().__init__()
-        if cfg.fusion not in FUSIONS:
-            raise ValueError(f"fusion must be one of {FUSIONS}, got {cfg.fusion!r}")
         self.grid, self.cfg = grid, cfg
         nz, ny, nx = grid.shape
         self.map_shape = (ny, nx)

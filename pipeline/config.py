@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -118,6 +119,33 @@ class LogOddsConfig:
     clamp_max: float = math.log(0.971 / 0.029)
 
 
+class Fusion(str, Enum):
+    """How the visibility volume enters the detector (paper Table 4)."""
+
+    EARLY = "early"  # its z-slices concatenated to the pillar pseudo-image
+    LATE = "late"  # its own backbone, outputs concatenated
+    NONE = "none"  # vanilla PointPillars
+    ONLY = "only"  # visibility without points
+
+
+class Augment(str, Enum):
+    """Object augmentation (paper Table 4, SPEC section 4): pasting with Alg. 1's ray rule."""
+
+    NONE = "none"  # no pasting
+    NAIVE = "naive"
+    CULLING = "culling"
+    DRILLING = "drilling"
+
+
+def _choice(enum: type[Enum], value: str, where: str) -> None:
+    names = [m.value for m in enum]
+    if value not in names:
+        raise ConfigError(f"{where} must be one of {names}, got {value!r}")
+
+
+COUNTS_MAX_SWEEPS = 15  # the unclamped store keeps hits and misses in a nibble each
+
+
 @dataclass(frozen=True)
 class DetectorConfig:
     """Two-stream PointPillars (SPEC section 5)."""
@@ -133,20 +161,26 @@ class DetectorConfig:
     upsample_filters: tuple[int, ...] = (192, 192, 192)
     small_head_channels: int = 64
     small_head_range: float = 40.0
-    fusion: str = "early"  # early | late | none | only
+    fusion: str = Fusion.EARLY.value
     norm_momentum: float = 0.01  # BatchNorm's running-statistics momentum (the release's 0.01)
+
+    def __post_init__(self) -> None:
+        _choice(Fusion, self.fusion, "[detector] fusion")
 
 
 @dataclass(frozen=True)
 class AugmentConfig:
     """Object augmentation from the object database (SPEC section 4)."""
 
-    mode: str = "drilling"  # none | naive | culling | drilling
+    mode: str = Augment.DRILLING.value
     classes: tuple[str, ...] = ("bus", "trailer", "truck")
     max_per_class: int = 4
     min_points: int = 5
     flip_x: bool = True
     flip_y: bool = True
+
+    def __post_init__(self) -> None:
+        _choice(Augment, self.mode, "[augment] mode")
 
 
 @dataclass(frozen=True)
@@ -175,6 +209,13 @@ class Config:
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self) -> None:
+        sweeps = self.sweeps.n_sweeps + 1
+        if not self.logodds.clamp and sweeps > COUNTS_MAX_SWEEPS:
+            raise ConfigError(f"[sweeps] n_sweeps = {self.sweeps.n_sweeps}: the unclamped store counts at most "
+                              f"{COUNTS_MAX_SWEEPS} sweeps (the keyframe and {COUNTS_MAX_SWEEPS - 1} previous); "
+                              "lower n_sweeps, or set [logodds] clamp = true")
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -17,7 +17,7 @@ overlaps. Per sweep:
 4. old and new labels of U give the change of the counts; the keep masks follow from the new
    labels, as in Alg. 1.
 
-Every ray is walked by the same code as the full recompute (``raycast._trace``), so ties break
+Every ray is walked by the same code as the full recompute (``traversal.trace``), so ties break
 the same way, and the counts are integers, so cached - old + new is exact: the result equals
 :func:`wysiwyg.pipeline.raycast.augmented_visibility` summed over the sweeps, voxel for voxel.
 """
@@ -30,21 +30,23 @@ from dataclasses import dataclass
 
 import numpy as np
 from wysiwyg.pipeline.config import Grid
-from wysiwyg.pipeline.raycast import (
+from wysiwyg.pipeline.raycast import TemporalCounts
+from wysiwyg.pipeline.traversal import (
     NO_VOXEL,
-    TemporalCounts,
-    _as_origin,
-    _as_points,
-    _end_voxel,
-    _grid_args,
-    _trace,
+    Mode,
+    as_origin,
+    as_points,
+    end_voxel,
+    grid_args,
     ngjit,
+    ray_buffer,
+    trace,
 )
 
 BIN = math.radians(0.5)
 N_AZ = int(round(2 * math.pi / BIN))
 N_EL = int(round(math.pi / BIN))
-_MODE = {"naive": 0, "culling": 1, "drilling": 2}
+_CULLING, _DRILLING = int(Mode.CULLING), int(Mode.DRILLING)
 
 
 @ngjit
@@ -149,6 +151,15 @@ def _mark_ray_disc(dx, dy, dz, d_min, half_diag, bin_mark, mark):
             bin_mark[e * N_AZ + (a % N_AZ)] = mark
 
 
+# per-voxel flags of a sweep's pass: flags_old for the original labels, flags_new for Alg. 1's
+_MARKED_FREE = 1  # a traced ray marks it free
+_PASTED_END = 2  # a pasted ray that is not stopped ends here
+_DRILLED = 4  # a pasted ray drilled through its original points
+_FREED_OUTSIDE_W = 8  # a ray outside the window marks it free (the same before and after)
+_LOST_REMAINDER = 16  # on the part of a window ray that Alg. 1 cuts off
+_SEEN_EVERY_SWEEP = 32  # observed in every sweep without an endpoint here: free in this one
+
+
 @ngjit
 def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, mode, hits, misses, seen, n_sweeps,
                 stamp, keep_p, keep_q, scratch, buf):
@@ -170,7 +181,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     end_q = np.empty(n_q, np.int64)
     # endpoint tables (cleared through the touched list at the end)
     for i in range(n_q):
-        v = _end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+        v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
         end_q[i] = v
         if v != NO_VOXEL:
             k = np.int16(pasted_object[i] + 1)
@@ -183,7 +194,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                 touched[n_touched] = v
                 n_touched += 1
     for i in range(n_p):
-        v = _end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
+        v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
         end_p[i] = v
         if v != NO_VOXEL:
             ends_old[v] += 1
@@ -206,7 +217,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     for i in range(n_p):
         if not in_w[i]:
             continue
-        m = _trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
+        m = trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
                    res, inv_res, lo, dims, buf)
         alive = not removed[i]
         stop_at = -1
@@ -222,9 +233,9 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                 in_u[v] = True
                 touched[n_touched] = v
                 n_touched += 1
-            flags_old[v] |= 1
+            flags_old[v] |= _MARKED_FREE
             if stop_at != v:
-                flags_new[v] |= 16  # on the ray's lost remainder
+                flags_new[v] |= _LOST_REMAINDER
         v = end_p[i]
         if v != NO_VOXEL:
             if not in_u[v]:
@@ -234,7 +245,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             if alive and blocker_q[v] != 0:
                 alive = False
             elif not alive and stop_at != v:
-                flags_new[v] |= 16
+                flags_new[v] |= _LOST_REMAINDER
         if stop_at != -1 or (removed[i] and m > 0):
             # the voxels this ray no longer marks may be marked by rays near it, outside W
             first = stop_at if stop_at != -1 else buf[0]
@@ -257,7 +268,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     # the pasted rays
     for i in range(n_q):
         k = np.int16(pasted_object[i] + 1)
-        m = _trace(origin[0], origin[1], origin[2], pasted[i, 0], pasted[i, 1], pasted[i, 2],
+        m = trace(origin[0], origin[1], origin[2], pasted[i, 0], pasted[i, 1], pasted[i, 2],
                    res, inv_res, lo, dims, buf)
         alive = True
         for j in range(m):
@@ -267,19 +278,19 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                 alive = False
                 break
             if holds_p[v] and b == 0:
-                if mode == 1:
+                if mode == _CULLING:
                     alive = False
                     break
-                if mode == 2:
-                    flags_new[v] |= 4  # drilled
+                if mode == _DRILLING:
+                    flags_new[v] |= _DRILLED
             if not in_u[v]:
                 in_u[v] = True
                 touched[n_touched] = v
                 n_touched += 1
-            flags_new[v] |= 1
+            flags_new[v] |= _MARKED_FREE
         v = end_q[i]
         if alive and v != NO_VOXEL:
-            flags_new[v] |= 2  # reached pasted endpoint
+            flags_new[v] |= _PASTED_END
         keep_q[i] = alive
     # 3. voxels the traced rays leave undecided: rays outside W may still mark them free
     n_u = n_touched
@@ -288,13 +299,14 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         v = touched[j]
         # seen: in how many sweeps the original scene observed v; all of them or none decides it
         if prefix[v] == stamp:
-            flags_old[v] |= 1
-            flags_new[v] |= 1
-        undecided_old = ends_old[v] == 0 and not (flags_old[v] & 1) and 0 < seen[v] < n_sweeps
-        if ends_old[v] == 0 and not (flags_old[v] & 1) and seen[v] == n_sweeps:
-            flags_old[v] |= 32  # free in this sweep: observed in every sweep, no endpoint here
-        undecided_new = (not (flags_new[v] & 2)) and ends_new[v] == 0 and not (flags_new[v] & 5)
-        if undecided_new and (flags_new[v] & 16) and not undecided_old:
+            flags_old[v] |= _MARKED_FREE
+            flags_new[v] |= _MARKED_FREE
+        undecided_old = ends_old[v] == 0 and not (flags_old[v] & _MARKED_FREE) and 0 < seen[v] < n_sweeps
+        if ends_old[v] == 0 and not (flags_old[v] & _MARKED_FREE) and seen[v] == n_sweeps:
+            flags_old[v] |= _SEEN_EVERY_SWEEP
+        undecided_new = (not (flags_new[v] & _PASTED_END)) and ends_new[v] == 0 \
+            and not (flags_new[v] & (_MARKED_FREE | _DRILLED))
+        if undecided_new and (flags_new[v] & _LOST_REMAINDER) and not undecided_old:
             need = True  # covered by its ray's disc
         elif undecided_old or undecided_new:
             _mark_voxel_bins(v, origin, res, lo, dims, bin_mark, 2)
@@ -306,26 +318,26 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                     i = idx[t]
                     if in_w[i]:
                         continue
-                    m = _trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
+                    m = trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
                                res, inv_res, lo, dims, buf)
                     for j in range(m):
                         v = buf[j]
                         if in_u[v]:
-                            flags_old[v] |= 8  # marked free by a ray outside W, the same after
+                            flags_old[v] |= _FREED_OUTSIDE_W
     # 4. old and new labels of U -> counts
     for j in range(n_u):
         v = touched[j]
-        outside = (flags_old[v] & 8) != 0
+        outside = (flags_old[v] & _FREED_OUTSIDE_W) != 0
         if ends_old[v] > 0:
             old = 1
-        elif (flags_old[v] & 1) or outside or (flags_old[v] & 32):
+        elif (flags_old[v] & _MARKED_FREE) or outside or (flags_old[v] & _SEEN_EVERY_SWEEP):
             old = -1
         else:
             old = 0
-        drilled = (flags_new[v] & 4) != 0
-        if (flags_new[v] & 2) or (ends_new[v] > 0 and not drilled):
+        drilled = (flags_new[v] & _DRILLED) != 0
+        if (flags_new[v] & _PASTED_END) or (ends_new[v] > 0 and not drilled):
             new = 1
-        elif (flags_new[v] & 1) or drilled or outside:
+        elif (flags_new[v] & _MARKED_FREE) or drilled or outside:
             new = -1
         else:
             new = 0
@@ -374,24 +386,28 @@ _Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_new flags_old
                                   "prefix")
 
 
-_SCRATCH: dict[int, _Scratch] = {}
-_STAMP = 0  # one value per swept sweep, so that the prefix marks never need clearing
+class OnlineScratch:
+    """The online pass's working arrays for one grid, owned by the caller (one per thread or
+    process) and reused between calls: the kernel leaves them cleared, so a call touches only the
+    voxels it visits. ``stamp`` numbers the sweeps passed, so that the prefix marks never need
+    clearing."""
 
+    def __init__(self, grid: Grid) -> None:
+        self.n_vox = int(np.prod(grid.shape))
+        n = self.n_vox
+        # small dtypes: the walks touch these arrays at random, so cache lines matter
+        self.arrays = _Scratch(np.zeros(n, np.int16), np.zeros(n, np.bool_), np.zeros(n, np.uint16),
+                               np.zeros(n, np.uint16), np.zeros(n, np.uint8), np.zeros(n, np.uint8),
+                               np.zeros(n, np.bool_), np.zeros(n, np.int32), np.zeros(n, np.int8),
+                               np.zeros(N_EL * N_AZ, np.uint8), np.zeros(n, np.uint16))
+        self.stamp = 0
 
-def _scratch(n_vox: int) -> _Scratch:
-    """Per-process scratch arrays, reused between calls: the kernel leaves them cleared."""
-    if n_vox not in _SCRATCH:
-        _SCRATCH.clear()
-        _SCRATCH[n_vox] = _new_scratch(n_vox)
-    return _SCRATCH[n_vox]
-
-
-def _new_scratch(n_vox: int) -> _Scratch:
-    # small dtypes: the walks touch these arrays at random, so cache lines matter
-    return _Scratch(np.zeros(n_vox, np.int16), np.zeros(n_vox, np.bool_), np.zeros(n_vox, np.uint16),
-                    np.zeros(n_vox, np.uint16), np.zeros(n_vox, np.uint8), np.zeros(n_vox, np.uint8),
-                    np.zeros(n_vox, np.bool_), np.zeros(n_vox, np.int32), np.zeros(n_vox, np.int8),
-                    np.zeros(N_EL * N_AZ, np.uint8), np.zeros(n_vox, np.uint16))
+    def next_stamp(self) -> int:
+        self.stamp += 1
+        if self.stamp > np.iinfo(np.uint16).max:  # wrapped: start again on a cleared array
+            self.arrays.prefix[:] = 0
+            self.stamp = 1
+        return self.stamp
 
 
 @dataclass(frozen=True)
@@ -403,36 +419,35 @@ class OnlineResult:
 
 def online_pass(cached: TemporalCounts, sweeps: list[np.ndarray], removed: list[np.ndarray],
                 pasted: list[np.ndarray], pasted_object: list[np.ndarray], origins: np.ndarray, grid: Grid,
-                mode: str = "drilling") -> OnlineResult:
+                mode: str = "drilling", scratch: OnlineScratch | None = None) -> OnlineResult:
     """Alg. 1 on a cached sample: cached counts of the original sweeps -> the augmented counts.
 
     sweeps[s] (N_s, >=3) are the original points of sweep s as cached (removed[s] marks those the
     naive mode drops), pasted[s] (M_s, >=3) and pasted_object[s] the objects' points put in that
-    sweep, origins (S, 3); all in the grid's frame. Equal to a full recompute.
+    sweep, origins (S, 3); all in the grid's frame. Equal to a full recompute. ``scratch``: the
+    caller's working arrays for this grid (a new set when None, which costs a full-grid zeroing).
     """
-    if mode not in _MODE:
-        raise ValueError(f"mode must be one of {tuple(_MODE)}, got {mode!r}")
-    res, lo, dims = _grid_args(grid)
+    code = Mode.parse(mode)
+    res, lo, dims = grid_args(grid)
     n_vox = int(np.prod(grid.shape))
+    if scratch is None:
+        scratch = OnlineScratch(grid)
+    elif scratch.n_vox != n_vox:
+        raise ValueError(f"the scratch is for a grid of {scratch.n_vox} voxels, this one has {n_vox}")
     hits = cached.hits.reshape(-1).copy()
     misses = cached.misses.reshape(-1).copy()
     seen = hits + misses  # sweeps in which the original scene observed each voxel
-    scratch = _scratch(n_vox)
-    buf = np.empty(int(dims.sum()) + 3, dtype=np.int64)
+    buf = ray_buffer(dims)
     keep_p, keep_q = [], []
-    global _STAMP
     for s, origin in enumerate(np.asarray(origins)):
-        _STAMP += 1
-        if _STAMP > np.iinfo(np.uint16).max:  # wrapped: start the stamps again on a cleared array
-            scratch.prefix[:] = 0
-            _STAMP = 1
-        p = _as_points(sweeps[s], f"sweep {s}")
-        q = _as_points(pasted[s], f"pasted points of sweep {s}")
+        stamp = scratch.next_stamp()
+        p = as_points(sweeps[s], f"sweep {s}")
+        q = as_points(pasted[s], f"pasted points of sweep {s}")
         kp = np.zeros(len(p), np.bool_)
         kq = np.zeros(len(q), np.bool_)
         _sweep_pass(p, np.ascontiguousarray(removed[s], np.bool_), q,
-                    np.ascontiguousarray(pasted_object[s], np.int64), _as_origin(origin),
-                    res, lo, dims, _MODE[mode], hits, misses, seen, len(origins), _STAMP, kp, kq, scratch, buf)
+                    np.ascontiguousarray(pasted_object[s], np.int64), as_origin(origin),
+                    res, lo, dims, int(code), hits, misses, seen, len(origins), stamp, kp, kq, scratch.arrays, buf)
         keep_p.append(kp)
         keep_q.append(kq)
     return OnlineResult(TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape)), keep_p, keep_q)

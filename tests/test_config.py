@@ -54,3 +54,14 @@ def test_grid_indexing() -> None:
     pts = np.array([[-2.0, -2.0, -1.0], [1.99, 1.99, 0.99], [2.0, 0.0, 0.0], [-0.25, 0.25, 0.0]])
     assert grid.voxel_index(pts).tolist() == [[0, 0, 0], [7, 7, 3], [8, 4, 2], [3, 4, 2]]
     assert grid.contains(pts).tolist() == [True, True, False, True]
+
+
+def test_modes_and_the_sweep_limit_are_checked_when_the_config_loads(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"\[detector\] fusion must be one of \['early', 'late', 'none', 'only'\]"):
+        config_from_dict({"detector": {"fusion": "erly"}})
+    with pytest.raises(ConfigError, match=r"\[augment\] mode must be one of"):
+        config_from_dict({"augment": {"mode": "drill"}})
+    with pytest.raises(ConfigError, match="at most 15 sweeps.*clamp = true"):
+        config_from_dict({"sweeps": {"n_sweeps": 15}})
+    assert config_from_dict({"sweeps": {"n_sweeps": 14}}).sweeps.n_sweeps == 14
+    assert config_from_dict({"sweeps": {"n_sweeps": 20}, "logodds": {"clamp": True}}).sweeps.n_sweeps == 20

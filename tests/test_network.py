@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchor_grid, head_anchors
-from wysiwyg.model.network import FUSIONS, TwoStreamPointPillars, scatter
+from wysiwyg.model.network import TwoStreamPointPillars, scatter
 from wysiwyg.model.pillars import pillarize
-from wysiwyg.pipeline.config import load_config
+from wysiwyg.pipeline.config import Fusion, load_config
 
 TINY = load_config("tiny")
 
@@ -47,7 +47,7 @@ def test_scatter_places_pillars() -> None:
     assert img.sum() == 10.0
 
 
-@pytest.mark.parametrize("fusion", FUSIONS)
+@pytest.mark.parametrize("fusion", [f.value for f in Fusion])
 def test_shapes_for_every_fusion_mode(fusion: str) -> None:
     from dataclasses import replace
 

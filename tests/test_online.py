@@ -7,8 +7,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from wysiwyg.pipeline import raycast
-from wysiwyg.pipeline.config import Grid
-from wysiwyg.pipeline.online import online_pass
+from wysiwyg.pipeline.config import Grid, load_config
+from wysiwyg.pipeline.objects import points_in_box
+from wysiwyg.pipeline.online import OnlineScratch, online_pass
+from wysiwyg.pipeline.simulate import lidar
+from wysiwyg.pipeline.sweeps import drop_near_sensor, load_sweep, moved_copies
 
 GRID = Grid(x_min=-4.0, x_max=4.0, y_min=-4.0, y_max=4.0, z_min=-2.0, z_max=2.0, voxel=0.5)
 
@@ -37,6 +40,7 @@ def check(sweeps, removed, pasted, objects, origins, grid, mode) -> None:
         np.testing.assert_array_equal(a, b)
     for a, b in zip(out.keep_pasted, keep_q, strict=True):
         np.testing.assert_array_equal(a, b)
+    return keep_p, keep_q
 
 
 coord = st.one_of(st.floats(-6, 6, width=32), st.integers(-24, 24).map(lambda i: i * 0.25))
@@ -114,3 +118,47 @@ def test_loader_online_equals_exact_on_the_synthetic_store(mini_dataroot, tmp_pa
             np.testing.assert_array_equal(a.points, b.points)
             np.testing.assert_array_equal(a.visibility, b.visibility)
             np.testing.assert_array_equal(a.boxes, b.boxes)
+
+
+# trucks, a bus and a trailer on the ground (1.84 m below the sensor): two a few metres away, in
+# front of the real structure, two far out, behind it
+REAL_BOXES = np.array([[6.0, 3.0, -0.48, 2.46, 6.74, 2.73, 0.3], [-5.0, -7.0, -0.1, 2.94, 11.19, 3.47, 1.2],
+                       [28.0, 12.0, 0.06, 3.0, 15.0, 3.8, 0.0], [-30.0, 18.0, -0.48, 2.46, 6.74, 2.73, 2.0]])
+
+
+@pytest.fixture(scope="module")
+def real_sequence(real_sweep_path):
+    """The real nuScenes sweep moved along a path: 11 sweeps, as the benchmarks use it."""
+    return moved_copies(drop_near_sensor(load_sweep(real_sweep_path), 1.0)[:, :3], 11)
+
+
+@pytest.mark.parametrize("mode", ["naive", "culling", "drilling"])
+def test_online_equals_full_recompute_on_the_real_sweep_at_the_paper_grid(real_sequence, mode: str) -> None:
+    sweeps, origins = real_sequence
+    pasted, objects = lidar.box_returns(origins, REAL_BOXES)
+    removed = [np.zeros(len(p), bool) for p in sweeps]
+    if mode == "naive":
+        removed = [np.any([points_in_box(p, b) for b in REAL_BOXES], axis=0) for p in sweeps]
+    keep_p, keep_q = check(sweeps, removed, pasted, objects, origins, load_config("paper").grid, mode)
+    # both situations occur: real points behind the pasted objects go; in culling, pasted points
+    # behind real structure go
+    lost_real = sum(int((~k & ~r).sum()) for k, r in zip(keep_p, removed, strict=True))
+    assert lost_real > 100
+    if mode == "culling":
+        assert sum(int((~k).sum()) for k in keep_q) > 100
+
+
+def test_the_scratch_is_the_callers_and_reusable() -> None:
+    """Two calls on one scratch equal two calls on fresh ones; a scratch of another grid is refused."""
+    sweeps, pasted, objects, origins = _wall_scene(np.random.default_rng(4))
+    grid = Grid(x_min=-8, x_max=8, y_min=-8, y_max=8, z_min=-2, z_max=2, voxel=0.25)
+    removed = [np.zeros(len(p), bool) for p in sweeps]
+    cached = raycast.temporal_counts(sweeps, origins, grid)
+    scratch = OnlineScratch(grid)
+    for mode in ("drilling", "culling"):
+        reused = online_pass(cached, sweeps, removed, pasted, objects, origins, grid, mode, scratch)
+        fresh = online_pass(cached, sweeps, removed, pasted, objects, origins, grid, mode)
+        np.testing.assert_array_equal(reused.counts.hits, fresh.counts.hits)
+        np.testing.assert_array_equal(reused.counts.misses, fresh.counts.misses)
+    with pytest.raises(ValueError, match="scratch"):
+        online_pass(cached, sweeps, removed, pasted, objects, origins, GRID, "drilling", scratch)

@@ -232,3 +232,15 @@ def visible_fraction(trace: RayTrace, boxes: np.ndarray, targets: np.ndarray) ->
                            np.ascontiguousarray(targets, np.int64), trace.col_ptr, trace.col_idx, MAX_RANGE)
     seen = np.bincount(trace.hit[trace.hit >= 0], minlength=boxes.shape[0])[targets]
     return np.where(alone > 0, seen / np.maximum(alone, 1), 0.0)
+
+
+def box_returns(origins: np.ndarray, boxes: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per origin (S, 3), the noiseless returns of boxes (K, 7) alone, no ground: the points
+    (M_s, 3) float32 and which box each hit (M_s,). Pasted objects for tests and benchmarks."""
+    points, owners = [], []
+    for origin in np.asarray(origins, np.float64):
+        trace = trace_sweep(origin, 0.0, 0.0, boxes, ground_z=-1e6)
+        hit = trace.hit >= 0
+        points.append((origin + trace.world_dirs[hit] * trace.dist[hit][:, None]).astype(np.float32))
+        owners.append(trace.hit[hit].astype(np.int64))
+    return points, owners

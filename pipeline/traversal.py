@@ -1,0 +1,250 @@
+"""The ray traversal core shared by the raycasting kernels and the online pass.
+
+Every ray is walked with Amanatides & Woo (1987) exactly as OctoMap's ``computeRayKeys`` does
+it (float32 inputs and direction, double-precision tMax/tDelta accumulated step by step, ties
+between axes broken towards the later axis, the same two stopping rules), so the voxels a ray
+crosses equal OctoMap's voxel for voxel. A point's voxel is OctoMap's key, floor(coordinate *
+(1 / voxel)) on the float32 coordinate less the grid's lower key: the rule of
+:meth:`~wysiwyg.pipeline.config.Grid.voxel_index`.
+
+Everything here is a numba function inlined into the kernels, or a validating wrapper helper;
+nothing holds state.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from enum import IntEnum
+
+import numba as nb
+import numpy as np
+from numba import types
+from numba.extending import overload
+from wysiwyg.pipeline.config import Grid
+
+warnings.filterwarnings("ignore", category=nb.core.errors.NumbaIRAssumptionWarning)
+
+OCCUPIED = np.int8(1)
+UNKNOWN = np.int8(0)
+FREE = np.int8(-1)
+
+NO_VOXEL = -1  # the end voxel of a point outside the grid
+
+
+class Mode(IntEnum):
+    """Alg. 1's treatment of the rays of pasted points (paper Sec. 3.2); the kernels take the value."""
+
+    NAIVE = 0  # no interaction with the scene's voxels
+    CULLING = 1  # stopped by voxels holding original points
+    DRILLING = 2  # pass through them and set them free
+
+    @classmethod
+    def parse(cls, name: str) -> Mode:
+        try:
+            return cls[name.upper()]
+        except KeyError:
+            raise ValueError(f"mode must be one of {[m.name.lower() for m in cls]}, got {name!r}") from None
+
+
+MODES = tuple(m.name.lower() for m in Mode)
+
+# error_model="numpy": IEEE division (a zero length gives inf / nan, as in OctoMap's C++), and no
+# zero checks in the hot loop
+JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+ngjit = nb.njit(**JIT)
+ngjit_parallel = nb.njit(**JIT, parallel=True)
+
+
+@nb.njit(**JIT, inline="always")
+def key(coord, inv_res):
+    """OctoMap's coordToKey without the tree offset: floor(coordinate / resolution)."""
+    return int(math.floor(inv_res * np.float64(coord)))
+
+
+@nb.njit(**JIT, inline="always")
+def end_voxel(px, py, pz, inv_res, lo, dims):
+    """Linear index of the voxel holding a point, NO_VOXEL outside the grid."""
+    gx = key(px, inv_res) - lo[0]
+    gy = key(py, inv_res) - lo[1]
+    gz = key(pz, inv_res) - lo[2]
+    if gx < 0 or gy < 0 or gz < 0 or gx >= dims[0] or gy >= dims[1] or gz >= dims[2]:
+        return NO_VOXEL
+    return (gz * dims[1] + gy) * dims[0] + gx
+
+
+def _visit(idx, n, marks, occ_mark, free_mark, misses, buf):
+    """One voxel a ray marks free: into buf, or onto marks (and misses) unless already marked.
+
+    Specialised at compile time on which of marks / misses / buf are None (see the overload).
+    """
+
+
+@overload(_visit, inline="always", jit_options={"error_model": "numpy"})
+def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, buf):
+    if isinstance(marks, types.NoneType):
+        def into_buffer(idx, n, marks, occ_mark, free_mark, misses, buf):
+            buf[n] = idx
+        return into_buffer
+    if isinstance(misses, types.NoneType):
+        def mark(idx, n, marks, occ_mark, free_mark, misses, buf):
+            s = marks[idx]
+            # branch-free: whether a voxel is new is unpredictable
+            new = (s != occ_mark) & (s != free_mark)
+            marks[idx] = s + new * (free_mark - s)
+        return mark
+
+    def mark_and_count(idx, n, marks, occ_mark, free_mark, misses, buf):
+        s = marks[idx]
+        new = (s != occ_mark) & (s != free_mark)
+        marks[idx] = s + new * (free_mark - s)
+        misses[idx] += new
+    return mark_and_count
+
+
+@nb.njit(**JIT, inline="always")
+def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses, buf):
+    """Walks one ray from the origin o to the point p over the voxels it marks free.
+
+    All six coordinates are float32. The voxels are the in-grid ones among the origin's voxel and
+    every voxel crossed before the end voxel (OctoMap's ``computeRayKeys``); none when o and p
+    share a voxel. Each is passed to :func:`_visit` (buf, or marks and misses; the unused ones
+    are None, which numba prunes at compile time). Returns the number of voxels visited.
+    """
+    sx, sy, sz = key(ox, inv_res), key(oy, inv_res), key(oz, inv_res)
+    ex, ey, ez = key(px, inv_res), key(py, inv_res), key(pz, inv_res)
+    if sx == ex and sy == ey and sz == ez:
+        return 0
+    # direction and length in float32, as octomath::Vector3
+    dx = px - ox
+    dy = py - oy
+    dz = pz - oz
+    length = np.float32(math.sqrt(np.float64(dx * dx + dy * dy + dz * dz)))
+    dx = dx / length
+    dy = dy / length
+    dz = dz / length
+    half = np.float64(np.float32(res * 0.5))
+    big = 1.7976931348623157e308
+    stx = 1 if dx > 0 else (-1 if dx < 0 else 0)
+    sty = 1 if dy > 0 else (-1 if dy < 0 else 0)
+    stz = 1 if dz > 0 else (-1 if dz < 0 else 0)
+    if stx != 0:
+        tx = ((sx + 0.5) * res + stx * half - np.float64(ox)) / np.float64(dx)
+        ddx = res / abs(np.float64(dx))
+    else:
+        tx, ddx = big, big
+    if sty != 0:
+        ty = ((sy + 0.5) * res + sty * half - np.float64(oy)) / np.float64(dy)
+        ddy = res / abs(np.float64(dy))
+    else:
+        ty, ddy = big, big
+    if stz != 0:
+        tz = ((sz + 0.5) * res + stz * half - np.float64(oz)) / np.float64(dz)
+        ddz = res / abs(np.float64(dz))
+    else:
+        tz, ddz = big, big
+    flen = np.float64(length)
+
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    gx, gy, gz = sx - lo[0], sy - lo[1], sz - lo[2]
+    egx, egy, egz = ex - lo[0], ey - lo[1], ez - lo[2]
+    # axes on which the ray is outside the grid; leaving the grid (or never entering) ends the walk
+    n_out = 0
+    if gx < 0 or gx >= nx:
+        if (gx < 0 and stx <= 0) or (gx >= nx and stx >= 0):
+            return 0
+        n_out += 1
+    if gy < 0 or gy >= ny:
+        if (gy < 0 and sty <= 0) or (gy >= ny and sty >= 0):
+            return 0
+        n_out += 1
+    if gz < 0 or gz >= nz:
+        if (gz < 0 and stz <= 0) or (gz >= nz and stz >= 0):
+            return 0
+        n_out += 1
+    exit_x = nx if stx > 0 else -1  # the key at which the walk leaves the grid on each axis
+    exit_y = ny if sty > 0 else -1
+    exit_z = nz if stz > 0 else -1
+    enter_x = 0 if stx > 0 else nx - 1  # and at which it enters it, from outside
+    enter_y = 0 if sty > 0 else ny - 1
+    enter_z = 0 if stz > 0 else nz - 1
+    idx = (gz * ny + gy) * nx + gx
+    sdx, sdy, sdz = stx, sty * nx, stz * nx * ny
+    n = 0
+    if n_out == 0:
+        _visit(idx, n, marks, occ_mark, free_mark, misses, buf)
+        n = 1
+    remaining = abs(ex - sx) + abs(ey - sy) + abs(ez - sz)
+    while True:
+        # OctoMap's choice of axis: the smallest tMax, ties going to the later axis
+        if tx < ty and tx < tz:
+            tx += ddx
+            gx += stx
+            idx += sdx
+            if gx == exit_x:
+                break
+            if gx == enter_x:
+                n_out -= 1
+        elif not tx < ty and ty < tz:
+            ty += ddy
+            gy += sty
+            idx += sdy
+            if gy == exit_y:
+                break
+            if gy == enter_y:
+                n_out -= 1
+        else:
+            tz += ddz
+            gz += stz
+            idx += sdz
+            if gz == exit_z:
+                break
+            if gz == enter_z:
+                n_out -= 1
+        remaining -= 1
+        # the two stopping rules can only fire within a voxel or two of the end (remaining counts
+        # the steps to the end voxel until the walk overshoots it, then goes negative)
+        if remaining <= 3:
+            if remaining == 0 and gx == egx and gy == egy and gz == egz:
+                break  # reached the end voxel
+            if min(tx, min(ty, tz)) > flen:
+                break  # passed the endpoint without entering its voxel (rounding)
+        if n_out == 0:
+            _visit(idx, n, marks, occ_mark, free_mark, misses, buf)
+            n += 1
+    return n
+
+
+@nb.njit(**JIT, inline="always")
+def trace(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, buf):
+    """The voxels a ray marks free, in order from the sensor, written to buf; returns their count."""
+    return walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, None, 0, 0, None, buf)
+
+
+
+@nb.njit(**JIT)
+def ray_buffer(dims):
+    """Scratch for one ray's voxels: a walk visits at most nx + ny + nz + 3 of them (dims (3,) int64)."""
+    return np.empty(dims[0] + dims[1] + dims[2] + 3, dtype=np.int64)
+
+
+def as_points(points: np.ndarray, what: str) -> np.ndarray:
+    arr = np.asarray(points)
+    if arr.ndim != 2 or arr.shape[1] < 3:
+        raise ValueError(f"{what} must be an (N, >=3) array, got shape {arr.shape}")
+    xyz = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
+    bad = ~np.isfinite(xyz).all(axis=1)
+    if bad.any():
+        raise ValueError(f"{what} holds {int(bad.sum())} non-finite points; drop them before casting")
+    return xyz
+
+
+def as_origin(origin: np.ndarray) -> np.ndarray:
+    o = np.asarray(origin, dtype=np.float64).reshape(-1)
+    if o.shape != (3,) or not np.isfinite(o).all():
+        raise ValueError(f"a sensor origin must be 3 finite numbers, got {origin!r}")
+    return o.astype(np.float32)
+
+
+def grid_args(grid: Grid) -> tuple[float, np.ndarray, np.ndarray]:
+    return float(grid.voxel), grid.lower_key, grid.dims_xyz
