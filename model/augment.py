@@ -16,6 +16,7 @@ from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Augment, AugmentConfig, Grid
 from wysiwyg.pipeline.objects import ObjectDatabase, points_in_box
 from wysiwyg.pipeline.online import OnlineScratch, online_pass
+from wysiwyg.pipeline.sweeps import DT, SampleSweeps
 
 # Both paths are exact; the online pass pays only on fine grids with one or two objects
 # (bench/online_bench.py, paper grid: 0.3x with one object, 1.1x with four; at the tiny grid the
@@ -28,8 +29,7 @@ ONLINE_MIN_VOXELS = 2_000_000
 class Scene:
     """One training sample in the keyframe lidar frame."""
 
-    sweeps: list[np.ndarray]  # keyframe first, each (N, 5): x, y, z, intensity, dt
-    origins: np.ndarray  # (S, 3)
+    sample: SampleSweeps  # the points of every sweep, keyframe first
     boxes: np.ndarray  # (K, 9): x, y, z, w, l, h, yaw, vx, vy (velocity NaN -> 0)
     labels: np.ndarray  # (K,) class index
 
@@ -71,13 +71,13 @@ def split_pasted(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, mode: str
                  ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """Per sweep: the scene points naive mode drops (inside a pasted box, as SECOND), the pasted
     points (each to the sweep nearest its dt, keeping its dt) and their object numbers."""
-    dts = np.array([s[0, 4] if len(s) else 0.0 for s in scene.sweeps])
+    dts = scene.sample.dts
     q_points = [db.object_points(int(k)) for k in chosen]
     q_all = np.concatenate(q_points) if q_points else np.zeros((0, 5), np.float32)
     q_obj = np.concatenate([np.full(len(p), j) for j, p in enumerate(q_points)]) if q_points else np.zeros(0, int)
-    q_sweep = np.abs(q_all[:, 4][:, None] - dts[None, :]).argmin(axis=1) if len(q_all) else np.zeros(0, int)
+    q_sweep = np.abs(q_all[:, DT][:, None] - dts[None, :]).argmin(axis=1) if len(q_all) else np.zeros(0, int)
     removed = []
-    for pts in scene.sweeps:
+    for pts in scene.sample.points:
         inside = np.zeros(len(pts), bool)
         if mode == "naive":
             for b in db.box[chosen]:
@@ -96,13 +96,15 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
         raise ValueError("paste needs a pasting mode: naive, culling or drilling")
     removed, pasted, objects = split_pasted(scene, db, chosen, mode)
     if cached is not None and len(chosen) <= ONLINE_MAX_OBJECTS and np.prod(grid.shape) >= ONLINE_MIN_VOXELS:
-        out = online_pass(cached, scene.sweeps, removed, pasted, objects, scene.origins, grid, mode, scratch)
+        out = online_pass(cached, scene.sample.points, removed, pasted, objects, scene.sample.origins, grid, mode,
+                          scratch)
         counts, keep_p, keep_q = out.counts, out.keep_points, out.keep_pasted
         keyframe = np.where(counts.hits > 0, 1, np.where(counts.misses > 0, -1, 0)).astype(np.int8) \
-            if len(scene.sweeps) == 1 else None
+            if len(scene.sample) == 1 else None
     else:
         keep_p, keep_q, labels = [], [], []
-        for pts, r, q, obj, origin in zip(scene.sweeps, removed, pasted, objects, scene.origins, strict=True):
+        for pts, r, q, obj, origin in zip(scene.sample.points, removed, pasted, objects, scene.sample.origins,
+                                          strict=True):
             out = raycast.augmented_visibility(pts[~r], q, obj, origin, grid, mode)
             keep = np.zeros(len(pts), bool)
             keep[~r] = out.keep_points
@@ -112,12 +114,13 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
         counts = raycast.TemporalCounts(sum((lab == 1).astype(np.uint8) for lab in labels),
                                         sum((lab == -1).astype(np.uint8) for lab in labels))
         keyframe = labels[0]
-    sweeps = [np.concatenate([pts[kp], q[kq]]) for pts, q, kp, kq in zip(scene.sweeps, pasted, keep_p, keep_q,
+    sweeps = [np.concatenate([pts[kp], q[kq]]) for pts, q, kp, kq in zip(scene.sample.points, pasted, keep_p, keep_q,
                                                                             strict=True)]
     boxes = db.box[chosen]
     new_boxes = np.concatenate([scene.boxes, np.nan_to_num(np.concatenate([boxes[:, :7], db.velocity[chosen]], 1))])
     new_labels = np.concatenate([scene.labels, db.label[chosen]])
-    return Pasted(Scene(sweeps, scene.origins, new_boxes, new_labels), counts, keyframe, keep_p, keep_q)
+    sample = SampleSweeps(sweeps, scene.sample.origins, scene.sample.dts, scene.sample.dropped)
+    return Pasted(Scene(sample, new_boxes, new_labels), counts, keyframe, keep_p, keep_q)
 
 
 def flip(points: np.ndarray, boxes: np.ndarray, volume: np.ndarray, axis: str) -> tuple[np.ndarray, np.ndarray,

@@ -25,7 +25,7 @@ from wysiwyg.pipeline.objects import ObjectDatabase, ObjectDatabaseError, open_o
 from wysiwyg.pipeline.online import OnlineScratch
 from wysiwyg.pipeline.raycast import TemporalCounts
 from wysiwyg.pipeline.store import COMPLETE, StoreError, VisibilityStore
-from wysiwyg.pipeline.sweeps import load_sample_sweeps
+from wysiwyg.pipeline.sweeps import read_sample
 
 
 @dataclass(frozen=True)
@@ -140,15 +140,11 @@ class StoreDataset(Dataset):
         self.epoch = epoch
 
     def scene(self, i: int) -> Scene:
-        index, spec = self.index, self.store.spec
-        n = 1 + self.n_sweeps if self.n_sweeps else 1
-        n = min(n, int(index.sweep_count[i]))
-        files = [str(Path(spec.dataroot) / p) for p in index.sweep_path[i, :n]]
-        sweeps, origins, _ = load_sample_sweeps(files, index.sweep_transform[i, :n], index.sweep_dt[i, :n],
-                                                spec.sweeps.near_radius)
-        b = index.boxes(i)
+        spec = self.store.spec
+        sample = read_sample(self.index, i, spec.dataroot, spec.sweeps.near_radius, 1 + self.n_sweeps)
+        b = self.index.boxes(i)
         boxes = np.concatenate([b.box, np.nan_to_num(b.velocity)], axis=1)
-        return Scene(sweeps, origins, boxes, b.label)
+        return Scene(sample, boxes, b.label)
 
     def __getitem__(self, item: int) -> Item:
         i = int(self.samples[item])
@@ -174,7 +170,7 @@ class StoreDataset(Dataset):
             volume = self.store.instantaneous(i).astype(np.float32)
         else:
             volume = _probability(self.store.logodds(i))
-        points = np.concatenate(scene.sweeps)[:, [0, 1, 2, 4]].astype(np.float32)
+        points = scene.sample.network_points()
         boxes, labels = scene.boxes, scene.labels
         if self.train:
             for axis, enabled in (("x", self.cfg.augment.flip_x), ("y", self.cfg.augment.flip_y)):

@@ -14,7 +14,7 @@ from matplotlib.colors import ListedColormap  # noqa: E402
 from wysiwyg.pipeline.classes import DETECTION_CLASSES  # noqa: E402
 from wysiwyg.pipeline.config import Grid  # noqa: E402
 from wysiwyg.pipeline.store import VisibilityStore  # noqa: E402
-from wysiwyg.pipeline.sweeps import SweepError, load_sample_sweeps  # noqa: E402
+from wysiwyg.pipeline.sweeps import DT, SweepError, X, Y, read_sample  # noqa: E402
 
 VISIBILITY_COLOURS = ListedColormap(["tab:blue", "lightgrey", "tab:red"])  # free, unknown, occupied
 
@@ -97,11 +97,8 @@ def inspect_sample(store: VisibilityStore, token: str, out: Path | None = None, 
     fig, ax = plt.subplots(figsize=(7, 7), dpi=110)
     note = ""
     try:
-        files = [str(Path(spec.dataroot) / p) for p in index.sweep_path[i, :n_sweeps]]
-        sweeps, _, _ = load_sample_sweeps(files, index.sweep_transform[i, :n_sweeps], index.sweep_dt[i, :n_sweeps],
-                                          spec.sweeps.near_radius)
-        pts = np.concatenate(sweeps)
-        ax.scatter(pts[:, 0], pts[:, 1], s=0.2, c=pts[:, 4], cmap="viridis_r", linewidths=0)
+        pts = read_sample(index, i, spec.dataroot, spec.sweeps.near_radius).merged()
+        ax.scatter(pts[:, X], pts[:, Y], s=0.2, c=pts[:, DT], cmap="viridis_r", linewidths=0)
     except SweepError as err:
         note = f" (points unavailable: {err})"
     for box, label in zip(boxes.box, boxes.label, strict=True):

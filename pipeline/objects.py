@@ -29,6 +29,7 @@ import numba as nb
 import numpy as np
 import zarr
 from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex
+from wysiwyg.pipeline.sweeps import SampleSweeps
 
 MOVING_SPEED = 0.5  # m/s: above it an object is cropped per sweep
 COUNTS_ARRAY = "object_points"
@@ -80,9 +81,9 @@ def _in_boxes(points, boxes):
     return out
 
 
-def extract_objects(sweeps: list[np.ndarray], boxes: Boxes) -> SampleObjects:
-    """Crops every box of one sample from its sweeps ((N, 5) each, keyframe frame, dt last)."""
-    merged = np.concatenate(sweeps) if sweeps else np.zeros((0, 5), np.float32)
+def extract_objects(sample: SampleSweeps, boxes: Boxes) -> SampleObjects:
+    """Crops every box of one sample from its sweeps."""
+    merged = sample.merged()
     velocity = np.nan_to_num(boxes.velocity)
     everyone = np.arange(len(boxes))
     moving = everyone[np.hypot(velocity[:, 0], velocity[:, 1]) > MOVING_SPEED]
@@ -91,9 +92,9 @@ def extract_objects(sweeps: list[np.ndarray], boxes: Boxes) -> SampleObjects:
     if static.size:
         for k, mask in zip(static, _in_boxes(merged, boxes.box[static]), strict=True):
             found[k].append(merged[mask])
-    for pts in sweeps if moving.size else []:
+    for pts, dt in zip(sample.points, sample.dts, strict=True) if moving.size else []:
         moved = boxes.box[moving].copy()
-        moved[:, :2] -= velocity[moving] * (pts[0, 4] if len(pts) else 0.0)
+        moved[:, :2] -= velocity[moving] * dt
         for k, mask in zip(moving, _in_boxes(pts, moved), strict=True):
             found[k].append(pts[mask])
     chunks = [np.concatenate(f) if f else np.zeros((0, 5), np.float32) for f in found]

@@ -103,16 +103,15 @@ def run_job(job: Job, settings: JobSettings) -> JobResult:
     start = time.perf_counter()
     numba.set_num_threads(max(1, min(settings.threads, numba.config.NUMBA_NUM_THREADS)))
     try:
-        sweeps, origins, nonfinite = load_sample_sweeps(list(job.files), job.transforms, job.dts,
-                                                        settings.sweeps.near_radius)
+        sample = load_sample_sweeps(list(job.files), job.transforms, job.dts, settings.sweeps.near_radius)
     except SweepError as err:
         return JobResult(job.index, job.token, BAD, str(err), 0, 0, time.perf_counter() - start)
-    inst, temporal = compute_volumes(sweeps, origins, settings.grid, settings.logodds, settings.threads)
+    inst, temporal = compute_volumes(sample.points, sample.origins, settings.grid, settings.logodds, settings.threads)
     store = VisibilityStore.open(Path(settings.store), mode="r+")
-    part = object_db.extract_objects(sweeps, job.boxes) if job.boxes is not None else None
+    part = object_db.extract_objects(sample, job.boxes) if job.boxes is not None else None
     n_objects = int((part.num_points > 0).sum()) if part is not None else 0
-    store.write_sample(job.index, inst, temporal, nonfinite, part)
-    return JobResult(job.index, job.token, COMPLETE, "", nonfinite, n_objects, time.perf_counter() - start)
+    store.write_sample(job.index, inst, temporal, sample.dropped, part)
+    return JobResult(job.index, job.token, COMPLETE, "", sample.dropped, n_objects, time.perf_counter() - start)
 
 
 def execute_serial(jobs: Iterable[Job], settings: JobSettings) -> Iterable[JobResult]:

@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from wysiwyg.pipeline.nuscenes_index import SampleIndex
 
 POINT_DIMS = 5  # x, y, z, intensity, ring index (nuScenes .pcd.bin)
+# the columns of a sample's points (keyframe lidar frame): the file's, the ring index replaced by
+# the sweep's time lag
+X, Y, Z, INTENSITY, DT = range(5)
+SAMPLE_COLUMNS = ("x", "y", "z", "intensity", "dt")
+NETWORK_COLUMNS = (X, Y, Z, DT)  # the detector's point features
 
 
 class SweepError(ValueError):
@@ -63,12 +70,33 @@ def moved_copies(points: np.ndarray, n: int, step: float = 0.5, yaw_deg: float =
     return sweeps, np.array(origins)
 
 
-def load_sample_sweeps(files: list[str], transforms: np.ndarray, dts: np.ndarray, near_radius: float
-                       ) -> tuple[list[np.ndarray], np.ndarray, int]:
-    """The sweeps of one sample in the keyframe lidar frame, keyframe first.
+@dataclass(frozen=True)
+class SampleSweeps:
+    """The sweeps of one sample in the keyframe lidar frame, keyframe first."""
 
-    Each sweep (N, 5): x, y, z, intensity, dt. Points near the sensor are dropped in the sweep's
-    own frame, non-finite ones everywhere (and counted). Returns (sweeps, origins (S, 3), dropped).
+    points: list[np.ndarray]  # per sweep (N_s, 5) float32, SAMPLE_COLUMNS
+    origins: np.ndarray  # (S, 3) float64: each sweep's sensor position
+    dts: np.ndarray  # (S,) float64, s: t_keyframe - t_sweep
+    dropped: int = 0  # non-finite points dropped while reading
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def merged(self) -> np.ndarray:
+        """(N, 5) all sweeps' points, SAMPLE_COLUMNS."""
+        return np.concatenate(self.points) if self.points else np.zeros((0, len(SAMPLE_COLUMNS)), np.float32)
+
+    def network_points(self) -> np.ndarray:
+        """(N, 4) float32 x, y, z, dt: what the detector reads, keyframe first."""
+        return self.merged()[:, NETWORK_COLUMNS].astype(np.float32)
+
+
+def load_sample_sweeps(files: list[str], transforms: np.ndarray, dts: np.ndarray, near_radius: float
+                       ) -> SampleSweeps:
+    """Reads the sweeps of one sample, each with its sweep -> keyframe transform and time lag.
+
+    Points near the sensor are dropped in the sweep's own frame, non-finite ones everywhere (and
+    counted).
     """
     sweeps, origins, dropped = [], [], 0
     for path, matrix, dt in zip(files, transforms, dts, strict=True):
@@ -76,7 +104,16 @@ def load_sample_sweeps(files: list[str], transforms: np.ndarray, dts: np.ndarray
         dropped += bad
         points = drop_near_sensor(points, near_radius)
         moved = transform(points, matrix)
-        moved[:, 4] = dt  # the ring index is not used downstream; the time lag is
+        moved[:, DT] = dt  # the ring index is not used downstream; the time lag is
         sweeps.append(moved)
         origins.append(matrix[:3, 3])
-    return sweeps, np.asarray(origins, dtype=np.float64).reshape(-1, 3), dropped
+    return SampleSweeps(sweeps, np.asarray(origins, dtype=np.float64).reshape(-1, 3),
+                        np.asarray(dts, np.float64).reshape(-1), dropped)
+
+
+def read_sample(index: SampleIndex, i: int, dataroot: str | Path, near_radius: float,
+                n: int | None = None) -> SampleSweeps:
+    """Sample i of an index: its keyframe and up to n - 1 previous sweeps (default all it has)."""
+    n = int(index.sweep_count[i]) if n is None else min(n, int(index.sweep_count[i]))
+    files = [str(Path(dataroot) / p) for p in index.sweep_path[i, :n]]
+    return load_sample_sweeps(files, index.sweep_transform[i, :n], index.sweep_dt[i, :n], near_radius)

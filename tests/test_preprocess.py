@@ -21,7 +21,7 @@ from wysiwyg.pipeline.objects import ObjectDatabaseError, open_objects, points_i
 from wysiwyg.pipeline.preprocess import compute_volumes, preprocess
 from wysiwyg.pipeline.simulate.writer import simulate_dataset
 from wysiwyg.pipeline.store import BAD, COMPLETE, StoreError, VisibilityStore
-from wysiwyg.pipeline.sweeps import drop_near_sensor, load_sample_sweeps, load_sweep
+from wysiwyg.pipeline.sweeps import drop_near_sensor, load_sweep, read_sample
 
 TINY = load_config("tiny")
 
@@ -42,10 +42,8 @@ def small_dataroot(tmp_path: Path) -> Path:
 
 
 def _sample_inputs(store: VisibilityStore, i: int):
-    index, spec = store.index, store.spec
-    n = int(index.sweep_count[i])
-    files = [str(Path(spec.dataroot) / p) for p in index.sweep_path[i, :n]]
-    return load_sample_sweeps(files, index.sweep_transform[i, :n], index.sweep_dt[i, :n], spec.sweeps.near_radius)
+    sample = read_sample(store.index, i, store.spec.dataroot, store.spec.sweeps.near_radius)
+    return sample.points, sample.origins
 
 
 def test_index_matches_the_devkit(train_store: Path, mini_nusc) -> None:
@@ -68,7 +66,7 @@ def test_store_round_trips_the_kernels_output(train_store: Path) -> None:
     store = VisibilityStore.open(train_store)
     assert (store.status() == COMPLETE).all()
     for i in (0, 17):
-        sweeps, origins, _ = _sample_inputs(store, i)
+        sweeps, origins = _sample_inputs(store, i)
         inst, temporal = compute_volumes(sweeps, origins, TINY.grid, TINY.logodds)
         np.testing.assert_array_equal(store.instantaneous(i), inst)
         np.testing.assert_array_equal(store.temporal_raw(i), temporal)
@@ -103,7 +101,7 @@ def test_clamped_store_is_within_its_stated_bound(mini_dataroot: Path, tmp_path:
     preprocess(mini_dataroot, "val", cfg, store_path=path)
     store = VisibilityStore.open(path)
     assert store.group.attrs["temporal_encoding"] == "quantized"
-    sweeps, origins, _ = _sample_inputs(store, 2)
+    sweeps, origins = _sample_inputs(store, 2)
     exact, known = raycast.temporal_logodds(sweeps[::-1], origins[::-1], cfg.grid, cfg.logodds)
     bound = (cfg.logodds.clamp_max - cfg.logodds.clamp_min) / 508 + 1e-6
     np.testing.assert_array_equal(store.known(2), known)
@@ -279,7 +277,7 @@ def test_object_database(train_store: Path) -> None:
         moving = np.hypot(*np.nan_to_num(db.velocity[k])) > 0.5
         if not moving:
             # exactly the points of the sample's sweeps inside its box
-            sweeps, _, _ = _sample_inputs(store, i)
+            sweeps, _ = _sample_inputs(store, i)
             merged = np.concatenate(sweeps)
             np.testing.assert_array_equal(pts, merged[points_in_box(merged, db.box[k])].astype(np.float32))
         multi_sweep += len(np.unique(pts[:, 4])) > 1
