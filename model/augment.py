@@ -59,7 +59,7 @@ def sample_objects(db: ObjectDatabase, existing: np.ndarray, cfg: AugmentConfig,
         for k in rng.permutation(pool)[: cfg.max_per_class * 3]:  # a few tries per slot
             if sum(db.label[c] == label for c in chosen) >= cfg.max_per_class:
                 break
-            box = torch.as_tensor(db.box[k][None, :7], dtype=torch.float32)
+            box = torch.as_tensor(db.box(k)[None, :7], dtype=torch.float32)
             if taken.shape[0] and float(nearest_bev_iou(box, taken).max()) > 0.0:
                 continue
             chosen.append(int(k))
@@ -80,7 +80,7 @@ def split_pasted(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, mode: str
     for pts in scene.sample.points:
         inside = np.zeros(len(pts), bool)
         if mode == "naive":
-            for b in db.box[chosen]:
+            for b in db.box(chosen):
                 inside |= points_in_box(pts, b)
         removed.append(inside)
     return removed, [q_all[q_sweep == s] for s in range(len(dts))], [q_obj[q_sweep == s] for s in range(len(dts))]
@@ -116,8 +116,7 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
         keyframe = labels[0]
     sweeps = [np.concatenate([pts[kp], q[kq]]) for pts, q, kp, kq in zip(scene.sample.points, pasted, keep_p, keep_q,
                                                                             strict=True)]
-    boxes = db.box[chosen]
-    new_boxes = np.concatenate([scene.boxes, np.nan_to_num(np.concatenate([boxes[:, :7], db.velocity[chosen]], 1))])
+    new_boxes = np.concatenate([scene.boxes, np.nan_to_num(np.concatenate([db.box(chosen), db.velocity(chosen)], 1))])
     new_labels = np.concatenate([scene.labels, db.label[chosen]])
     sample = SampleSweeps(sweeps, scene.sample.origins, scene.sample.dts, scene.sample.dropped)
     return Pasted(Scene(sample, new_boxes, new_labels), counts, keyframe, keep_p, keep_q)

@@ -59,26 +59,45 @@ def points_in_box(points: np.ndarray, box: np.ndarray, margin: float = 0.0) -> n
             & (np.abs(d[:, 2]) <= box[5] / 2 + margin))
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _inside(points, i, cx, cy, cz, half_w, half_l, half_h, c, s, radius):
+    dx = points[i, 0] - cx
+    if abs(dx) > radius:
+        return False
+    dy = points[i, 1] - cy
+    if abs(dy) > radius or abs(points[i, 2] - cz) > half_h:
+        return False
+    return abs(c * dx + s * dy) <= half_l and abs(-s * dx + c * dy) <= half_w
+
+
 @nb.njit(cache=True, nogil=True, parallel=True)
 def _in_boxes(points, boxes):
-    """(K, N) mask of the points (N, >=3) inside each box (K, 7); a radius test skips most pairs."""
+    """The points (N, >=3) inside each box (K, 7) as CSR: box j's are idx[ptr[j]:ptr[j + 1]], in
+    point order. Two passes over the boxes in parallel (count, then fill); a radius test skips most
+    pairs."""
     n, k = points.shape[0], boxes.shape[0]
-    out = np.zeros((k, n), dtype=np.bool_)
+    counts = np.zeros(k + 1, dtype=np.int64)
     for j in nb.prange(k):
-        cx, cy, cz = boxes[j, 0], boxes[j, 1], boxes[j, 2]
-        w, l, h, yaw = boxes[j, 3], boxes[j, 4], boxes[j, 5], boxes[j, 6]
-        c, s = np.cos(yaw), np.sin(yaw)
-        radius = 0.5 * np.sqrt(w * w + l * l)
+        cx, cy, cz, w, l, h, yaw = boxes[j, 0], boxes[j, 1], boxes[j, 2], boxes[j, 3], boxes[j, 4], boxes[j, 5], \
+            boxes[j, 6]
+        c, s, radius = np.cos(yaw), np.sin(yaw), 0.5 * np.sqrt(w * w + l * l)
+        m = 0
         for i in range(n):
-            dx = points[i, 0] - cx
-            if abs(dx) > radius:
-                continue
-            dy = points[i, 1] - cy
-            if abs(dy) > radius or abs(points[i, 2] - cz) > h / 2:
-                continue
-            if abs(c * dx + s * dy) <= l / 2 and abs(-s * dx + c * dy) <= w / 2:
-                out[j, i] = True
-    return out
+            if _inside(points, i, cx, cy, cz, w / 2, l / 2, h / 2, c, s, radius):
+                m += 1
+        counts[j + 1] = m
+    ptr = np.cumsum(counts)
+    idx = np.empty(ptr[k], dtype=np.int64)
+    for j in nb.prange(k):
+        cx, cy, cz, w, l, h, yaw = boxes[j, 0], boxes[j, 1], boxes[j, 2], boxes[j, 3], boxes[j, 4], boxes[j, 5], \
+            boxes[j, 6]
+        c, s, radius = np.cos(yaw), np.sin(yaw), 0.5 * np.sqrt(w * w + l * l)
+        t = ptr[j]
+        for i in range(n):
+            if _inside(points, i, cx, cy, cz, w / 2, l / 2, h / 2, c, s, radius):
+                idx[t] = i
+                t += 1
+    return ptr, idx
 
 
 def extract_objects(sample: SampleSweeps, boxes: Boxes) -> SampleObjects:
@@ -90,13 +109,15 @@ def extract_objects(sample: SampleSweeps, boxes: Boxes) -> SampleObjects:
     static = np.setdiff1d(everyone, moving)
     found: list[list[np.ndarray]] = [[] for _ in everyone]
     if static.size:
-        for k, mask in zip(static, _in_boxes(merged, boxes.box[static]), strict=True):
-            found[k].append(merged[mask])
+        ptr, idx = _in_boxes(merged, boxes.box[static])
+        for j, k in enumerate(static):
+            found[k].append(merged[idx[ptr[j]:ptr[j + 1]]])
     for pts, dt in zip(sample.points, sample.dts, strict=True) if moving.size else []:
         moved = boxes.box[moving].copy()
         moved[:, :2] -= velocity[moving] * dt
-        for k, mask in zip(moving, _in_boxes(pts, moved), strict=True):
-            found[k].append(pts[mask])
+        ptr, idx = _in_boxes(pts, moved)
+        for j, k in enumerate(moving):
+            found[k].append(pts[idx[ptr[j]:ptr[j + 1]]])
     chunks = [np.concatenate(f) if f else np.zeros((0, 5), np.float32) for f in found]
     return SampleObjects(np.concatenate(chunks).astype(np.float32) if chunks else np.zeros((0, 5), np.float32),
                          np.array([len(c) for c in chunks], np.int32))
@@ -131,8 +152,9 @@ def missing_samples(root: zarr.Group, path: Path, samples: np.ndarray) -> np.nda
 class ObjectDatabase:
     """The objects of a store: their index in memory, their points read on demand.
 
-    Objects are numbered in (sample, box) order. ``box`` (K, 7), ``velocity`` (K, 2, NaN where
-    unknown), ``label`` (K,), ``num_points`` (K,), ``sample`` (K,), ``token`` (K,) str.
+    Objects are numbered in (sample, box) order; per object ``label``, ``num_points``, ``sample``
+    and ``row`` (its row in the index's boxes, which hold its box, velocity and token: 40 bytes an
+    object, about 50 MB for nuScenes train).
     """
 
     def __init__(self, root: zarr.Group, index: SampleIndex, samples: np.ndarray) -> None:
@@ -144,13 +166,25 @@ class ObjectDatabase:
         # where each object starts within its sample's points
         before = np.cumsum(counts, axis=1) - counts
         self.start = before[sample, box_no].astype(np.int64)
-        rows = index.box_offsets[sample] + box_no
-        b = index.boxes_all
-        self.box, self.velocity, self.label, self.token = b.box[rows], b.velocity[rows], b.label[rows], b.token[rows]
+        self.row = (index.box_offsets[sample] + box_no).astype(np.int64)
+        self._boxes = index.boxes_all
+        self.label = self._boxes.label[self.row]
         self._points = root[POINTS_GROUP]
 
     def __len__(self) -> int:
         return int(self.sample.shape[0])
+
+    def box(self, k) -> np.ndarray:
+        """(7,) or (n, 7): the keyframe box of object(s) k."""
+        return self._boxes.box[self.row[k]]
+
+    def velocity(self, k) -> np.ndarray:
+        """(2,) or (n, 2), NaN where unknown."""
+        return self._boxes.velocity[self.row[k]]
+
+    def token(self, k) -> str | np.ndarray:
+        """The annotation token(s)."""
+        return self._boxes.token[self.row[k]]
 
     def object_points(self, k: int) -> np.ndarray:
         """(n, 5) float32 points of object k (reads only the chunks that hold them)."""

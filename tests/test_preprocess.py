@@ -270,16 +270,16 @@ def test_object_database(train_store: Path) -> None:
     multi_sweep = 0
     for k in range(0, len(db), 37):
         i = int(db.sample[k])
-        row = int(np.flatnonzero(index.boxes(i).token == db.token[k])[0])
-        np.testing.assert_array_equal(db.box[k], index.boxes(i).box[row])  # the index's own box
+        row = int(np.flatnonzero(index.boxes(i).token == db.token(k))[0])
+        np.testing.assert_array_equal(db.box(k), index.boxes(i).box[row])  # the index's own box
         pts = db.object_points(k)
         assert len(pts) == db.num_points[k]
-        moving = np.hypot(*np.nan_to_num(db.velocity[k])) > 0.5
+        moving = np.hypot(*np.nan_to_num(db.velocity(k))) > 0.5
         if not moving:
             # exactly the points of the sample's sweeps inside its box
             sweeps, _ = _sample_inputs(store, i)
             merged = np.concatenate(sweeps)
-            np.testing.assert_array_equal(pts, merged[points_in_box(merged, db.box[k])].astype(np.float32))
+            np.testing.assert_array_equal(pts, merged[points_in_box(merged, db.box(k))].astype(np.float32))
         multi_sweep += len(np.unique(pts[:, 4])) > 1
     assert multi_sweep > 0
 
