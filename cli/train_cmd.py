@@ -24,7 +24,10 @@ from wysiwyg.pipeline.config import Augment, Fusion
 @click.option("--sweeps", type=int, default=None,
               help="Previous sweeps: the store's (default, multi-frame) or 0 (single-frame: keyframe points, "
               "instantaneous visibility).")
-@click.option("--epochs", type=click.IntRange(1), default=None, help="Epochs (default: the config's).")
+@click.option("--epochs", type=click.IntRange(1), default=None,
+              help="Epochs over the train frames (default: the config's; given, it replaces the config's steps).")
+@click.option("--steps", type=click.IntRange(1), default=None,
+              help="Length of the schedule in steps (default: the config's [train] steps, if set).")
 @click.option("--batch-size", type=click.IntRange(1), default=None, help="Samples per step (default: the config's).")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Where to train.")
 @click.option("--workers", type=click.IntRange(0), default=None, help="DataLoader worker processes.")
@@ -36,12 +39,13 @@ from wysiwyg.pipeline.config import Augment, Fusion
               "(the two agree exactly; for comparison).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def train(config_name: str, store: Path, out: Path, fusion: str | None, augment: str | None, sweeps: int | None,
-          epochs: int | None, batch_size: int | None, device: str, workers: int | None, resume: bool,
+          epochs: int | None, steps: int | None, batch_size: int | None, device: str, workers: int | None, resume: bool,
           limit: int | None, exact: bool, quiet: bool) -> None:
     """Train on a store with Adam and the one-cycle schedule; a checkpoint per epoch and on Ctrl-C.
 
     Example: wysiwyg train --config tiny --store cache/v1.0-mini-mini_train-tiny.zarr --out runs/demo
     """
+    from wysiwyg.model.run import RunError
     from wysiwyg.model.train import TrainOptions
     from wysiwyg.model.train import train as run
     from wysiwyg.pipeline.store import StoreError
@@ -56,8 +60,11 @@ def train(config_name: str, store: Path, out: Path, fusion: str | None, augment:
 
         if not torch.cuda.is_available():
             raise click.BadParameter("no CUDA device is available here", param_hint="--device")
+    if steps is None and epochs is None:
+        steps = cfg.train.steps or None
     opts = TrainOptions(store, out, epochs or cfg.train.epochs, batch_size or cfg.train.batch_size, device, resume,
-                        cfg.train.num_workers if workers is None else workers, sweeps, limit=limit, exact=exact)
+                        cfg.train.num_workers if workers is None else workers, sweeps, limit=limit, exact=exact,
+                        steps=steps)
     bar = tqdm(unit="step", disable=quiet, desc="train")
 
     def on_step(s) -> None:
@@ -66,7 +73,7 @@ def train(config_name: str, store: Path, out: Path, fusion: str | None, augment:
 
     try:
         logs = run(cfg, opts, on_step)
-    except StoreError as err:
+    except (StoreError, RunError) as err:
         raise click.ClickException(str(err)) from err
     except KeyboardInterrupt:
         bar.close()

@@ -27,9 +27,9 @@ class AnchorSpec:
     sizes: tuple[tuple[float, float, float], ...]
     z: float
     yaws: tuple[float, ...]
-    match: float  # IoU (or, by distance, metres within which an anchor matches)
-    unmatch: float
-    by_distance: bool = False
+    match: float  # similarity at or above which an anchor is positive: the IoU, or 1 - d^2 by distance
+    unmatch: float  # similarity under which it is negative (ignored in between)
+    by_distance: bool = False  # similarity 1 - d^2 of the centres' distance d in metres (the release's)
 
 
 _BOTH = (0.0, math.pi / 2)
@@ -43,7 +43,8 @@ ANCHORS: dict[str, AnchorSpec] = {
     "bicycle": AnchorSpec("bicycle", ((0.60, 1.68, 1.27),), -1.04, _BOTH, 0.3, 0.2),
     "motorcycle": AnchorSpec("motorcycle", ((0.76, 2.10, 1.44),), -0.99, _BOTH, 0.3, 0.2),
     "pedestrian": AnchorSpec("pedestrian", ((0.66, 0.73, 1.76),), -0.74, (0.0,), 0.2, 0.1),
-    "traffic_cone": AnchorSpec("traffic_cone", ((0.40, 0.40, 1.06),), -1.28, (0.0,), 0.5, 1.0, by_distance=True),
+    # positive within sqrt(0.5) = 0.71 m, ignored to sqrt(0.65) = 0.81 m
+    "traffic_cone": AnchorSpec("traffic_cone", ((0.40, 0.40, 1.06),), -1.28, (0.0,), 0.5, 0.35, by_distance=True),
 }
 LARGE_HEAD = ("car", "truck", "trailer", "bus", "construction_vehicle")
 SMALL_HEAD = ("pedestrian", "traffic_cone", "bicycle", "motorcycle", "barrier")
@@ -82,16 +83,18 @@ def anchor_grid(classes: tuple[str, ...], x_range: tuple[float, float], y_range:
 
 @dataclass(frozen=True)
 class Targets:
-    """Per anchor: label (IGNORE, NEGATIVE or 1 + class in head), box codes, direction bin."""
+    """Per anchor: label (IGNORE, NEGATIVE or 1 + class in head), box codes, direction bin, weight."""
 
     labels: Tensor  # (A,) long
     codes: Tensor  # (A, 9) float, meaningful where labels > 0
     direction: Tensor  # (A,) long: 1 when the box's yaw points backwards relative to the anchor
+    weight: Tensor  # (A,) float: the matched box's loss weight for positives, 1 elsewhere
 
 
 def assign(anchors: Tensor, anchor_class: Tensor, classes: tuple[str, ...], gt_boxes: Tensor, gt_class: Tensor,
-           coder: BoxCoder | None = None) -> Targets:
-    """Matches anchors (A, 7) of a head to its ground truth: gt_boxes (G, 9), gt_class (G,) in-head indices."""
+           gt_weight: Tensor | None = None, coder: BoxCoder | None = None) -> Targets:
+    """Matches anchors (A, 7) of a head to its ground truth: gt_boxes (G, 9), gt_class (G,) in-head
+    indices, gt_weight (G,) each box's loss weight (default 1)."""
     coder = coder or BoxCoder()
     n = anchors.shape[0]
     labels = torch.full((n,), NEGATIVE, dtype=torch.long)
@@ -103,16 +106,13 @@ def assign(anchors: Tensor, anchor_class: Tensor, classes: tuple[str, ...], gt_b
         if gi.numel() == 0 or ai.numel() == 0:
             continue
         if spec.by_distance:
-            similarity = -torch.cdist(anchors[ai, :2], gt_boxes[gi, :2])  # (a, g): minus the distance
-            best, arg = similarity.max(dim=1)
-            pos, neg = -best <= spec.match, -best > spec.unmatch
-            reachable = torch.ones(gi.numel(), dtype=torch.bool)
+            similarity = 1.0 - torch.cdist(anchors[ai, :2], gt_boxes[gi, :2]) ** 2  # (a, g)
         else:
             similarity = nearest_bev_iou(anchors[ai], gt_boxes[gi])  # (a, g)
-            best, arg = similarity.max(dim=1)
-            pos, neg = best >= spec.match, best < spec.unmatch
-            reachable = similarity.max(dim=0).values > 0
-        # every box keeps its best anchor, whatever the thresholds say
+        best, arg = similarity.max(dim=1)
+        pos, neg = best >= spec.match, best < spec.unmatch
+        reachable = similarity.max(dim=0).values > 0
+        # every box keeps its best anchor, whatever the thresholds say (if it overlaps any)
         forced = similarity.argmax(dim=0)[reachable]
         arg[forced] = torch.nonzero(reachable).squeeze(1)
         pos[forced] = True
@@ -123,11 +123,14 @@ def assign(anchors: Tensor, anchor_class: Tensor, classes: tuple[str, ...], gt_b
     positive = labels > 0
     codes = torch.zeros((n, 9))
     direction = torch.zeros(n, dtype=torch.long)
+    weight = torch.ones(n)
     if positive.any():
         boxes = gt_boxes[matched[positive]]
         codes[positive] = coder.encode(boxes, anchors[positive])
         direction[positive] = direction_bin(boxes[:, 6] - anchors[positive, 6])
-    return Targets(labels, codes, direction)
+        if gt_weight is not None:
+            weight[positive] = gt_weight[matched[positive]].float()
+    return Targets(labels, codes, direction, weight)
 
 
 def direction_bin(yaw_difference: Tensor) -> Tensor:

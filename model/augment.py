@@ -6,17 +6,16 @@ augmentation is a function of its seed.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
-import torch
-from wysiwyg.model.boxes import nearest_bev_iou
+from wysiwyg.model.boxes import bev_overlaps
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Augment, AugmentConfig, Grid
 from wysiwyg.pipeline.objects import ObjectDatabase, points_in_box
 from wysiwyg.pipeline.online import OnlineScratch, online_pass
-from wysiwyg.pipeline.sweeps import DT, SampleSweeps
+from wysiwyg.pipeline.sweeps import DT, NETWORK_COLUMNS, SAMPLE_COLUMNS, SampleSweeps
 
 # Both paths are exact; the online pass pays only on fine grids with one or two objects
 # (bench/online_bench.py, paper grid: 0.3x with one object, 1.1x with four; at the tiny grid the
@@ -29,9 +28,17 @@ ONLINE_MIN_VOXELS = 2_000_000
 class Scene:
     """One training sample in the keyframe lidar frame."""
 
-    sample: SampleSweeps  # the points of every sweep, keyframe first
+    sample: SampleSweeps  # the scene's own points of every sweep, keyframe first
     boxes: np.ndarray  # (K, 9): x, y, z, w, l, h, yaw, vx, vy (velocity NaN -> 0)
     labels: np.ndarray  # (K,) class index
+    weights: np.ndarray  # (K,) loss weight of each box (pasted ones: AugmentConfig.pasted_weight)
+    pasted: np.ndarray = field(default_factory=lambda: np.zeros((0, len(SAMPLE_COLUMNS)), np.float32))
+    # (M, 5) SAMPLE_COLUMNS: the pasted points that survive Alg. 1, in sweep order
+
+    def network_points(self) -> np.ndarray:
+        """(N, 4) x, y, z, dt in the order pillars are filled: keyframe, older sweeps, pasted last."""
+        return np.concatenate([self.sample.network_points(),
+                               self.pasted[:, NETWORK_COLUMNS].astype(np.float32)])
 
 
 @dataclass(frozen=True)
@@ -45,25 +52,27 @@ class Pasted:
     keep_pasted: list[np.ndarray]  # per sweep: which pasted points survive
 
 
-def sample_objects(db: ObjectDatabase, existing: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator
-                   ) -> np.ndarray:
-    """Indices of database objects to paste: up to max_per_class of each configured class, at their
-    original pose, none overlapping (BEV) an existing box or each other."""
+def sample_objects(db: ObjectDatabase, boxes: np.ndarray, labels: np.ndarray, cfg: AugmentConfig,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Indices of database objects to paste at their original pose, as the release samples them
+    (SECOND's database sampler): per configured class, max_per_class minus the number of that class
+    among the scene's boxes (K, >=7) and labels (K,), drawn at once without replacement from the
+    objects with at least min_points points; a drawn object is dropped when its rotated BEV box
+    overlaps a scene box or an object kept before it (no retries)."""
     chosen: list[int] = []
-    taken = torch.as_tensor(existing[:, :7], dtype=torch.float32).reshape(-1, 7)
+    taken = np.asarray(boxes, np.float64)[:, :7].reshape(-1, 7)
     for name in cfg.classes:
         label = DETECTION_CLASSES.index(name)
-        pool = np.flatnonzero((db.label == label) & (db.num_points >= cfg.min_points))
-        if pool.size == 0:
+        want = cfg.max_per_class - int((np.asarray(labels) == label).sum())
+        pool = db.of_class(label, cfg.min_points)
+        if want <= 0 or pool.size == 0:
             continue
-        for k in rng.permutation(pool)[: cfg.max_per_class * 3]:  # a few tries per slot
-            if sum(db.label[c] == label for c in chosen) >= cfg.max_per_class:
-                break
-            box = torch.as_tensor(db.box(k)[None, :7], dtype=torch.float32)
-            if taken.shape[0] and float(nearest_bev_iou(box, taken).max()) > 0.0:
+        for k in rng.choice(pool, size=min(want, pool.size), replace=False):
+            box = db.box(int(k))[None, :7]
+            if bev_overlaps(box, taken).any():
                 continue
             chosen.append(int(k))
-            taken = torch.cat([taken, box])
+            taken = np.concatenate([taken, box])
     return np.asarray(chosen, dtype=np.int64)
 
 
@@ -87,11 +96,13 @@ def split_pasted(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, mode: str
 
 
 def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode: str,
-          cached: raycast.TemporalCounts | None = None, scratch: OnlineScratch | None = None) -> Pasted:
+          cached: raycast.TemporalCounts | None = None, scratch: OnlineScratch | None = None,
+          weight: float = 1.0) -> Pasted:
     """Pastes the chosen objects into every sweep and applies Alg. 1 to every sweep, each cast
     from its own origin: with ``cached`` (the scene's own counts, unclamped), at most
     ONLINE_MAX_OBJECTS objects and a grid of at least ONLINE_MIN_VOXELS, by the online pass (in
-    the caller's ``scratch``); otherwise by the full recompute. The two agree exactly."""
+    the caller's ``scratch``); otherwise by the full recompute. The two agree exactly. The pasted
+    boxes get the loss ``weight``."""
     if mode == Augment.NONE.value:
         raise ValueError("paste needs a pasting mode: naive, culling or drilling")
     removed, pasted, objects = split_pasted(scene, db, chosen, mode)
@@ -114,12 +125,13 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
         counts = raycast.TemporalCounts(sum((lab == 1).astype(np.uint8) for lab in labels),
                                         sum((lab == -1).astype(np.uint8) for lab in labels))
         keyframe = labels[0]
-    sweeps = [np.concatenate([pts[kp], q[kq]]) for pts, q, kp, kq in zip(scene.sample.points, pasted, keep_p, keep_q,
-                                                                            strict=True)]
+    kept = SampleSweeps([pts[kp] for pts, kp in zip(scene.sample.points, keep_p, strict=True)],
+                        scene.sample.origins, scene.sample.dts, scene.sample.dropped)
+    kept_pasted = np.concatenate([scene.pasted] + [q[kq] for q, kq in zip(pasted, keep_q, strict=True)])
     new_boxes = np.concatenate([scene.boxes, np.nan_to_num(np.concatenate([db.box(chosen), db.velocity(chosen)], 1))])
     new_labels = np.concatenate([scene.labels, db.label[chosen]])
-    sample = SampleSweeps(sweeps, scene.sample.origins, scene.sample.dts, scene.sample.dropped)
-    return Pasted(Scene(sample, new_boxes, new_labels), counts, keyframe, keep_p, keep_q)
+    new_weights = np.concatenate([scene.weights, np.full(len(chosen), weight)])
+    return Pasted(Scene(kept, new_boxes, new_labels, new_weights, kept_pasted), counts, keyframe, keep_p, keep_q)
 
 
 def flip(points: np.ndarray, boxes: np.ndarray, volume: np.ndarray, axis: str) -> tuple[np.ndarray, np.ndarray,

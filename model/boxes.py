@@ -7,6 +7,7 @@ about z (0 along +x); boxes with velocity append ``(vx, vy)`` in m/s.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -80,3 +81,33 @@ def nms(boxes: Tensor, scores: Tensor, iou_threshold: float, max_out: int | None
             break
         suppressed |= iou[i] > iou_threshold
     return order[torch.as_tensor(keep, dtype=torch.long, device=boxes.device)]
+
+
+def bev_corners(boxes: np.ndarray) -> np.ndarray:
+    """(N, >=7) boxes -> (N, 4, 2) corners of their rotated BEV rectangles, counter-clockwise."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, np.shape(boxes)[-1])
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    half_l, half_w = boxes[:, 4] / 2, boxes[:, 3] / 2
+    along = np.stack([c, s], 1)  # the heading: l lies along it
+    across = np.stack([-s, c], 1)
+    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64)  # (along, across) per corner
+    return (boxes[:, None, :2] + signs[None, :, 0:1] * (half_l[:, None, None] * along[:, None])
+            + signs[None, :, 1:2] * (half_w[:, None, None] * across[:, None]))
+
+
+def bev_overlaps(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, M) bool: whether the rotated BEV rectangles of boxes a (N, >=7) and b (M, >=7) overlap
+    (separating axis test; touching counts as overlapping), as SECOND's collision test."""
+    ca, cb = bev_corners(a), bev_corners(b)
+    if not len(ca) or not len(cb):
+        return np.zeros((len(ca), len(cb)), bool)
+    # the candidate separating axes: each rectangle's two edge directions, (N or M, 2, 2)
+    axes_a = np.stack([ca[:, 1] - ca[:, 0], ca[:, 3] - ca[:, 0]], 1)
+    axes_b = np.stack([cb[:, 1] - cb[:, 0], cb[:, 3] - cb[:, 0]], 1)
+    n, m = len(ca), len(cb)
+    axes = np.concatenate([np.broadcast_to(axes_a[:, None], (n, m, 2, 2)),
+                           np.broadcast_to(axes_b[None], (n, m, 2, 2))], 2)  # (N, M, 4, 2)
+    pa = np.einsum("nmkd,ncd->nmkc", axes, ca)  # (N, M, 4 axes, 4 corners)
+    pb = np.einsum("nmkd,mcd->nmkc", axes, cb)
+    separated = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
+    return ~separated.any(-1)

@@ -37,13 +37,16 @@ class Item:
     visibility: np.ndarray  # (Z, Y, X) float32
     boxes: np.ndarray  # (K, 9) float64
     labels: np.ndarray  # (K,) int64, index into DETECTION_CLASSES
+    weights: np.ndarray  # (K,) float64: loss weight of each box's anchors (pasted objects less)
 
 
 @dataclass(frozen=True)
 class HeadTargets:
-    labels: torch.Tensor  # (B, A)
+    labels: torch.Tensor  # (B, A): IGNORE, NEGATIVE or 1 + class in head
     codes: torch.Tensor  # (B, A, 9)
     direction: torch.Tensor  # (B, A)
+    weight: torch.Tensor  # (B, A): loss weight (pasted objects' positives less)
+    anchor_class: torch.Tensor  # (A,) index into DETECTION_CLASSES of each anchor's class
 
 
 @dataclass(frozen=True)
@@ -59,14 +62,13 @@ class Inputs:
         return len(self.tokens)
 
 
-def collate_inputs(items: list[Item], cfg: Config, train: bool, seed: int = 0) -> Inputs:
+def collate_inputs(items: list[Item], cfg: Config, train: bool) -> Inputs:
     """Items -> the network's inputs: pillars of all items' points, stacked visibility."""
     det = cfg.detector
     max_pillars = det.max_pillars_train if train else det.max_pillars_eval
     points = np.concatenate([np.concatenate([np.full((len(it.points), 1), b, np.float32), it.points], 1)
                              for b, it in enumerate(items)])
-    rng = np.random.default_rng([seed, len(points)])
-    pillars = pillarize(points, cfg.grid, det.max_points_per_pillar, max_pillars, rng)
+    pillars = pillarize(points, cfg.grid, det.max_points_per_pillar, max_pillars)
     visibility = torch.from_numpy(np.stack([it.visibility for it in items]))
     return Inputs([it.token for it in items], pillars, visibility)
 
@@ -116,7 +118,11 @@ class StoreDataset(Dataset):
         self.exact = exact or self.store.spec.logodds.clamp
         self.index = self.store.index
         self.status = self.store.status()
-        self.samples = np.flatnonzero(self.status == COMPLETE)[:limit]
+        complete = np.flatnonzero(self.status == COMPLETE)
+        stride = cfg.train.frame_stride if train else 1
+        if stride > 1:  # every stride-th frame in time order, as the release's NuScenesDatasetD2
+            complete = complete[np.argsort(self.index.timestamp[complete], kind="stable")][::stride]
+        self.samples = complete[:limit]
         self._scratch: OnlineScratch | None = None
         self._scratch_pid = 0
         self.db: ObjectDatabase | None = None
@@ -140,11 +146,18 @@ class StoreDataset(Dataset):
         self.epoch = epoch
 
     def scene(self, i: int) -> Scene:
+        """Sample i's points and boxes; in training, only the boxes that can be targets: at least
+        min_target_points lidar points and the centre inside the grid (as the release)."""
         spec = self.store.spec
         sample = read_sample(self.index, i, spec.dataroot, spec.sweeps.near_radius, 1 + self.n_sweeps)
         b = self.index.boxes(i)
-        boxes = np.concatenate([b.box, np.nan_to_num(b.velocity)], axis=1)
-        return Scene(sample, boxes, b.label)
+        keep = np.ones(len(b), bool)
+        if self.train:
+            g = self.cfg.grid
+            keep = ((b.num_points >= self.cfg.train.min_target_points) & (b.box[:, 0] >= g.x_min)
+                    & (b.box[:, 0] < g.x_max) & (b.box[:, 1] >= g.y_min) & (b.box[:, 1] < g.y_max))
+        boxes = np.concatenate([b.box, np.nan_to_num(b.velocity)], axis=1)[keep]
+        return Scene(sample, boxes, b.label[keep], np.ones(int(keep.sum())))
 
     def __getitem__(self, item: int) -> Item:
         i = int(self.samples[item])
@@ -152,7 +165,7 @@ class StoreDataset(Dataset):
         scene = self.scene(i)
         single = self.n_sweeps == 0
         if self.db is not None:
-            chosen = sample_objects(self.db, scene.boxes, self.cfg.augment, rng)
+            chosen = sample_objects(self.db, scene.boxes, scene.labels, self.cfg.augment, rng)
             cached = None
             if not self.exact:
                 if single:
@@ -160,7 +173,8 @@ class StoreDataset(Dataset):
                     cached = TemporalCounts((inst == 1).astype(np.uint8), (inst == -1).astype(np.uint8))
                 else:
                     cached = self.store.counts(i)
-            pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode, cached, self._online_scratch())
+            pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode, cached, self._online_scratch(),
+                           self.cfg.augment.pasted_weight)
             scene = pasted.scene
             if single:
                 volume = pasted.instantaneous.astype(np.float32)
@@ -170,13 +184,13 @@ class StoreDataset(Dataset):
             volume = self.store.instantaneous(i).astype(np.float32)
         else:
             volume = _probability(self.store.logodds(i))
-        points = scene.sample.network_points()
+        points = scene.network_points()
         boxes, labels = scene.boxes, scene.labels
         if self.train:
             for axis, enabled in (("x", self.cfg.augment.flip_x), ("y", self.cfg.augment.flip_y)):
                 if enabled and rng.random() < 0.5:
                     points, boxes, volume = flip(points, boxes, volume, axis)
-        return Item(str(self.index.token[i]), points, volume, boxes, labels)
+        return Item(str(self.index.token[i]), points, volume, boxes, labels, scene.weights)
 
 
 def _probability(logodds: np.ndarray) -> np.ndarray:
@@ -187,27 +201,27 @@ def _probability(logodds: np.ndarray) -> np.ndarray:
 class Collate:
     """Items -> a training Batch: the inputs and the targets of both heads."""
 
-    def __init__(self, cfg: Config, anchors: HeadAnchors, train: bool, seed: int = 0) -> None:
-        self.cfg, self.anchors, self.train, self.seed = cfg, anchors, train, seed
+    def __init__(self, cfg: Config, anchors: HeadAnchors, train: bool) -> None:
+        self.cfg, self.anchors, self.train = cfg, anchors, train
         self._large = torch.tensor([DETECTION_CLASSES.index(n) for n in LARGE_HEAD])
         self._small = torch.tensor([DETECTION_CLASSES.index(n) for n in SMALL_HEAD])
 
     def _head(self, items: list[Item], anchors: torch.Tensor, anchor_class: torch.Tensor, classes: tuple[str, ...],
               global_ids: torch.Tensor) -> HeadTargets:
-        labels, codes, direction = [], [], []
+        targets = []
         for item in items:
             gt = torch.as_tensor(item.boxes, dtype=torch.float32).reshape(-1, 9)
             gl = torch.as_tensor(item.labels, dtype=torch.long)
             in_head = (gl[:, None] == global_ids[None, :])
             keep = in_head.any(dim=1)
-            t = assign(anchors, anchor_class, classes, gt[keep], in_head[keep].float().argmax(dim=1))
-            labels.append(t.labels)
-            codes.append(t.codes)
-            direction.append(t.direction)
-        return HeadTargets(torch.stack(labels), torch.stack(codes), torch.stack(direction))
+            targets.append(assign(anchors, anchor_class, classes, gt[keep], in_head[keep].float().argmax(dim=1),
+                                  torch.as_tensor(item.weights)[keep]))
+        return HeadTargets(*(torch.stack([getattr(t, f) for t in targets]) for f in ("labels", "codes", "direction",
+                                                                                      "weight")),
+                           global_ids[anchor_class])
 
     def __call__(self, items: list[Item]) -> Batch:
-        inputs = collate_inputs(items, self.cfg, self.train, self.seed)
+        inputs = collate_inputs(items, self.cfg, self.train)
         a = self.anchors
         return Batch(inputs.tokens, inputs.pillars, inputs.visibility,
                      self._head(items, a.large, a.large_class, LARGE_HEAD, self._large),

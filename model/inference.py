@@ -22,6 +22,7 @@ def predict_store(run: Run, store: Path, batch_size: int = 2, device: str = "cpu
                   settings: DecodeSettings | None = None) -> dict[str, Detections]:
     """Detections per sample token for every complete sample of a store."""
     cfg = run.settings.config
+    settings = settings or DecodeSettings.from_config(cfg.detector)
     dataset = StoreDataset(store, cfg, train=False, sweeps=run.settings.sweeps)
     anchors = head_anchors(cfg.grid, cfg.detector)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False,

@@ -2,7 +2,8 @@
 
 Weights follow the released config: classification 1, localisation 2, direction 0.2 (the paper
 text's "classification x 2" is not used), velocity codes weighted 0.2 inside the localisation
-term as mmdetection3d does; every term is normalised by the number of positive anchors.
+term as mmdetection3d does. Normalised as the release: each sample by its positive anchors over
+both heads, then the mean over the batch; pasted objects' anchors weighted by their box weight.
 """
 
 from __future__ import annotations
@@ -58,19 +59,49 @@ def sin_difference(pred: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
     return pred, target
 
 
-def detection_loss(cls: Tensor, box: Tensor, dirs: Tensor, labels: Tensor, codes: Tensor, direction: Tensor,
-                   weights: LossWeights | None = None) -> Losses:
-    """cls (B, A), box (B, A, 9), dirs (B, A, 2) predictions against labels (B, A), codes (B, A, 9),
-    direction (B, A) targets (from :func:`wysiwyg.model.anchors.assign`)."""
+@dataclass(frozen=True)
+class HeadTerms:
+    """One head's loss terms of each sample of a batch, unnormalised: (B,) each."""
+
+    cls: Tensor  # focal loss over the cared anchors and every class logit, times the anchors' weights
+    loc: Tensor  # smooth L1 of the positives' codes, times their weights
+    dir: Tensor  # direction cross-entropy of the positives, times their weights
+    positives: Tensor  # positive anchors
+    dir_norm: Tensor  # the positives' summed weights
+
+
+def head_terms(cls: Tensor, box: Tensor, dirs: Tensor, labels: Tensor, codes: Tensor, direction: Tensor,
+               weight: Tensor, anchor_class: Tensor, weights: LossWeights | None = None) -> HeadTerms:
+    """cls (B, A, C), box (B, A, D), dirs (B, A, 2) predictions against the targets of
+    :func:`wysiwyg.model.anchors.assign` stacked over the batch: labels, direction, weight (B, A),
+    codes (B, A, 9); anchor_class (A,) the class index of each anchor (its one-hot column when C > 1)."""
     w = weights or LossWeights()
     positive = labels > 0
-    n_pos = positive.sum().clamp(min=1).float()
-    cared = labels != IGNORE
-    cls_loss = (sigmoid_focal(cls, positive.float(), w.alpha, w.gamma) * cared).sum() / n_pos
-    code_weights = torch.ones(box.shape[-1], device=box.device)
+    cared = (labels != IGNORE).float() * weight
+    if cls.shape[-1] == 1:
+        target = positive.float()[..., None]
+    else:  # every class logit: negative everywhere except the anchor's own class at a positive
+        target = F.one_hot(anchor_class, cls.shape[-1]).float()[None] * positive.float()[..., None]
+    cls_sum = (sigmoid_focal(cls, target, w.alpha, w.gamma).sum(-1) * cared).sum(-1)
+    d = box.shape[-1]  # 7, or 9 with velocity
+    code_weights = torch.ones(d, device=box.device)
     code_weights[7:] = w.velocity
-    pred, target = sin_difference(box[positive], codes[positive])
-    loc_loss = (smooth_l1(pred - target, w.sigma) * code_weights).sum() / n_pos
-    dir_loss = F.cross_entropy(dirs[positive], direction[positive], reduction="sum") / n_pos
+    pred, tgt = sin_difference(box, codes[..., :d])
+    pos_w = positive.float() * weight
+    loc_sum = ((smooth_l1(pred - tgt, w.sigma) * code_weights).sum(-1) * pos_w).sum(-1)
+    ce = F.cross_entropy(dirs.reshape(-1, 2), direction.reshape(-1), reduction="none").reshape(direction.shape)
+    dir_sum = (ce * pos_w).sum(-1)
+    return HeadTerms(cls_sum, loc_sum, dir_sum, positive.sum(-1).float(), pos_w.sum(-1))
+
+
+def detection_loss(heads: list[HeadTerms], weights: LossWeights | None = None) -> Losses:
+    """The release's normalisation: each sample's terms over all heads, divided by that sample's
+    positives over all heads (the direction term by their summed weights), averaged over the batch."""
+    w = weights or LossWeights()
+    n_pos = sum(h.positives for h in heads).clamp(min=1.0)
+    n_dir = sum(h.dir_norm for h in heads).clamp(min=1.0)
+    cls_loss = (sum(h.cls for h in heads) / n_pos).mean()
+    loc_loss = (sum(h.loc for h in heads) / n_pos).mean()
+    dir_loss = (sum(h.dir for h in heads) / n_dir).mean()
     total = w.cls * cls_loss + w.loc * loc_loss + w.dir * dir_loss
     return Losses(total, cls_loss, loc_loss, dir_loss)

@@ -14,8 +14,9 @@ Shapes (paper config; the tiny config scales every number down):
   (pedestrian, cone, bicycle, motorcycle, barrier) on block 1's (B, 96, 200, 200) map through three
   3x3 convs of 64, cropped to the central +-40 m.
 
-Each head predicts, per anchor at each cell: one classification logit (the anchor's own class),
-9 box codes and 2 direction logits.
+Each head predicts, per anchor at each cell: class logits (``class_logits``: one per detection
+class, as the release, or one for the anchor's own class), box codes (7, or 9 with velocity,
+``regress_velocity``) and 2 direction logits.
 """
 
 from __future__ import annotations
@@ -26,9 +27,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchors_per_cell, small_head_window
-from wysiwyg.model.boxes import CODE_DIMS
+from wysiwyg.model.boxes import BOX_DIMS, CODE_DIMS
 from wysiwyg.model.pillars import POINT_FEATURES, Pillars
-from wysiwyg.pipeline.config import DetectorConfig, Grid
+from wysiwyg.pipeline.classes import DETECTION_CLASSES
+from wysiwyg.pipeline.config import ClassLogits, DetectorConfig, Grid
 
 
 class PillarFeatureNet(nn.Module):
@@ -98,13 +100,14 @@ class Backbone(nn.Module):
 
 
 class Head(nn.Module):
-    """Per anchor: a class logit, 9 box codes, 2 direction logits."""
+    """Per anchor: ``classes`` class logits, ``codes`` box codes (7, or 9 with velocity), 2
+    direction logits."""
 
-    def __init__(self, in_channels: int, anchors: int) -> None:
+    def __init__(self, in_channels: int, anchors: int, classes: int = 1, codes: int = CODE_DIMS) -> None:
         super().__init__()
-        self.anchors = anchors
-        self.cls = nn.Conv2d(in_channels, anchors, 1)
-        self.box = nn.Conv2d(in_channels, anchors * CODE_DIMS, 1)
+        self.anchors, self.classes, self.codes = anchors, classes, codes
+        self.cls = nn.Conv2d(in_channels, anchors * classes, 1)
+        self.box = nn.Conv2d(in_channels, anchors * codes, 1)
         self.dir = nn.Conv2d(in_channels, anchors * 2, 1)
         nn.init.constant_(self.cls.bias, -math.log((1 - 0.01) / 0.01))  # prior 0.01, as RetinaNet
 
@@ -112,16 +115,17 @@ class Head(nn.Module):
         b, _, h, w = x.shape
         a = self.anchors
         # (B, A*K, H, W) -> (B, H, W, A, K) -> (B, H*W*A, K), anchors ordered (row, column, anchor)
-        cls = self.cls(x).reshape(b, a, 1, h, w).permute(0, 3, 4, 1, 2).reshape(b, h * w * a)
-        box = self.box(x).reshape(b, a, CODE_DIMS, h, w).permute(0, 3, 4, 1, 2).reshape(b, h * w * a, CODE_DIMS)
+        c, k = self.classes, self.codes
+        cls = self.cls(x).reshape(b, a, c, h, w).permute(0, 3, 4, 1, 2).reshape(b, h * w * a, c)
+        box = self.box(x).reshape(b, a, k, h, w).permute(0, 3, 4, 1, 2).reshape(b, h * w * a, k)
         dirs = self.dir(x).reshape(b, a, 2, h, w).permute(0, 3, 4, 1, 2).reshape(b, h * w * a, 2)
         return cls, box, dirs
 
 
 @dataclass(frozen=True)
 class HeadOutput:
-    cls: Tensor  # (B, A) logits
-    box: Tensor  # (B, A, 9) codes
+    cls: Tensor  # (B, A, C) logits: C = 10 (every class) or 1 (the anchor's own)
+    box: Tensor  # (B, A, D) codes: D = 7, or 9 with velocity
     dir: Tensor  # (B, A, 2) logits
 
 
@@ -151,8 +155,10 @@ class TwoStreamPointPillars(nn.Module):
         first = self.backbone.first_channels * (2 if cfg.fusion == "late" else 1)
         self.small_tower = nn.Sequential(*[_conv(first if i == 0 else cfg.small_head_channels, cfg.small_head_channels)
                                            for i in range(3)])
-        self.large_head = Head(merged, anchors_per_cell(LARGE_HEAD)[0].shape[0])
-        self.small_head = Head(cfg.small_head_channels, anchors_per_cell(SMALL_HEAD)[0].shape[0])
+        classes = len(DETECTION_CLASSES) if cfg.class_logits == ClassLogits.ALL.value else 1
+        codes = CODE_DIMS if cfg.regress_velocity else BOX_DIMS
+        self.large_head = Head(merged, anchors_per_cell(LARGE_HEAD)[0].shape[0], classes, codes)
+        self.small_head = Head(cfg.small_head_channels, anchors_per_cell(SMALL_HEAD)[0].shape[0], classes, codes)
         for m in self.modules():
             if isinstance(m, nn.modules.batchnorm._BatchNorm):
                 m.momentum = cfg.norm_momentum

@@ -29,12 +29,14 @@ class Pillars:
                        coords=self.coords.to(device))
 
 
-def pillarize(points: np.ndarray, grid: Grid, max_points: int, max_pillars: int,
-              rng: np.random.Generator) -> Pillars:
+def pillarize(points: np.ndarray, grid: Grid, max_points: int, max_pillars: int) -> Pillars:
     """Groups points (N, 5: batch, x, y, z, dt) into pillars of the grid's x-y cells.
 
-    Points whose voxel lies outside the grid are dropped; a pillar keeps a random max_points of
-    its points and a sample keeps a random max_pillars of its pillars (the resampling is seeded).
+    Filled in point order, as the release's voxel generator: a pillar keeps its first max_points
+    points, and a sample its first max_pillars pillars (in the order of their first points), so
+    with points ordered keyframe first, then older sweeps, then pasted points, the keyframe is
+    kept whole. Points whose voxel lies outside the grid are dropped. The pillars come out in the
+    order of their first points.
     """
     nz, ny, nx = grid.shape
     voxel = grid.voxel_index(points[:, 1:4])
@@ -43,27 +45,26 @@ def pillarize(points: np.ndarray, grid: Grid, max_points: int, max_pillars: int,
     ix, iy = voxel[inside, 0], voxel[inside, 1]
     batch = pts[:, 0].astype(np.int64)
     key = (batch * ny + iy) * nx + ix
-    shuffled = rng.permutation(len(key))  # a stable sort of shuffled points: random order within pillars
-    order = shuffled[np.argsort(key[shuffled], kind="stable")]
+    order = np.argsort(key, kind="stable")  # grouped by pillar, in point order within each
     key, pts = key[order], pts[order]
     uniq, start, inverse = np.unique(key, return_index=True, return_inverse=True)
-    # pillars kept: all, or a random max_pillars of each sample's
-    sample_of = uniq // (ny * nx)
-    keep = np.ones(len(uniq), bool)
-    for b in np.unique(sample_of):
-        mine = np.flatnonzero(sample_of == b)
-        if len(mine) > max_pillars:
-            keep[mine] = False
-            keep[rng.choice(mine, max_pillars, replace=False)] = True
-    row_of = np.cumsum(keep) - 1  # pillar -> row in the output
-    rank = np.arange(len(key)) - start[inverse]  # position of each point within its pillar
-    use = keep[inverse] & (rank < max_points)
-    p = int(keep.sum())
-    rows, slots, chunk = row_of[inverse[use]], rank[use], pts[use]
+    # each sample keeps the first max_pillars of its pillars, ranked by their first point
+    by_first = np.lexsort((order[start], uniq // (ny * nx)))  # by sample, then by first point
+    sample_of = uniq[by_first] // (ny * nx)
+    rank = np.arange(len(uniq)) - np.searchsorted(sample_of, sample_of, side="left")
+    kept_in_order = by_first[rank < max_pillars]
+    keep = np.zeros(len(uniq), bool)
+    keep[kept_in_order] = True
+    row_of = np.full(len(uniq), -1, np.int64)  # pillar -> output row
+    row_of[kept_in_order] = np.arange(len(kept_in_order))
+    slot = np.arange(len(key)) - start[inverse]  # position of each point within its pillar
+    use = keep[inverse] & (slot < max_points)
+    p = len(kept_in_order)
+    rows, slots, chunk = row_of[inverse[use]], slot[use], pts[use]
     counts = np.bincount(rows, minlength=p).astype(np.float64)
     sums = np.stack([np.bincount(rows, chunk[:, c], minlength=p) for c in (1, 2, 3)], 1)
     mean = sums / np.maximum(counts, 1)[:, None]
-    k = uniq[keep]
+    k = uniq[kept_in_order]
     cy, cx = (k // nx) % ny, k % nx
     centre_x = grid.x_min + (cx + 0.5) * grid.voxel
     centre_y = grid.y_min + (cy + 0.5) * grid.voxel

@@ -1,4 +1,4 @@
-"""Decoding the heads into boxes: scores, box codes, direction, per-class NMS."""
+"""Decoding the heads into boxes: scores, box codes, direction, NMS (class-agnostic or per class)."""
 
 from __future__ import annotations
 
@@ -8,17 +8,24 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, HeadAnchors
-from wysiwyg.model.boxes import BoxCoder, nms
+from wysiwyg.model.boxes import CODE_DIMS, BoxCoder, nms
 from wysiwyg.model.network import DetectorOutput, HeadOutput
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
+from wysiwyg.pipeline.config import DetectorConfig, Nms
 
 
 @dataclass(frozen=True)
 class DecodeSettings:
     score_threshold: float = 0.05
-    pre_max: int = 1000  # per head, before NMS
+    pre_max: int = 1000  # before NMS: over all anchors (class-agnostic) or per head (per class)
     post_max: int = 300  # per sample, after NMS
     iou_threshold: float = 0.5  # nearest-BEV (axis-aligned) NMS, as the released code
+    class_agnostic: bool = True  # the release: one NMS over every anchor's best class; else per class
+
+    @classmethod
+    def from_config(cls, det: DetectorConfig) -> DecodeSettings:
+        return cls(det.score_threshold, det.nms_pre_max, det.nms_post_max, det.nms_iou,
+                   det.nms == Nms.CLASS_AGNOSTIC.value)
 
 
 @dataclass(frozen=True)
@@ -39,18 +46,28 @@ def _yaw(decoded: torch.Tensor, anchor_yaw: torch.Tensor, direction: torch.Tenso
 
 def _head(out: HeadOutput, b: int, anchors: torch.Tensor, anchor_class: torch.Tensor, classes: tuple[str, ...],
           s: DecodeSettings, coder: BoxCoder) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    scores = torch.sigmoid(out.cls[b])
+    """One head's candidates of sample b: boxes (M, 9), scores (M,), labels (M,) global; each
+    anchor scores its best class (with one logit, its own)."""
+    global_ids = torch.tensor([DETECTION_CLASSES.index(n) for n in classes], device=anchor_class.device)
+    logits = out.cls[b]  # (A, C)
+    if logits.shape[-1] == 1:
+        scores, labels = torch.sigmoid(logits[:, 0]), global_ids[anchor_class]
+    else:
+        scores, labels = torch.sigmoid(logits).max(dim=-1)
     keep = torch.nonzero(scores > s.score_threshold).squeeze(1)
     if keep.numel() > s.pre_max:
         keep = keep[torch.topk(scores[keep], s.pre_max).indices]
-    boxes = coder.decode(out.box[b, keep], anchors[keep])
+    codes = out.box[b, keep]
+    if codes.shape[-1] < CODE_DIMS:  # no velocity regressed: it decodes to 0
+        codes = torch.cat([codes, codes.new_zeros(len(keep), CODE_DIMS - codes.shape[-1])], dim=-1)
+    boxes = coder.decode(codes, anchors[keep])
     boxes[:, 6] = _yaw(boxes[:, 6], anchors[keep, 6], out.dir[b, keep].argmax(dim=1))
-    global_ids = torch.tensor([DETECTION_CLASSES.index(n) for n in classes])
-    return boxes, scores[keep], global_ids[anchor_class[keep]]
+    return boxes, scores[keep], labels[keep]
 
 
 def decode(output: DetectorOutput, anchors: HeadAnchors, settings: DecodeSettings | None = None) -> list[Detections]:
-    """Detections per sample of the batch: NMS per class, the best post_max overall."""
+    """Detections per sample of the batch, the best post_max after NMS (class-agnostic by default,
+    as the release: the pre_max best anchors of both heads, one NMS)."""
     s = settings or DecodeSettings()
     coder = BoxCoder()
     results = []
@@ -60,12 +77,16 @@ def decode(output: DetectorOutput, anchors: HeadAnchors, settings: DecodeSetting
         boxes = torch.cat([p[0] for p in parts])
         scores = torch.cat([p[1] for p in parts])
         labels = torch.cat([p[2] for p in parts])
-        kept = []
-        for c in torch.unique(labels):
-            idx = torch.nonzero(labels == c).squeeze(1)
-            kept.append(idx[nms(boxes[idx], scores[idx], s.iou_threshold)])
-        order = torch.cat(kept) if kept else torch.zeros(0, dtype=torch.long)
-        order = order[torch.argsort(scores[order], descending=True)][: s.post_max]
+        if s.class_agnostic:
+            top = torch.argsort(scores, descending=True, stable=True)[: s.pre_max]
+            order = top[nms(boxes[top], scores[top], s.iou_threshold)]
+        else:
+            kept = []
+            for c in torch.unique(labels):
+                idx = torch.nonzero(labels == c).squeeze(1)
+                kept.append(idx[nms(boxes[idx], scores[idx], s.iou_threshold)])
+            order = torch.cat(kept) if kept else torch.zeros(0, dtype=torch.long)
+        order = order[torch.argsort(scores[order], descending=True, stable=True)][: s.post_max]
         results.append(Detections(boxes[order].detach().cpu().numpy().astype(np.float64),
                                   scores[order].detach().cpu().numpy(), labels[order].cpu().numpy()))
     return results

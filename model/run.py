@@ -43,6 +43,7 @@ class RunSettings:
     batch_size: int
     exact: bool = False  # augmentation by the full recompute
     limit: int | None = None  # trained on the first samples only
+    steps: int | None = None  # the schedule's length in steps, when set instead of by epochs
 
     @property
     def fusion(self) -> str:
@@ -65,7 +66,7 @@ class RunSettings:
         try:
             cfg = config_from_dict(data["config"], source=source, name=data["config"]["name"])
             return cls(cfg, int(data["sweeps"]), str(data["store"]), int(data["epochs"]), int(data["batch_size"]),
-                       bool(data.get("exact", False)), data.get("limit"))
+                       bool(data.get("exact", False)), data.get("limit"), data.get("steps"))
         except (KeyError, TypeError, ConfigError) as err:
             raise RunError(f"{source} is not a run's settings file ({err}); train the run again") from err
 
@@ -73,7 +74,7 @@ class RunSettings:
         """The fields on which two runs' settings differ (the config section by section)."""
         diff = [f"config [{name}]" for name in ("grid", "sweeps", "logodds", "detector", "augment", "train")
                 if getattr(self.config, name) != getattr(other.config, name)]
-        return diff + [name for name in ("sweeps", "epochs", "batch_size", "exact", "limit")
+        return diff + [name for name in ("sweeps", "epochs", "batch_size", "exact", "limit", "steps")
                        if getattr(self, name) != getattr(other, name)]
 
 

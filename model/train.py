@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
 from collections.abc import Callable
@@ -26,7 +27,7 @@ import torch
 from torch.utils.data import DataLoader
 from wysiwyg.model.anchors import head_anchors
 from wysiwyg.model.dataset import Batch, Collate, StoreDataset
-from wysiwyg.model.losses import Losses, detection_loss
+from wysiwyg.model.losses import Losses, detection_loss, head_terms
 from wysiwyg.model.run import (
     LAST_CHECKPOINT,
     METRICS_LOG,
@@ -59,6 +60,7 @@ class TrainOptions:
     workers: int = 0
     sweeps: int | None = None  # None: the store's; 0: single-frame
     max_steps: int | None = None  # stop early (tests, smoke runs); the schedule still spans all epochs
+    steps: int | None = None  # the schedule's length in steps (epochs then as many as it needs)
     limit: int | None = None  # train on the first samples only (overfitting, smoke runs)
     exact: bool = False  # augment with the full recompute instead of the online pass
 
@@ -76,11 +78,10 @@ class StepLog:
 
 def batch_loss(model: torch.nn.Module, batch: Batch, device: torch.device) -> Losses:
     out = model(batch.pillars.to(device), batch.visibility.to(device), batch.size)
-    large = detection_loss(out.large.cls, out.large.box, out.large.dir, batch.large.labels.to(device),
-                           batch.large.codes.to(device), batch.large.direction.to(device))
-    small = detection_loss(out.small.cls, out.small.box, out.small.dir, batch.small.labels.to(device),
-                           batch.small.codes.to(device), batch.small.direction.to(device))
-    return Losses(large.total + small.total, large.cls + small.cls, large.loc + small.loc, large.dir + small.dir)
+    terms = [head_terms(o.cls, o.box, o.dir, t.labels.to(device), t.codes.to(device), t.direction.to(device),
+                        t.weight.to(device), t.anchor_class.to(device))
+             for o, t in ((out.large, batch.large), (out.small, batch.small))]
+    return detection_loss(terms)
 
 
 def _distributed(opts: TrainOptions) -> tuple[int, int, torch.device]:
@@ -108,7 +109,7 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
     dataset = StoreDataset(opts.store, cfg, train=True, sweeps=opts.sweeps, seed=cfg.train.seed, limit=opts.limit,
                            exact=opts.exact)
     settings = RunSettings(cfg, dataset.n_sweeps, str(opts.store), opts.epochs, opts.batch_size, opts.exact,
-                           opts.limit)
+                           opts.limit, opts.steps)
     last = out / LAST_CHECKPOINT
     resuming = opts.resume and last.exists()
     if resuming:
@@ -119,17 +120,19 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
     elif rank == 0:
         write_settings(out, settings)
     anchors = head_anchors(cfg.grid, cfg.detector)
-    collate = Collate(cfg, anchors, train=True, seed=cfg.train.seed)
+    collate = Collate(cfg, anchors, train=True)
     model = build_model(cfg).to(device)
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda"
                                                         else None)
     steps_per_epoch = max(1, len(dataset) // (opts.batch_size * world))
+    total_steps = opts.steps or opts.epochs * steps_per_epoch
+    epochs = math.ceil(total_steps / steps_per_epoch)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr_max / cfg.train.div_factor,
                                   weight_decay=cfg.train.weight_decay, betas=(0.95, 0.99))
     schedule = torch.optim.lr_scheduler.OneCycleLR(
-        optimizer, max_lr=cfg.train.lr_max, total_steps=opts.epochs * steps_per_epoch, pct_start=cfg.train.pct_start,
+        optimizer, max_lr=cfg.train.lr_max, total_steps=total_steps, pct_start=cfg.train.pct_start,
         div_factor=cfg.train.div_factor, final_div_factor=cfg.train.lr_max / cfg.train.div_factor / FINAL_LR,
         base_momentum=0.85, max_momentum=0.95, cycle_momentum=True)
     start_epoch, skip, global_step = 0, 0, 0
@@ -155,7 +158,7 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
     epoch, i = start_epoch, skip
     try:
         with open(out / METRICS_LOG if rank == 0 else os.devnull, "a") as log:
-            for epoch in range(start_epoch, opts.epochs):
+            for epoch in range(start_epoch, epochs):
                 dataset.set_epoch(epoch)
                 order = torch.Generator().manual_seed(cfg.train.seed * 1000 + epoch)
                 if world > 1:
@@ -173,6 +176,8 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
                 for i, batch in enumerate(loader):
                     if epoch == start_epoch and i < skip:
                         continue
+                    if global_step >= total_steps:
+                        break  # the schedule ends within this (last) epoch
                     if opts.max_steps is not None and global_step >= opts.max_steps:
                         raise _StepLimit
                     losses = batch_loss(net, batch, device)

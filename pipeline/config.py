@@ -143,6 +143,20 @@ def _choice(enum: type[Enum], value: str, where: str) -> None:
         raise ConfigError(f"{where} must be one of {names}, got {value!r}")
 
 
+class ClassLogits(str, Enum):
+    """The classification outputs of an anchor."""
+
+    ALL = "all"  # one logit per detection class (the release: 10)
+    OWN = "own"  # one logit, for the anchor's own class
+
+
+class Nms(str, Enum):
+    """Test-time suppression."""
+
+    CLASS_AGNOSTIC = "class_agnostic"  # the release: each anchor's best class, one NMS over all anchors
+    PER_CLASS = "per_class"  # one NMS per class
+
+
 COUNTS_MAX_SWEEPS = 15  # the unclamped store keeps hits and misses in a nibble each
 
 
@@ -163,9 +177,18 @@ class DetectorConfig:
     small_head_range: float = 40.0
     fusion: str = Fusion.EARLY.value
     norm_momentum: float = 0.01  # BatchNorm's running-statistics momentum (the release's 0.01)
+    class_logits: str = ClassLogits.ALL.value
+    regress_velocity: bool = False  # the release regresses none; NDS scores velocity
+    nms: str = Nms.CLASS_AGNOSTIC.value
+    nms_iou: float = 0.5  # nearest-BEV (axis-aligned) IoU
+    score_threshold: float = 0.05
+    nms_pre_max: int = 1000
+    nms_post_max: int = 300
 
     def __post_init__(self) -> None:
         _choice(Fusion, self.fusion, "[detector] fusion")
+        _choice(ClassLogits, self.class_logits, "[detector] class_logits")
+        _choice(Nms, self.nms, "[detector] nms")
 
 
 @dataclass(frozen=True)
@@ -174,8 +197,9 @@ class AugmentConfig:
 
     mode: str = Augment.DRILLING.value
     classes: tuple[str, ...] = ("bus", "trailer", "truck")
-    max_per_class: int = 4
-    min_points: int = 5
+    max_per_class: int = 4  # per class, pastes max_per_class minus the number already in the scene
+    min_points: int = 0  # database objects with fewer points are not pasted
+    pasted_weight: float = 0.5  # loss weight of the anchors matched to pasted objects (sample_importance)
     flip_x: bool = True
     flip_y: bool = True
 
@@ -196,6 +220,9 @@ class TrainConfig:
     grad_clip: float = 10.0
     num_workers: int = 2
     seed: int = 0
+    steps: int = 0  # the schedule's length in steps; 0: epochs over the (strided) train frames
+    frame_stride: int = 1  # train on every n-th frame in time order (the release: 2)
+    min_target_points: int = 1  # boxes with fewer lidar points are not training targets
 
 
 @dataclass(frozen=True)

@@ -170,6 +170,14 @@ class ObjectDatabase:
         self._boxes = index.boxes_all
         self.label = self._boxes.label[self.row]
         self._points = root[POINTS_GROUP]
+        self._classes: dict[tuple[int, int], np.ndarray] = {}
+
+    def of_class(self, label: int, min_points: int = 0) -> np.ndarray:
+        """The objects of a class with at least min_points points (computed once per pair)."""
+        key = (int(label), int(min_points))
+        if key not in self._classes:
+            self._classes[key] = np.flatnonzero((self.label == label) & (self.num_points >= min_points))
+        return self._classes[key]
 
     def __len__(self) -> int:
         return int(self.sample.shape[0])

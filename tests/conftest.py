@@ -60,3 +60,14 @@ def mini_nusc(mini_dataroot: Path):
     from nuscenes import NuScenes
 
     return NuScenes("v1.0-mini", str(mini_dataroot), verbose=False)
+
+
+@pytest.fixture(scope="session")
+def tiny_train_store(mini_dataroot: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """mini_train preprocessed with the tiny config, with its object database (do not write to it)."""
+    from wysiwyg.pipeline.config import load_config
+    from wysiwyg.pipeline.preprocess import preprocess
+
+    path = tmp_path_factory.mktemp("stores") / "train.zarr"
+    preprocess(mini_dataroot, "train", load_config("tiny"), store_path=path)
+    return path

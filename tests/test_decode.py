@@ -41,7 +41,7 @@ def head_output(anchors, anchor_class, classes, boxes, labels, logit=LOGIT):
     t = assign(anchors, anchor_class, classes, torch.as_tensor(boxes, dtype=torch.float32)[keep],
                in_head[keep].float().argmax(dim=1))
     positive = t.labels > 0
-    cls = torch.where(positive, torch.as_tensor(logit, dtype=torch.float32), -LOGIT)
+    cls = torch.where(positive, torch.as_tensor(logit, dtype=torch.float32), -LOGIT)[:, None]  # (A, 1): own class
     direction = torch.nn.functional.one_hot(t.direction, 2).float() * 2 * LOGIT - LOGIT
     return HeadOutput(cls[None], t.codes[None], direction[None]), t
 
@@ -83,12 +83,43 @@ def test_scores_under_the_threshold_are_dropped() -> None:
     assert DecodeSettings().score_threshold == 0.05
 
 
-def test_nms_keeps_one_box_per_object_and_separates_classes() -> None:
-    # a pedestrian inside a car's box: per-class NMS keeps both
+def test_per_class_nms_keeps_other_classes() -> None:
+    # a pedestrian inside a car's box: per-class NMS (the tiny config's) keeps both
     boxes = np.array([BOXES[0], [*BOXES[0, :3], 0.7, 0.7, 1.8, 0.0, 0.0, 0.0]])
     output, _ = perfect_output(boxes, np.array([CAR, PED]))
-    det = decode(output, ANCHORS)[0]
+    det = decode(output, ANCHORS, DecodeSettings(class_agnostic=False))[0]
     assert sorted(det.labels.tolist()) == [CAR, PED]
+
+
+def test_the_paper_configs_nms_is_class_agnostic() -> None:
+    """The release: one NMS over every anchor's best class, so a truck overlapping a better-scored
+    car at IoU > 0.5 goes, whatever its class; at IoU under 0.5 it stays."""
+    settings = DecodeSettings.from_config(load_config("paper").detector)
+    assert settings.class_agnostic and settings.post_max == 300 and settings.pre_max == 1000
+    truck = DETECTION_CLASSES.index("truck")
+    car_box = [10.0, 5.0, -0.9, 2.0, 5.0, 1.7, 0.0, 0.0, 0.0]
+    for shift, kept in ((0.5, [CAR]), (3.0, [CAR, truck])):  # IoU 0.82 and 0.25 in nearest BEV
+        boxes = np.array([car_box, [10.0 + shift, 5.0, -0.4, 2.0, 5.0, 2.7, 0.0, 0.0, 0.0]])
+        ids = np.array([CAR, truck])
+        large, _ = head_output(ANCHORS.large, ANCHORS.large_class, LARGE_HEAD, boxes, ids,
+                               torch.where(ANCHORS.large_class == LARGE_HEAD.index("car"), LOGIT, 2.0))
+        small, _ = head_output(ANCHORS.small, ANCHORS.small_class, SMALL_HEAD, boxes, ids)
+        det = decode(DetectorOutput(large, small), ANCHORS, settings)[0]
+        assert sorted(det.labels.tolist()) == sorted(kept), shift
+        assert decode(DetectorOutput(large, small), ANCHORS, DecodeSettings(class_agnostic=False))[0].labels.size == 2
+
+
+def test_ten_class_logits_score_each_anchors_best_class() -> None:
+    """With a logit per class (the release), an anchor's label is its best class, whatever its own."""
+    output, _ = perfect_output(BOXES[:1], LABELS[:1])
+    ten = torch.full((*output.large.cls.shape[:2], len(DETECTION_CLASSES)), -LOGIT)
+    positive = output.large.cls[..., 0] > 0
+    ten[..., DETECTION_CLASSES.index("truck")] = torch.where(positive, LOGIT, -LOGIT)  # car anchors say truck
+    small_ten = torch.full((*output.small.cls.shape[:2], len(DETECTION_CLASSES)), -LOGIT)
+    det = decode(DetectorOutput(HeadOutput(ten, output.large.box, output.large.dir),
+                                HeadOutput(small_ten, output.small.box, output.small.dir)), ANCHORS)[0]
+    assert det.labels.tolist() == [DETECTION_CLASSES.index("truck")]
+    np.testing.assert_allclose(det.boxes[0, :6], BOXES[0, :6], atol=1e-4)
 
 
 def test_the_cap_keeps_the_best_scored() -> None:
@@ -116,3 +147,11 @@ def test_the_result_json_holds_at_most_the_devkits_limit(mini_dataroot) -> None:
     result = result_json(index, {token: det})["results"][token]
     assert len(result) == MAX_BOXES
     assert min(b["detection_score"] for b in result) == pytest.approx(scores[MAX_BOXES - 1])
+
+
+def test_without_velocity_codes_velocity_decodes_to_zero() -> None:
+    output, _ = perfect_output()
+    seven = DetectorOutput(HeadOutput(output.large.cls, output.large.box[..., :7], output.large.dir),
+                           HeadOutput(output.small.cls, output.small.box[..., :7], output.small.dir))
+    det = decode(seven, ANCHORS)[0]
+    assert len(det.scores) == len(BOXES) and (det.boxes[:, 7:] == 0).all()

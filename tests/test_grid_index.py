@@ -37,7 +37,7 @@ def test_points_on_faces_fall_in_the_same_voxel_everywhere(name: str, seed: int)
     assert occupied == {(z, y, x) for x, y, z in index[inside]}
     # the pillars: the same x, y cells, and the points outside the grid dropped
     batch = np.concatenate([np.zeros((n, 1), np.float32), pts, np.zeros((n, 1), np.float32)], 1)
-    pillars = pillarize(batch, grid, max_points=n, max_pillars=n, rng=np.random.default_rng(0))
+    pillars = pillarize(batch, grid, max_points=n, max_pillars=n)
     assert {tuple(c) for c in pillars.coords[:, 1:].tolist()} == {(y, x) for x, y, _ in index[inside]}
     assert int(pillars.mask.sum()) == int(inside.sum())
     # inspection's slice of a height on a face

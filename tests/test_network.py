@@ -17,7 +17,7 @@ def test_pillarize_by_hand() -> None:
     grid = TINY.grid
     pts = np.array([[0, 0.1, 0.2, -1.0, 0.0], [0, 0.3, 0.4, -1.2, 0.05], [1, -10.2, 5.1, 0.0, 0.1],
                     [0, 99.0, 0.0, 0.0, 0.0]], np.float32)  # the last is outside the grid
-    p = pillarize(pts, grid, max_points=4, max_pillars=10, rng=np.random.default_rng(0))
+    p = pillarize(pts, grid, max_points=4, max_pillars=10)
     assert p.features.shape == (2, 4, 8) and p.mask.sum() == 3
     coords = {tuple(c) for c in p.coords.tolist()}
     assert coords == {(0, 64, 64), (1, 74, 43)}
@@ -34,8 +34,25 @@ def test_pillar_limits_are_kept() -> None:
     rng = np.random.default_rng(1)
     pts = np.concatenate([np.zeros((500, 1)), rng.uniform(-1, 1, (500, 2)), rng.uniform(-2, 0, (500, 1)),
                           np.zeros((500, 1))], 1).astype(np.float32)
-    p = pillarize(pts, TINY.grid, max_points=5, max_pillars=3, rng=rng)
+    p = pillarize(pts, TINY.grid, max_points=5, max_pillars=3)
     assert p.features.shape == (3, 5, 8) and p.mask.all()
+
+
+def test_pillars_are_filled_in_point_order() -> None:
+    """As the release's voxel generator: an overflowing pillar keeps its first points (the
+    keyframe's, which come first), a sample its first pillars."""
+    grid = TINY.grid  # 0.5 m cells
+    keyframe = np.array([[0, 0.1, 0.1, -1.0, 0.0]] * 3, np.float32)
+    older = np.array([[0, 0.2, 0.2, -1.0, 0.3]] * 4, np.float32)
+    pasted = np.array([[0, 0.3, 0.3, -1.0, 0.1]] * 2, np.float32)
+    elsewhere = np.array([[0, 5.1, 5.1, -1.0, 0.0], [0, -5.1, 5.1, -1.0, 0.0], [1, 7.1, 7.1, -1.0, 0.0]], np.float32)
+    pts = np.concatenate([keyframe, elsewhere[:1], older, pasted, elsewhere[1:]])
+    p = pillarize(pts, grid, max_points=4, max_pillars=2)
+    dt = p.features[..., 2]  # the time lag of each kept point
+    first = p.coords.tolist().index([0, 64, 64])
+    assert dt[first][p.mask[first]].tolist() == pytest.approx([0.0, 0.0, 0.0, 0.3])  # the keyframe, then one more
+    # sample 0 keeps its first two pillars (the shared one and the one at (5.1, 5.1)), sample 1 its only one
+    assert p.coords.tolist() == [[0, 64, 64], [0, 74, 74], [1, 78, 78]]
 
 
 def test_scatter_places_pillars() -> None:
@@ -56,7 +73,7 @@ def test_shapes_for_every_fusion_mode(fusion: str) -> None:
     rng = np.random.default_rng(0)
     pts = np.concatenate([rng.integers(0, 2, (2000, 1)), rng.uniform(-30, 30, (2000, 2)),
                           rng.uniform(-3, 1, (2000, 1)), rng.uniform(0, 0.5, (2000, 1))], 1).astype(np.float32)
-    pillars = pillarize(pts, TINY.grid, cfg.max_points_per_pillar, cfg.max_pillars_train, rng)
+    pillars = pillarize(pts, TINY.grid, cfg.max_points_per_pillar, cfg.max_pillars_train)
     vis = torch.rand(2, *TINY.grid.shape)
     with torch.no_grad():
         out = net(pillars, vis, batch_size=2)
@@ -64,12 +81,12 @@ def test_shapes_for_every_fusion_mode(fusion: str) -> None:
     grid = TINY.grid
     # large head: the backbone's common map, 1/4 of the pillar grid; small head: block 1, cropped
     large_anchors, _ = anchor_grid(LARGE_HEAD, (grid.x_min, grid.x_max), (grid.y_min, grid.y_max), (ny // 4, nx // 4))
-    assert out.large.cls.shape == (2, large_anchors.shape[0])
+    assert out.large.cls.shape == (2, large_anchors.shape[0], 1)  # tiny: one logit, the anchor's own class
     assert out.large.box.shape == (2, large_anchors.shape[0], 9) and out.large.dir.shape[-1] == 2
     rows, cols = net.small_crop()
     h, w = rows.stop - rows.start, cols.stop - cols.start
     small_anchors, _ = anchor_grid(SMALL_HEAD, (0, 1), (0, 1), (h, w))
-    assert out.small.cls.shape == (2, small_anchors.shape[0])
+    assert out.small.cls.shape == (2, small_anchors.shape[0], 1)
     anchors = head_anchors(TINY.grid, cfg)
     assert anchors.large.shape[0] == out.large.cls.shape[1] and anchors.small.shape[0] == out.small.cls.shape[1]
     if fusion == "none":

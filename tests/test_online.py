@@ -92,32 +92,34 @@ def test_online_equals_full_recompute_behind_walls(mode: str) -> None:
     check(sweeps, removed, pasted, objects, origins, grid, mode)
 
 
-def test_loader_online_equals_exact_on_the_synthetic_store(mini_dataroot, tmp_path, monkeypatch) -> None:
-    """Items of the train loader (drilling, 11 sweeps): the online pass equals the full recompute."""
+def test_loader_online_equals_exact_on_the_synthetic_store(tiny_train_store, monkeypatch) -> None:
+    """Items of the train loader (11 sweeps, every mode): the online pass equals the full recompute."""
     import dataclasses
 
     from wysiwyg.model import augment
     from wysiwyg.model.dataset import StoreDataset
 
     monkeypatch.setattr(augment, "ONLINE_MIN_VOXELS", 0)  # take the online pass on the tiny grid too
-    from wysiwyg.pipeline.config import load_config
-    from wysiwyg.pipeline.preprocess import preprocess
-
     cfg = load_config("tiny")
     # at most ONLINE_MAX_OBJECTS objects, so that the loader takes the online pass
-    cfg = dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, classes=("car", "truck"), max_per_class=1,
+    cfg = dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, classes=("bus", "trailer"), max_per_class=1,
                                                                flip_x=False, flip_y=False))
-    store = tmp_path / "train.zarr"
-    preprocess(mini_dataroot, "train", cfg, store_path=store)
     for mode in ("drilling", "culling", "naive"):
-        online = StoreDataset(store, cfg, train=True, augment_mode=mode, limit=6)
-        exact = StoreDataset(store, cfg, train=True, augment_mode=mode, limit=6, exact=True)
-        for k in (0, 3, 5):
-            a, b = online[k], exact[k]
-            assert len(a.boxes) > len(exact.scene(int(exact.samples[k])).boxes)  # something was pasted
+        online = StoreDataset(tiny_train_store, cfg, train=True, augment_mode=mode)
+        exact = StoreDataset(tiny_train_store, cfg, train=True, augment_mode=mode, exact=True)
+        compared = 0
+        for k in range(len(online)):
+            a = online[k]
+            if len(a.boxes) == len(exact.scene(int(exact.samples[k])).boxes):
+                continue  # nothing pasted here
+            b = exact[k]
             np.testing.assert_array_equal(a.points, b.points)
             np.testing.assert_array_equal(a.visibility, b.visibility)
             np.testing.assert_array_equal(a.boxes, b.boxes)
+            compared += 1
+            if compared == 3:
+                break
+        assert compared == 3, f"{mode}: only {compared} samples had objects pasted"
 
 
 # trucks, a bus and a trailer on the ground (1.84 m below the sensor): two a few metres away, in

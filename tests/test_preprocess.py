@@ -27,10 +27,8 @@ TINY = load_config("tiny")
 
 
 @pytest.fixture(scope="module")
-def train_store(mini_dataroot: Path, tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("stores") / "train.zarr"
-    preprocess(mini_dataroot, "train", TINY, store_path=path)
-    return path
+def train_store(tiny_train_store: Path) -> Path:
+    return tiny_train_store
 
 
 @pytest.fixture()

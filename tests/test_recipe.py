@@ -1,0 +1,159 @@
+"""The paper config trains as the authors' release does (SPEC section 5): targets, pasting, schedule."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from wysiwyg.model.anchors import ANCHORS, IGNORE, NEGATIVE, assign
+from wysiwyg.model.augment import paste, sample_objects
+from wysiwyg.model.boxes import bev_overlaps
+from wysiwyg.model.dataset import Collate, StoreDataset
+from wysiwyg.model.network import TwoStreamPointPillars
+from wysiwyg.pipeline.classes import DETECTION_CLASSES
+from wysiwyg.pipeline.config import load_config
+from wysiwyg.pipeline.objects import open_objects
+from wysiwyg.pipeline.store import VisibilityStore
+from wysiwyg.pipeline.sweeps import NETWORK_COLUMNS
+
+PAPER = load_config("paper")
+TINY = load_config("tiny")
+# the paper's recipe at the tiny grid (the paper grid is too slow for a test)
+RECIPE = dataclasses.replace(TINY, detector=dataclasses.replace(TINY.detector, class_logits="all",
+                                                               regress_velocity=False, nms="class_agnostic"),
+                             augment=dataclasses.replace(PAPER.augment, max_per_class=4, flip_x=False,
+                                                         flip_y=False),
+                             train=dataclasses.replace(TINY.train, frame_stride=2))
+
+
+def test_the_paper_config_is_the_releases() -> None:
+    d, a, t = PAPER.detector, PAPER.augment, PAPER.train
+    assert (d.class_logits, d.regress_velocity, d.nms, d.nms_iou, d.nms_pre_max, d.nms_post_max) == \
+        ("all", False, "class_agnostic", 0.5, 1000, 300)
+    assert (a.classes, a.max_per_class, a.min_points, a.pasted_weight) == (("bus", "trailer", "truck"), 4, 0, 0.5)
+    assert (t.steps, t.batch_size, t.frame_stride, t.min_target_points) == (58650, 3, 2, 1)
+    assert (d.max_points_per_pillar, d.max_pillars_train, d.max_pillars_eval) == (60, 25000, 30000)
+    net = TwoStreamPointPillars(PAPER.grid, d)
+    per_cell = net.large_head.anchors
+    assert net.large_head.cls.out_channels == per_cell * 10 and net.large_head.box.out_channels == per_cell * 7
+
+
+def test_training_targets_are_boxes_with_points_inside_the_range(tiny_train_store: Path) -> None:
+    store = VisibilityStore.open(tiny_train_store)
+    train = StoreDataset(tiny_train_store, RECIPE, train=True, augment_mode="none")
+    evaluation = StoreDataset(tiny_train_store, RECIPE, train=False)
+    dropped = 0
+    for k in range(0, len(train), 5):
+        i = int(train.samples[k])
+        b = store.index.boxes(i)
+        item = train[k]
+        wanted = (b.num_points > 0) & (np.abs(b.box[:, 0]) < 32) & (np.abs(b.box[:, 1]) < 32)
+        np.testing.assert_array_equal(item.boxes[:, :7], b.box[wanted])
+        dropped += int((~wanted).sum())
+        j = int(np.flatnonzero(evaluation.samples == i)[0])
+        assert len(evaluation[j].boxes) == len(b)  # evaluation keeps every box (the devkit filters)
+    assert dropped > 0
+
+
+def test_every_second_frame_in_time_order(tiny_train_store: Path) -> None:
+    store = VisibilityStore.open(tiny_train_store)
+    train = StoreDataset(tiny_train_store, RECIPE, train=True, augment_mode="none")
+    order = np.argsort(store.index.timestamp, kind="stable")
+    np.testing.assert_array_equal(train.samples, order[::2])
+    assert len(StoreDataset(tiny_train_store, RECIPE, train=False)) == len(store)
+
+
+def _reference_sampling(db, boxes, labels, cfg, rng):
+    """The release's sampler written out: per class, max minus existing, one draw, collisions dropped."""
+    chosen, taken = [], boxes[:, :7]
+    for name in cfg.classes:
+        c = DETECTION_CLASSES.index(name)
+        pool = np.flatnonzero((db.label == c) & (db.num_points >= cfg.min_points))
+        want = cfg.max_per_class - int((labels == c).sum())
+        if want <= 0 or not len(pool):
+            continue
+        for k in rng.choice(pool, size=min(want, len(pool)), replace=False):
+            if not bev_overlaps(db.box(int(k))[None], taken).any():
+                chosen.append(int(k))
+                taken = np.concatenate([taken, db.box(int(k))[None]])
+    return chosen
+
+
+def test_pasting_tops_each_class_up_to_four_in_one_draw(tiny_train_store: Path) -> None:
+    store = VisibilityStore.open(tiny_train_store)
+    db = open_objects(store.group, store.index, np.arange(len(store)), store.path, "x")
+    cfg = RECIPE.augment
+    ds = StoreDataset(tiny_train_store, RECIPE, train=True, augment_mode="none")
+    pasted = collided = 0
+    for k in range(len(ds)):
+        scene = ds.scene(int(ds.samples[k]))
+        for seed in range(3):
+            chosen = sample_objects(db, scene.boxes, scene.labels, cfg, np.random.default_rng(seed))
+            assert chosen.tolist() == _reference_sampling(db, scene.boxes, scene.labels, cfg,
+                                                          np.random.default_rng(seed))
+            for name in cfg.classes:
+                c = DETECTION_CLASSES.index(name)
+                existing = int((scene.labels == c).sum())
+                assert existing + int((db.label[chosen] == c).sum()) <= max(existing, cfg.max_per_class)
+            boxes = db.box(chosen).reshape(-1, 7)
+            assert not bev_overlaps(boxes, scene.boxes[:, :7]).any()
+            overlap = bev_overlaps(boxes, boxes)
+            assert not (overlap & ~np.eye(len(boxes), dtype=bool)).any()
+            pasted += len(chosen)
+            drawn = sum(max(0, cfg.max_per_class - int((scene.labels == DETECTION_CLASSES.index(n)).sum()))
+                        for n in cfg.classes)
+            collided += drawn - len(chosen)
+    assert pasted > 50 and collided > 0  # some draws collide and are not retried
+
+
+def test_pasted_objects_weigh_half_in_the_targets(tiny_train_store: Path) -> None:
+    ds = StoreDataset(tiny_train_store, RECIPE, train=True, augment_mode="naive", limit=4)
+    from wysiwyg.model.anchors import head_anchors
+
+    item = next(it for it in (ds[k] for k in range(len(ds))) if (it.weights < 1).any())
+    n_scene = int((item.weights == 1).sum())
+    assert (item.weights[n_scene:] == 0.5).all() and (item.weights[:n_scene] == 1).all()
+    batch = Collate(RECIPE, head_anchors(RECIPE.grid, RECIPE.detector), train=True)([item])
+    w = batch.large.weight[0][batch.large.labels[0] > 0]
+    assert (w == 0.5).any() and (w == 1).any() and set(w.unique().tolist()) <= {0.5, 1.0}
+    assert (batch.large.weight[0][batch.large.labels[0] <= 0] == 1).all()
+
+
+def test_pasted_points_come_last(tiny_train_store: Path) -> None:
+    """Points in the release's order, so that pillars keep the keyframe first: the scene's kept
+    points sweep by sweep (keyframe first), then the pasted points that survive."""
+    ds = StoreDataset(tiny_train_store, RECIPE, train=True, augment_mode="drilling", limit=6)
+    for k in range(len(ds)):
+        i = int(ds.samples[k])
+        scene = ds.scene(i)
+        chosen = sample_objects(ds.db, scene.boxes, scene.labels, RECIPE.augment, np.random.default_rng(k))
+        if not len(chosen):
+            continue
+        out = paste(scene, ds.db, chosen, RECIPE.grid, "drilling", weight=0.5)
+        points = out.scene.network_points()
+        n_own = sum(int(kp.sum()) for kp in out.keep_points)
+        assert 0 < n_own < len(points)
+        own = np.concatenate([p[kp] for p, kp in zip(scene.sample.points, out.keep_points, strict=True)])
+        np.testing.assert_array_equal(points[:n_own], own[:, NETWORK_COLUMNS].astype(np.float32))
+        assert (np.diff(points[:n_own, 3]) >= 0).all()  # keyframe (dt 0) first, older sweeps after
+        assert len(points) - n_own == sum(int(kq.sum()) for kq in out.keep_pasted)
+        return
+    pytest.fail("nothing was pasted in six samples")
+
+
+@pytest.mark.parametrize(("distance", "label"), [(0.6, "positive"), (0.7, "positive"), (0.75, "ignored"),
+                                                 (0.8, "ignored"), (0.85, "negative")])
+def test_cones_match_by_one_minus_squared_distance(distance: float, label: str) -> None:
+    spec = ANCHORS["traffic_cone"]
+    assert spec.by_distance and (spec.match, spec.unmatch) == (0.5, 0.35)
+    cone = torch.tensor([[0.0, 0.0, -1.28, 0.4, 0.4, 1.06, 0.0, 0.0, 0.0]])
+    anchors = torch.tensor([[0.3, 0.0, -1.28, 0.4, 0.4, 1.06, 0.0],  # the best anchor (always positive)
+                            [distance, 0.0, -1.28, 0.4, 0.4, 1.06, 0.0]])
+    t = assign(anchors, torch.zeros(2, dtype=torch.long), ("traffic_cone",), cone, torch.zeros(1, dtype=torch.long))
+    want = {"positive": 1, "ignored": IGNORE, "negative": NEGATIVE}[label]
+    assert int(t.labels[1]) == want and int(t.labels[0]) == 1
+    assert math.isclose(1 - distance**2 >= 0.5, label == "positive")
