@@ -212,3 +212,12 @@ def test_resume_refuses_other_settings(single_frame_run: Path, small_store: Path
     other = dataclasses.replace(SMALL, detector=dataclasses.replace(SMALL.detector, fusion="none"))
     with pytest.raises(RunError, match=r"config \[detector\].*sweeps"):
         train(other, TrainOptions(small_store, run, epochs=1, batch_size=2, limit=2, resume=True))
+
+
+def test_a_schedule_in_steps_runs_as_many_epochs_as_it_needs(small_store: Path, tmp_path: Path) -> None:
+    logs = train(SMALL, TrainOptions(small_store, tmp_path / "steps", epochs=1, batch_size=1, limit=2, steps=3))
+    assert [s.step for s in logs] == [1, 2, 3] and [s.epoch for s in logs] == [0, 0, 1]
+    assert logs[-1].lr == pytest.approx(FINAL_LR)
+    again = train(SMALL, TrainOptions(small_store, tmp_path / "steps", epochs=1, batch_size=1, limit=2, steps=3,
+                                      resume=True))
+    assert again == []  # finished: resuming runs nothing
