@@ -19,6 +19,21 @@ def dataroot_option(f):
                         help="nuScenes folder (holding v1.0-mini/ or v1.0-trainval/, samples/, sweeps/).")(f)
 
 
+def device_option(f):
+    return click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
+                        help="Where to run: auto takes CUDA when a GPU is available, else the CPU.")(f)
+
+
+def resolve_device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise click.BadParameter("no CUDA device is available here", param_hint="--device")
+    return name
+
+
 def resolve_config(name: str) -> Config:
     try:
         return load_config(name)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
+from wysiwyg.cli.common import device_option, resolve_device
 
 
 @click.command()
@@ -14,7 +15,7 @@ import click
               help="Visibility store of the split to evaluate (from `wysiwyg preprocess --split val`).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Where the result JSON, metrics and curves go (default <run>/eval-<split>).")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Where to run.")
+@device_option
 @click.option("--batch-size", type=click.IntRange(1), default=2, show_default=True, help="Samples per forward pass.")
 @click.option("--curves/--no-curves", default=True, show_default=True,
               help="Save the devkit's PR-curve and per-class pictures beside the numbers.")
@@ -29,7 +30,7 @@ def evaluate(run: Path, store: Path, out: Path | None, device: str, batch_size: 
     from wysiwyg.pipeline.store import StoreError
 
     try:
-        ev = evaluate_run(run, store, out, batch_size, device, curves)
+        ev = evaluate_run(run, store, out, batch_size, resolve_device(device), curves)
     except (StoreError, RunError) as err:
         raise click.ClickException(str(err)) from err
     click.echo(metrics_table(ev.scores))

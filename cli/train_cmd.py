@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 from tqdm import tqdm
-from wysiwyg.cli.common import config_option, resolve_config
+from wysiwyg.cli.common import config_option, device_option, resolve_config, resolve_device
 from wysiwyg.pipeline.config import Augment, Fusion
 
 
@@ -29,7 +29,7 @@ from wysiwyg.pipeline.config import Augment, Fusion
 @click.option("--steps", type=click.IntRange(1), default=None,
               help="Length of the schedule in steps (default: the config's [train] steps, if set).")
 @click.option("--batch-size", type=click.IntRange(1), default=None, help="Samples per step (default: the config's).")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Where to train.")
+@device_option
 @click.option("--workers", type=click.IntRange(0), default=None, help="DataLoader worker processes.")
 @click.option("--resume", is_flag=True, help="Continue from --out's last checkpoint at the same schedule position.")
 @click.option("--samples", "limit", type=click.IntRange(1), default=None,
@@ -55,11 +55,7 @@ def train(config_name: str, store: Path, out: Path, fusion: str | None, augment:
         cfg = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, fusion=fusion))
     if augment:
         cfg = dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, mode=augment))
-    if device == "cuda":
-        import torch
-
-        if not torch.cuda.is_available():
-            raise click.BadParameter("no CUDA device is available here", param_hint="--device")
+    device = resolve_device(device)
     if steps is None and epochs is None:
         steps = cfg.train.steps or None
     opts = TrainOptions(store, out, epochs or cfg.train.epochs, batch_size or cfg.train.batch_size, device, resume,

@@ -11,7 +11,7 @@ from functools import partial
 from pathlib import Path
 
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Subset
 from wysiwyg.model.anchors import head_anchors
 from wysiwyg.model.dataset import StoreDataset, collate_inputs
 from wysiwyg.model.predict import DecodeSettings, Detections, decode
@@ -19,11 +19,15 @@ from wysiwyg.model.run import Run
 
 
 def predict_store(run: Run, store: Path, batch_size: int = 2, device: str = "cpu",
-                  settings: DecodeSettings | None = None) -> dict[str, Detections]:
-    """Detections per sample token for every complete sample of a store."""
+                  settings: DecodeSettings | None = None, samples: list[int] | None = None) -> dict[str, Detections]:
+    """Detections per sample token for every complete sample of a store (or the given sample
+    indices only)."""
     cfg = run.settings.config
     settings = settings or DecodeSettings.from_config(cfg.detector)
     dataset = StoreDataset(store, cfg, train=False, sweeps=run.settings.sweeps)
+    if samples is not None:
+        position = {int(i): k for k, i in enumerate(dataset.samples)}
+        dataset = Subset(dataset, [position[int(i)] for i in samples])
     anchors = head_anchors(cfg.grid, cfg.detector)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False,
                         collate_fn=partial(collate_inputs, cfg=cfg, train=False))

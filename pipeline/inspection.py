@@ -49,7 +49,8 @@ def slice_index(grid: Grid, z: float | None) -> int:
     return k
 
 
-def _box_outline(box: np.ndarray) -> np.ndarray:
+def box_outline(box: np.ndarray) -> np.ndarray:
+    """(5, 2) the closed BEV outline of a box (x, y, z, w, l, h, yaw, ...)."""
     c, s = np.cos(box[6]), np.sin(box[6])
     corners = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1], [1, 1]]) * [box[4] / 2, box[3] / 2]
     return corners @ np.array([[c, s], [-s, c]]) + box[:2]
@@ -102,7 +103,7 @@ def inspect_sample(store: VisibilityStore, token: str, out: Path | None = None, 
     except SweepError as err:
         note = f" (points unavailable: {err})"
     for box, label in zip(boxes.box, boxes.label, strict=True):
-        outline = _box_outline(box)
+        outline = box_outline(box)
         ax.plot(outline[:, 0], outline[:, 1], color=plt.cm.tab10(label % 10), lw=1.0)
     for c, name in enumerate(DETECTION_CLASSES):
         ax.plot([], [], color=plt.cm.tab10(c), label=name)
