@@ -51,6 +51,10 @@ def preprocess(split: str, workers: int, dataroot: Path, version: str | None, co
         bars.append(tqdm(total=total, initial=total - todo, unit="sample", disable=quiet,
                          desc=f"preprocess {split}", smoothing=0.1))
 
+    try:  # the dataset's checks first, before any cluster starts
+        prepared = stage.prepare(dataroot, split, cfg, version, skip_bad)
+    except (DatasetError, stage.PreprocessError) as err:
+        raise click.ClickException(str(err)) from err
     with contextlib.ExitStack() as stack:
         if workers == 0 and scheduler is None:
             executor = stage.execute_serial
@@ -70,7 +74,7 @@ def preprocess(split: str, workers: int, dataroot: Path, version: str | None, co
         try:
             summary = stage.preprocess(dataroot, split, cfg, store, version, executor, skip_bad, overwrite,
                                        objects=not no_objects, on_start=on_start,
-                                       on_result=lambda r: bars[0].update(1))
+                                       on_result=lambda r: bars[0].update(1), prepared=prepared)
         except (DatasetError, StoreError, stage.PreprocessError) as err:
             raise click.ClickException(str(err)) from err
         finally:

@@ -198,12 +198,44 @@ def build_index(nusc, split: str, n_sweeps: int) -> SampleIndex:
     )
 
 
+TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
+          "sample_annotation", "sample_data", "scene", "sensor", "visibility")  # all 13 the devkit loads
+
+
+def check_tables(dataroot: Path, version: str) -> None:
+    """Refuses a version folder without every table, or whose map.json names missing pictures,
+    before the devkit is asked to load it (its own errors do not say what to fetch)."""
+    import json
+
+    folder = Path(dataroot) / version
+    missing = [t for t in TABLES if not (folder / f"{t}.json").exists()]
+    if missing:
+        raise DatasetError(
+            f"{folder} lacks {', '.join(f'{t}.json' for t in missing)}: the devkit needs all {len(TABLES)} tables. "
+            f"Unpack the metadata archive ({version}_meta.tgz for v1.0-trainval, v1.0-mini.tgz for the mini set) "
+            f"from nuscenes.org/download into {dataroot}, or make the synthetic set with `wysiwyg simulate "
+            f"--dataroot {dataroot}`")
+    maps = [m["filename"] for m in json.loads((folder / "map.json").read_text())]
+    absent = [m for m in maps if not (Path(dataroot) / m).exists()]
+    if absent:
+        raise DatasetError(f"{folder}/map.json names {len(absent)} map pictures missing under {dataroot} (first: "
+                           f"{absent[0]}); the devkit opens them all: unpack the map expansion or the maps/ folder "
+                           "of the nuScenes download there")
+
+
+def missing_sweeps(index: SampleIndex, dataroot: Path) -> list[tuple[int, str]]:
+    """(sample, file) of every sweep file the index needs that is not under the dataroot."""
+    return [(i, str(p)) for i in range(len(index)) for p in index.sweep_path[i, :int(index.sweep_count[i])]
+            if not (Path(dataroot) / p).exists()]
+
+
 def load_index(dataroot: Path, version: str | None, split: str, n_sweeps: int) -> tuple[str, str, SampleIndex]:
     """Loads the tables with the devkit and indexes a split: (version, devkit split name, index)."""
     from nuscenes import NuScenes
 
     version = find_version(dataroot, version)
     split_name, _ = split_scenes(version, split)
+    check_tables(dataroot, version)
     try:
         nusc = NuScenes(version, str(dataroot), verbose=False)
     except (FileNotFoundError, AssertionError, KeyError) as err:

@@ -21,7 +21,7 @@ import numpy as np
 from wysiwyg.pipeline import objects as object_db
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import Config, Grid, LogOddsConfig, SweepConfig
-from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex, load_index
+from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex, load_index, missing_sweeps
 from wysiwyg.pipeline.store import (
     BAD,
     COMPLETE,
@@ -172,19 +172,46 @@ def default_store_path(version: str, split: str, config_name: str) -> Path:
     return Path("cache") / f"{version}-{split}-{config_name}.zarr"
 
 
+@dataclass(frozen=True)
+class Prepared:
+    """A split checked and indexed, ready to run: the checks that need no cluster."""
+
+    dataroot: Path
+    version: str
+    split: str  # the devkit's split name
+    index: SampleIndex
+
+
+def prepare(dataroot: Path, split: str, cfg: Config, version: str | None = None, skip_bad: bool = False) -> Prepared:
+    """Checks the dataroot (the version's tables, its maps, every sweep file the split needs) and
+    indexes the split; a missing sweep file stops it unless ``skip_bad`` (then its sample is
+    recorded as bad when it runs)."""
+    dataroot = Path(dataroot).resolve()
+    version, split_name, index = load_index(dataroot, version, split, cfg.sweeps.n_sweeps)
+    missing = missing_sweeps(index, dataroot)
+    if missing and not skip_bad:
+        i, path = missing[0]
+        raise PreprocessError(
+            f"{len(missing)} of the sweep files the {split_name} split needs are missing under {dataroot} (first: "
+            f"sample {index.token[i]}: {path}). Unpack the LiDAR blobs of the nuScenes download (the *_blobs.tgz "
+            "archives hold samples/ and sweeps/) there, or pass --skip-bad to record such samples and go on")
+    return Prepared(dataroot, version, split_name, index)
+
+
 def preprocess(dataroot: Path, split: str, cfg: Config, store_path: Path | None = None, version: str | None = None,
                executor: Callable[[list[Job], JobSettings], Iterable[JobResult]] = execute_serial,
                skip_bad: bool = False, overwrite: bool = False, objects: bool = True,
                on_start: Callable[[int, int], None] | None = None,
-               on_result: Callable[[JobResult], None] | None = None) -> PreprocessSummary:
+               on_result: Callable[[JobResult], None] | None = None, prepared: Prepared | None = None
+               ) -> PreprocessSummary:
     """Index the split, plan the missing samples, run them.
 
     The samples to run are the incomplete ones, and complete ones whose object points were
     removed from the store (so a damaged database is rebuilt, never trained on silently).
     """
     start = time.perf_counter()
-    dataroot = Path(dataroot).resolve()
-    version, split_name, index = load_index(dataroot, version, split, cfg.sweeps.n_sweeps)
+    p = prepared or prepare(dataroot, split, cfg, version, skip_bad)
+    dataroot, version, split_name, index = p.dataroot, p.version, p.split, p.index
     store_path = Path(store_path or default_store_path(version, split_name, cfg.name))
     with_objects = objects and split_name in TRAIN_SPLITS
     spec = StoreSpec(cfg.grid, cfg.sweeps, cfg.logodds, str(dataroot), version, split_name, with_objects,

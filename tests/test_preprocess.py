@@ -304,3 +304,29 @@ def test_unknown_dataroot_says_how_to_make_one(tmp_path: Path) -> None:
     res = CliRunner().invoke(cli, ["preprocess", "--dataroot", str(tmp_path), "--workers", "0"])
     assert res.exit_code == 1 and "wysiwyg simulate" in res.output
     shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+def test_the_dataroot_is_checked_before_any_cluster_starts(small_dataroot: Path, tmp_path: Path) -> None:
+    import json
+
+    def run() -> str:
+        res = CliRunner().invoke(cli, ["preprocess", "--split", "train", "--workers", "2", "--dataroot",
+                                       str(small_dataroot), "--config", "tiny", "--store", str(tmp_path / "s.zarr"),
+                                       "--quiet"])
+        assert res.exit_code == 1 and "dask dashboard" not in res.output, res.output
+        assert not (tmp_path / "s.zarr").exists()
+        return res.output
+
+    tables = small_dataroot / "v1.0-trainval"
+    (tables / "instance.json").rename(tmp_path / "instance.json")
+    out = run()
+    assert "lacks instance.json" in out and "nuscenes.org" in out
+    (tmp_path / "instance.json").rename(tables / "instance.json")
+    picture = small_dataroot / json.loads((tables / "map.json").read_text())[0]["filename"]
+    picture.rename(tmp_path / "map.png")
+    assert picture.name in run()
+    (tmp_path / "map.png").rename(picture)
+    sweep = sorted((small_dataroot / "sweeps" / "LIDAR_TOP").glob("*.pcd.bin"))[5]
+    sweep.unlink()
+    out = run()
+    assert "sweep files the train split needs are missing" in out and sweep.name in out and "--skip-bad" in out
