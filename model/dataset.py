@@ -24,7 +24,7 @@ from wysiwyg.pipeline.config import Config
 from wysiwyg.pipeline.objects import ObjectDatabase, ObjectDatabaseError, open_objects
 from wysiwyg.pipeline.online import OnlineScratch
 from wysiwyg.pipeline.raycast import TemporalCounts
-from wysiwyg.pipeline.store import COMPLETE, StoreError, VisibilityStore
+from wysiwyg.pipeline.store import COMPLETE, StoreError, VisibilityStore, encode_counts, probability_table
 from wysiwyg.pipeline.sweeps import read_sample
 
 
@@ -179,11 +179,11 @@ class StoreDataset(Dataset):
             if single:
                 volume = pasted.instantaneous.astype(np.float32)
             else:
-                volume = _probability(pasted.counts.logodds(self.store.spec.logodds))
+                volume = probability_table(self.store.spec.logodds)[encode_counts(pasted.counts)]
         elif single:
             volume = self.store.instantaneous(i).astype(np.float32)
         else:
-            volume = _probability(self.store.logodds(i))
+            volume = self.store.probability(i)
         points = scene.network_points()
         boxes, labels = scene.boxes, scene.labels
         if self.train:
@@ -191,11 +191,6 @@ class StoreDataset(Dataset):
                 if enabled and rng.random() < 0.5:
                     points, boxes, volume = flip(points, boxes, volume, axis)
         return Item(str(self.index.token[i]), points, volume, boxes, labels, scene.weights)
-
-
-def _probability(logodds: np.ndarray) -> np.ndarray:
-    """sigmoid(log-odds): the network's visibility input; unknown voxels (log-odds 0) give 0.5."""
-    return (1.0 / (1.0 + np.exp(-logodds))).astype(np.float32)
 
 
 class Collate:

@@ -108,6 +108,13 @@ def decode_logodds(temporal: np.ndarray, logodds: LogOddsConfig) -> np.ndarray:
     return np.where(temporal > 0, values, 0).astype(np.float32)
 
 
+def probability_table(logodds: LogOddsConfig) -> np.ndarray:
+    """(256,) float32: sigmoid of the log-odds each stored temporal code stands for (unknown 0.5),
+    so that a volume's P(occupied) is one lookup per voxel."""
+    codes = np.arange(256, dtype=np.uint8)
+    return (1.0 / (1.0 + np.exp(-decode_logodds(codes, logodds)))).astype(np.float32)
+
+
 _INDEX_ARRAYS = ("token", "scene", "timestamp", "lidar_to_ego", "ego_to_global", "sweep_count", "sweep_path",
                  "sweep_transform", "sweep_dt", "box_offsets")
 _BOX_ARRAYS = tuple(Boxes.__dataclass_fields__)
@@ -239,6 +246,10 @@ class VisibilityStore:
 
     def logodds(self, i: int) -> np.ndarray:
         return decode_logodds(self.temporal_raw(i), self.spec.logodds)
+
+    def probability(self, i: int) -> np.ndarray:
+        """float32 (Z, Y, X) sigmoid(log-odds) of sample i, the network's visibility input."""
+        return probability_table(self.spec.logodds)[self.temporal_raw(i)]
 
     def counts(self, i: int) -> TemporalCounts:
         """The hit and miss counts of a sample (the unclamped ``counts`` encoding only)."""

@@ -330,3 +330,21 @@ def test_the_dataroot_is_checked_before_any_cluster_starts(small_dataroot: Path,
     sweep.unlink()
     out = run()
     assert "sweep files the train split needs are missing" in out and sweep.name in out and "--skip-bad" in out
+
+
+def test_the_probability_table_equals_the_float_path(train_store: Path, mini_dataroot: Path, tmp_path: Path) -> None:
+    """P(occupied) by one lookup of the stored code equals sigmoid of the decoded log-odds, bit
+    for bit, for the counts and the quantized encodings."""
+    from dataclasses import replace
+
+    from wysiwyg.pipeline.store import decode_logodds, probability_table
+
+    store = VisibilityStore.open(train_store)
+    for i in (0, 9):
+        expected = (1.0 / (1.0 + np.exp(-store.logodds(i)))).astype(np.float32)
+        np.testing.assert_array_equal(store.probability(i), expected)
+    clamped = replace(TINY.logodds, clamp=True)
+    codes = np.arange(256, dtype=np.uint8)
+    np.testing.assert_array_equal(probability_table(clamped),
+                                  (1.0 / (1.0 + np.exp(-decode_logodds(codes, clamped)))).astype(np.float32))
+    assert probability_table(TINY.logodds)[0] == 0.5 and probability_table(clamped)[0] == 0.5
