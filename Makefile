@@ -21,22 +21,30 @@ $(VENV)/.installed: pyproject.toml
 CONFIG ?= tiny
 STORE_TRAIN := cache/v1.0-mini-mini_train-$(CONFIG).zarr
 STORE_VAL := cache/v1.0-mini-mini_val-$(CONFIG).zarr
+# the training budget, chosen from the measured mAP against training minutes (README)
+DEMO_EPOCHS ?= 8
 
 demo: install
 	$(BIN)/wysiwyg simulate --dataroot $(DATAROOT) --version v1.0-mini --seed 0 --overwrite --quiet \
 		--preview $(OUT)/simulate_preview.png
 	$(BIN)/wysiwyg preprocess --split train --workers 2 --dataroot $(DATAROOT) --config $(CONFIG) --overwrite
 	$(BIN)/wysiwyg preprocess --split val --workers 2 --dataroot $(DATAROOT) --config $(CONFIG) --overwrite
-	$(BIN)/wysiwyg train --config $(CONFIG) --store $(STORE_TRAIN) --out runs/demo --epochs 1 --samples 40 --quiet
-	$(BIN)/wysiwyg evaluate --run runs/demo --store $(STORE_VAL)
-	$(BIN)/wysiwyg inspect --store $(STORE_VAL) --out $(OUT)/inspect
+	rm -rf runs/demo
+	$(BIN)/wysiwyg train --config $(CONFIG) --store $(STORE_TRAIN) --out runs/demo --epochs $(DEMO_EPOCHS) \
+		--workers 1 --quiet
+	$(BIN)/wysiwyg evaluate --run runs/demo --store $(STORE_VAL) --no-curves
+	$(BIN)/wysiwyg inspect --store $(STORE_VAL) --run runs/demo --out $(OUT)/inspect
+	@echo
+	@echo "summary (AP in %; the demo trains $(DEMO_EPOCHS) epochs on 320 synthetic samples):"
+	@$(BIN)/wysiwyg compare runs/demo --name demo --out $(OUT)/demo_compare.png
 	@echo
 	@echo "dataset:        $(DATAROOT) (synthetic v1.0-mini, 10 scenes)"
 	@echo "preview:        $(OUT)/simulate_preview.png"
 	@echo "stores:         $(STORE_TRAIN) (with the object database), $(STORE_VAL)"
 	@echo "training run:   runs/demo (config.json, metrics.jsonl, checkpoint_last.pt)"
-	@echo "evaluation:     runs/demo/eval-mini_val (results_nusc.json, metrics.json, metrics_table.txt)"
-	@echo "inspect:        $(OUT)/inspect/ (instantaneous.png, temporal.png, bev.png, summary.txt)"
+	@echo "evaluation:     runs/demo/eval-mini_val (results_nusc.json, metrics.json, metrics_table.txt, visibility.json)"
+	@echo "inspect:        $(OUT)/inspect/ (predictions.png, instantaneous.png, temporal.png, bev.png, summary.txt)"
+	@echo "README pictures: $(BIN)/python docs/make_pictures.py $(OUT)/inspect"
 
 # The README's result: the tiny config as two-stream (paper Table 4 row a: early fusion, drilling)
 # and as vanilla PointPillars (row k: no visibility, naive pasting), both multi-frame, on a

@@ -35,6 +35,7 @@ MOVING_SPEED = 0.5  # m/s: above it an object is cropped per sweep
 COUNTS_ARRAY = "object_points"
 POINTS_GROUP = "objects"
 ROWS_PER_CHUNK = 4096  # points per chunk of a sample's object points (80 KB)
+OPEN_ARRAYS = 1024  # sample arrays the database keeps open
 
 
 class ObjectDatabaseError(ValueError):
@@ -169,7 +170,8 @@ class ObjectDatabase:
         self.row = (index.box_offsets[sample] + box_no).astype(np.int64)
         self._boxes = index.boxes_all
         self.label = self._boxes.label[self.row]
-        self._points = root[POINTS_GROUP]
+        self._group = root[POINTS_GROUP]
+        self._open: dict[int, zarr.Array] = {}  # opened sample arrays (opening one reads its metadata)
         self._classes: dict[tuple[int, int], np.ndarray] = {}
 
     def of_class(self, label: int, min_points: int = 0) -> np.ndarray:
@@ -197,7 +199,12 @@ class ObjectDatabase:
     def object_points(self, k: int) -> np.ndarray:
         """(n, 5) float32 points of object k (reads only the chunks that hold them)."""
         a = int(self.start[k])
-        return self._points[str(int(self.sample[k]))][a:a + int(self.num_points[k])]
+        i = int(self.sample[k])
+        if i not in self._open:
+            if len(self._open) >= OPEN_ARRAYS:
+                self._open.clear()
+            self._open[i] = self._group[str(i)]
+        return self._open[i][a:a + int(self.num_points[k])]
 
 
 def open_objects(root: zarr.Group, index: SampleIndex, samples: np.ndarray, store_path: Path,
