@@ -97,16 +97,18 @@ def split_pasted(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, mode: str
 
 def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode: str,
           cached: raycast.TemporalCounts | None = None, scratch: OnlineScratch | None = None,
-          weight: float = 1.0) -> Pasted:
+          weight: float = 1.0, path: str = "auto") -> Pasted:
     """Pastes the chosen objects into every sweep and applies Alg. 1 to every sweep, each cast
     from its own origin: with ``cached`` (the scene's own counts, unclamped), at most
     ONLINE_MAX_OBJECTS objects and a grid of at least ONLINE_MIN_VOXELS, by the online pass (in
     the caller's ``scratch``); otherwise by the full recompute. The two agree exactly. The pasted
-    boxes get the loss ``weight``."""
+    boxes get the loss ``weight``. ``path`` "full" or "online" forces one of the two (benchmarks)."""
     if mode == Augment.NONE.value:
         raise ValueError("paste needs a pasting mode: naive, culling or drilling")
     removed, pasted, objects = split_pasted(scene, db, chosen, mode)
-    if cached is not None and len(chosen) <= ONLINE_MAX_OBJECTS and np.prod(grid.shape) >= ONLINE_MIN_VOXELS:
+    online = path == "online" or (path == "auto" and len(chosen) <= ONLINE_MAX_OBJECTS
+                                  and np.prod(grid.shape) >= ONLINE_MIN_VOXELS)
+    if cached is not None and online:
         out = online_pass(cached, scene.sample.points, removed, pasted, objects, scene.sample.origins, grid, mode,
                           scratch)
         counts, keep_p, keep_q = out.counts, out.keep_points, out.keep_pasted

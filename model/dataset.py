@@ -116,6 +116,7 @@ class StoreDataset(Dataset):
         self.mode = augment_mode or cfg.augment.mode
         # the online pass needs integer counts: a clamped store always takes the full recompute
         self.exact = exact or self.store.spec.logodds.clamp
+        self.path = "full" if self.exact else "auto"  # Alg. 1: the loader's choice, or the full recompute
         self.index = self.store.index
         self.status = self.store.status()
         complete = np.flatnonzero(self.status == COMPLETE)
@@ -174,7 +175,7 @@ class StoreDataset(Dataset):
                 else:
                     cached = self.store.counts(i)
             pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode, cached, self._online_scratch(),
-                           self.cfg.augment.pasted_weight)
+                           self.cfg.augment.pasted_weight, self.path)
             scene = pasted.scene
             if single:
                 volume = pasted.instantaneous.astype(np.float32)

@@ -1,0 +1,109 @@
+"""The loader's cost of visibility: an item without pasting, with pasting by each path of Alg. 1,
+and a plain temporal raycast of the same sweeps.
+
+    .venv/bin/python bench/loader_bench.py --store cache/v1.0-mini-mini_train-paper.zarr \\
+        [--config paper] [--samples 20] [--mode drilling] [--json PATH]
+
+For the same samples and the same pasted objects (the config's sampling, seed 0): ms per item with
+augmentation none, the loader's choice of path, the full recompute and the online pass; the
+objects pasted; the raycast of the sample's own sweeps (what the store saves); the overhead ratio
+(item with pasting minus item without, over the raycast). Every timed item of the loader's choice
+and of the online pass is checked against the full recompute (points and volume); a difference
+exits non-zero. One thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numba
+import numpy as np
+import torch
+from common import machine, table
+from wysiwyg.model.augment import ONLINE_MAX_OBJECTS, ONLINE_MIN_VOXELS
+from wysiwyg.model.dataset import StoreDataset
+from wysiwyg.pipeline import raycast
+from wysiwyg.pipeline.config import load_config
+from wysiwyg.pipeline.sweeps import read_sample
+
+
+def timed(ds: StoreDataset, k: int):
+    start = time.perf_counter()
+    item = ds[k]
+    return item, 1e3 * (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--store", type=Path, required=True)
+    parser.add_argument("--config", default="paper")
+    parser.add_argument("--samples", type=int, default=20)
+    parser.add_argument("--mode", default="drilling", choices=["naive", "culling", "drilling"])
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    numba.set_num_threads(1)
+    torch.set_num_threads(1)
+    cfg = load_config(args.config)
+    cfg = dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, flip_x=False, flip_y=False))
+    plain = StoreDataset(args.store, cfg, train=True, augment_mode="none")
+    paths = {}
+    for path in ("auto", "full", "online"):
+        paths[path] = StoreDataset(args.store, cfg, train=True, augment_mode=args.mode)
+        paths[path].path = path
+    spec = plain.store.spec
+    n = min(args.samples, len(plain))
+    for ds in (plain, *paths.values()):
+        ds[0]  # compile and warm the caches
+    rows, per_sample, exact = [], [], True
+    for k in range(1, n + 1):
+        k %= len(plain)
+        i = int(plain.samples[k])
+        _, t_none = timed(plain, k)
+        items, times = {}, {}
+        for name, ds in paths.items():
+            items[name], times[name] = timed(ds, k)
+        sample = read_sample(plain.index, i, spec.dataroot, spec.sweeps.near_radius)
+        start = time.perf_counter()
+        raycast.temporal_counts(sample.points[::-1], sample.origins[::-1], cfg.grid, 1)
+        t_ray = 1e3 * (time.perf_counter() - start)
+        objects = len(items["full"].boxes) - len(plain[k].boxes)
+        same = {name: bool(np.array_equal(items[name].points, items["full"].points)
+                           and np.array_equal(items[name].visibility, items["full"].visibility))
+                for name in ("auto", "online")}
+        exact &= all(same.values())
+        took = "online" if objects <= ONLINE_MAX_OBJECTS and np.prod(cfg.grid.shape) >= ONLINE_MIN_VOXELS else "full"
+        per_sample.append({"sample": i, "objects": objects, "path": took, "none_ms": t_none,
+                           "drilling_ms": times["auto"], "full_ms": times["full"], "online_ms": times["online"],
+                           "raycast_ms": t_ray, "exact": same})
+    mean = {key: float(np.mean([s[key] for s in per_sample])) for key in
+            ("none_ms", "drilling_ms", "full_ms", "online_ms", "raycast_ms", "objects")}
+    overhead = (mean["drilling_ms"] - mean["none_ms"]) / mean["raycast_ms"]
+    print(f"machine: {machine()}; one thread")
+    print(f"store: {args.store}, config {args.config} (grid {cfg.grid.shape}), {args.mode}, {n} samples, "
+          f"objects per sample {mean['objects']:.2f} (min {min(s['objects'] for s in per_sample)}, "
+          f"max {max(s['objects'] for s in per_sample)}); loader's path: "
+          f"{sum(s['path'] == 'online' for s in per_sample)} online, {sum(s['path'] == 'full' for s in per_sample)} "
+          "full")
+    print()
+    rows = [("item, no pasting", f"{mean['none_ms']:.0f}"), (f"item, {args.mode} (the loader's choice)",
+                                                            f"{mean['drilling_ms']:.0f}"),
+            (f"item, {args.mode} by the full recompute", f"{mean['full_ms']:.0f}"),
+            (f"item, {args.mode} by the online pass", f"{mean['online_ms']:.0f}"),
+            ("temporal raycast of the sample's sweeps", f"{mean['raycast_ms']:.0f}"),
+            ("overhead: (with - without) / raycast", f"{overhead:.2f}x")]
+    print(table(rows, ("", "ms (mean)")))
+    print(f"\nexact against the full recompute on every timed item: {'yes' if exact else 'NO'}")
+    if args.json:
+        args.json.write_text(json.dumps({**mean, "overhead": overhead, "exact": exact, "samples": per_sample},
+                                        indent=2))
+    if not exact:
+        sys.exit("an item differs from the full recompute")
+
+
+if __name__ == "__main__":
+    main()
