@@ -76,6 +76,8 @@ def train(config_name: str, store: Path, out: Path, fusion: str | None, augment:
         raise click.ClickException(f"interrupted: checkpoint saved in {out}; continue with --resume") from None
     bar.close()
     if logs:
-        click.echo(f"trained {len(logs)} steps, last loss {logs[-1].loss:.3f}; run folder {out}")
+        pasted = sum(s.pasted for s in logs) / len(logs)
+        click.echo(f"trained {len(logs)} steps, last loss {logs[-1].loss:.3f}, {pasted:.2f} objects pasted per "
+                   f"sample; run folder {out}")
     else:
         click.echo(f"nothing to do: {out} has finished its {opts.epochs} epochs")

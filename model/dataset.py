@@ -38,6 +38,7 @@ class Item:
     boxes: np.ndarray  # (K, 9) float64
     labels: np.ndarray  # (K,) int64, index into DETECTION_CLASSES
     weights: np.ndarray  # (K,) float64: loss weight of each box's anchors (pasted objects less)
+    pasted: int = 0  # objects pasted from the database (the last boxes)
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,7 @@ class Batch:
     small: HeadTargets
     boxes: list[np.ndarray]
     labels: list[np.ndarray]
+    pasted: list[int]  # objects pasted into each sample
 
     @property
     def size(self) -> int:
@@ -165,8 +167,10 @@ class StoreDataset(Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, i])
         scene = self.scene(i)
         single = self.n_sweeps == 0
+        n_pasted = 0
         if self.db is not None:
             chosen = sample_objects(self.db, scene.boxes, scene.labels, self.cfg.augment, rng)
+            n_pasted = len(chosen)
             cached = None
             if not self.exact:
                 if single:
@@ -191,7 +195,7 @@ class StoreDataset(Dataset):
             for axis, enabled in (("x", self.cfg.augment.flip_x), ("y", self.cfg.augment.flip_y)):
                 if enabled and rng.random() < 0.5:
                     points, boxes, volume = flip(points, boxes, volume, axis)
-        return Item(str(self.index.token[i]), points, volume, boxes, labels, scene.weights)
+        return Item(str(self.index.token[i]), points, volume, boxes, labels, scene.weights, n_pasted)
 
 
 class Collate:
@@ -222,5 +226,5 @@ class Collate:
         return Batch(inputs.tokens, inputs.pillars, inputs.visibility,
                      self._head(items, a.large, a.large_class, LARGE_HEAD, self._large),
                      self._head(items, a.small, a.small_class, SMALL_HEAD, self._small),
-                     [it.boxes for it in items], [it.labels for it in items])
+                     [it.boxes for it in items], [it.labels for it in items], [it.pasted for it in items])
 

@@ -6,10 +6,10 @@ its share of every epoch (DistributedSampler) with DistributedDataParallel (NCCL
 the CPU), and only rank 0 writes the run folder. The batch size is per process.
 
 The run folder (:mod:`wysiwyg.model.run`) holds ``config.json`` (what the run is trained with),
-``metrics.jsonl`` (one line per step: epoch, step, lr, losses), ``checkpoint_last.pt`` (after every
-epoch and on interrupt) and ``checkpoint_epoch<N>.pt``. Resuming restores the model, optimizer,
-schedule position and the place in the epoch (the shuffle order is a function of the epoch), and
-refuses settings other than the run's own.
+``metrics.jsonl`` (one line per step: epoch, step, lr, losses, objects pasted per sample),
+``checkpoint_last.pt`` (after every epoch and on interrupt) and ``checkpoint_epoch<N>.pt``.
+Resuming restores the model, optimizer, schedule position and the place in the epoch (the shuffle
+order is a function of the epoch), and refuses settings other than the run's own.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch.utils.data import DataLoader
 from wysiwyg.model.anchors import head_anchors
@@ -74,6 +75,7 @@ class StepLog:
     cls: float
     loc: float
     dir: float
+    pasted: float  # objects pasted per sample of the batch (0 for a run that pastes nothing)
 
 
 def batch_loss(model: torch.nn.Module, batch: Batch, device: torch.device) -> Losses:
@@ -188,8 +190,8 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
                     optimizer.step()
                     schedule.step()
                     global_step += 1
-                    entry = StepLog(epoch, global_step, lr, losses.total.item(),
-                                    losses.cls.item(), losses.loc.item(), losses.dir.item())
+                    entry = StepLog(epoch, global_step, lr, losses.total.item(), losses.cls.item(),
+                                    losses.loc.item(), losses.dir.item(), float(np.mean(batch.pasted)))
                     log.write(json.dumps({**dataclasses.asdict(entry), "time": time.time()}) + "\n")
                     log.flush()
                     logs.append(entry)

@@ -157,3 +157,18 @@ def test_cones_match_by_one_minus_squared_distance(distance: float, label: str) 
     want = {"positive": 1, "ignored": IGNORE, "negative": NEGATIVE}[label]
     assert int(t.labels[1]) == want and int(t.labels[0]) == 1
     assert math.isclose(1 - distance**2 >= 0.5, label == "positive")
+
+
+def test_the_log_counts_the_objects_pasted(tiny_train_store: Path, tmp_path: Path) -> None:
+    import json
+
+    from wysiwyg.model.train import TrainOptions, train
+
+    small = dataclasses.replace(RECIPE, detector=dataclasses.replace(RECIPE.detector, layer_nums=(1, 1, 1)))
+    for mode, some in (("naive", True), ("none", False)):
+        cfg = dataclasses.replace(small, augment=dataclasses.replace(small.augment, mode=mode))
+        logs = train(cfg, TrainOptions(tiny_train_store, tmp_path / mode, epochs=1, batch_size=2, limit=6,
+                                       max_steps=2))
+        lines = [json.loads(x) for x in (tmp_path / mode / "metrics.jsonl").read_text().splitlines()]
+        assert [x["pasted"] for x in lines] == [s.pasted for s in logs]
+        assert (sum(s.pasted for s in logs) > 0) == some
