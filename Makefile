@@ -22,7 +22,7 @@ CONFIG ?= tiny
 STORE_TRAIN := cache/v1.0-mini-mini_train-$(CONFIG).zarr
 STORE_VAL := cache/v1.0-mini-mini_val-$(CONFIG).zarr
 # the training budget, chosen from the measured mAP against training minutes (README)
-DEMO_EPOCHS ?= 8
+DEMO_EPOCHS ?= 6
 
 demo: install
 	$(BIN)/wysiwyg simulate --dataroot $(DATAROOT) --version v1.0-mini --seed 0 --overwrite --quiet \
