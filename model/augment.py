@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from wysiwyg.model.boxes import bev_overlaps
+from wysiwyg.model.boxes import bev_corners, bev_overlaps
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Augment, AugmentConfig, Grid
@@ -17,11 +17,30 @@ from wysiwyg.pipeline.objects import ObjectDatabase, points_in_box
 from wysiwyg.pipeline.online import OnlineScratch, online_pass
 from wysiwyg.pipeline.sweeps import DT, NETWORK_COLUMNS, SAMPLE_COLUMNS, SampleSweeps
 
-# Both paths are exact; the online pass pays only on fine grids with one or two objects
-# (bench/online_bench.py, paper grid: 0.3x with one object, 1.1x with four; at the tiny grid the
-# full recompute is cheaper whatever the count, bench/train_bench.py)
-ONLINE_MAX_OBJECTS = 2
+# Both paths are exact. The online pass re-traces the rays in the pasted objects' angular
+# footprint, so its cost follows that footprint, not the object count: measured on the paper grid
+# (bench/loader_bench.py, 20 samples of 1 to 6 objects), it is 0.3x-0.8x of the full recompute
+# while the objects' summed azimuth span stays under 2 rad and none comes within 5.5 m of the
+# sensor, and 1.1x-3.9x beyond. At the tiny grid the full recompute is cheaper whatever the count.
+ONLINE_MAX_SPAN = 2.0  # rad, the pasted boxes' azimuth spans summed, seen from the keyframe sensor
+ONLINE_MIN_DISTANCE = 5.5  # m, the nearest pasted box corner from the keyframe sensor (BEV)
 ONLINE_MIN_VOXELS = 2_000_000
+
+
+def online_pays(boxes: np.ndarray, grid: Grid) -> bool:
+    """The measured cost model: whether the online pass beats the full recompute for pasting these
+    boxes (K, >=7) on this grid."""
+    if np.prod(grid.shape) < ONLINE_MIN_VOXELS:
+        return False
+    corners = bev_corners(boxes) if len(boxes) else np.zeros((0, 4, 2))
+    if len(corners) and np.hypot(corners[..., 0], corners[..., 1]).min() < ONLINE_MIN_DISTANCE:
+        return False
+    span = 0.0
+    for c in corners:
+        azimuth = np.sort(np.arctan2(c[:, 1], c[:, 0]))
+        gaps = np.diff(np.concatenate([azimuth, azimuth[:1] + 2 * np.pi]))
+        span += 2 * np.pi - gaps.max()  # the smallest arc holding the four corners
+    return span <= ONLINE_MAX_SPAN
 
 
 @dataclass(frozen=True)
@@ -100,14 +119,13 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
           weight: float = 1.0, path: str = "auto") -> Pasted:
     """Pastes the chosen objects into every sweep and applies Alg. 1 to every sweep, each cast
     from its own origin: with ``cached`` (the scene's own counts, unclamped), at most
-    ONLINE_MAX_OBJECTS objects and a grid of at least ONLINE_MIN_VOXELS, by the online pass (in
-    the caller's ``scratch``); otherwise by the full recompute. The two agree exactly. The pasted
+    when :func:`online_pays` for the chosen boxes, by the online pass (in the caller's ``scratch``);
+    otherwise by the full recompute. The two agree exactly. The pasted
     boxes get the loss ``weight``. ``path`` "full" or "online" forces one of the two (benchmarks)."""
     if mode == Augment.NONE.value:
         raise ValueError("paste needs a pasting mode: naive, culling or drilling")
     removed, pasted, objects = split_pasted(scene, db, chosen, mode)
-    online = path == "online" or (path == "auto" and len(chosen) <= ONLINE_MAX_OBJECTS
-                                  and np.prod(grid.shape) >= ONLINE_MIN_VOXELS)
+    online = path == "online" or (path == "auto" and online_pays(db.box(chosen).reshape(-1, 7), grid))
     if cached is not None and online:
         out = online_pass(cached, scene.sample.points, removed, pasted, objects, scene.sample.origins, grid, mode,
                           scratch)

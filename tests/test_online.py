@@ -92,20 +92,18 @@ def test_online_equals_full_recompute_behind_walls(mode: str) -> None:
     check(sweeps, removed, pasted, objects, origins, grid, mode)
 
 
-def test_loader_online_equals_exact_on_the_synthetic_store(tiny_train_store, monkeypatch) -> None:
+def test_loader_online_equals_exact_on_the_synthetic_store(tiny_train_store) -> None:
     """Items of the train loader (11 sweeps, every mode): the online pass equals the full recompute."""
     import dataclasses
 
-    from wysiwyg.model import augment
     from wysiwyg.model.dataset import StoreDataset
 
-    monkeypatch.setattr(augment, "ONLINE_MIN_VOXELS", 0)  # take the online pass on the tiny grid too
     cfg = load_config("tiny")
-    # at most ONLINE_MAX_OBJECTS objects, so that the loader takes the online pass
     cfg = dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, classes=("bus", "trailer"), max_per_class=1,
                                                                flip_x=False, flip_y=False))
     for mode in ("drilling", "culling", "naive"):
         online = StoreDataset(tiny_train_store, cfg, train=True, augment_mode=mode)
+        online.path = "online"  # forced: at the tiny grid the loader would take the full recompute
         exact = StoreDataset(tiny_train_store, cfg, train=True, augment_mode=mode, exact=True)
         compared = 0
         for k in range(len(online)):
@@ -164,3 +162,16 @@ def test_the_scratch_is_the_callers_and_reusable() -> None:
         np.testing.assert_array_equal(reused.counts.misses, fresh.counts.misses)
     with pytest.raises(ValueError, match="scratch"):
         online_pass(cached, sweeps, removed, pasted, objects, origins, GRID, "drilling", scratch)
+
+
+def test_the_cost_model_takes_the_online_pass_for_narrow_far_objects() -> None:
+    from wysiwyg.model.augment import online_pays
+
+    paper, tiny = load_config("paper").grid, load_config("tiny").grid
+    truck = [0.0, 0.0, -0.5, 2.5, 6.7, 2.7, 0.0]
+    far = np.array([[30.0, 5.0, *truck[2:]], [-25.0, -20.0, *truck[2:]]])
+    assert online_pays(far, paper) and not online_pays(far, tiny)  # the tiny grid: the full recompute
+    assert not online_pays(np.array([[4.0, 0.0, *truck[2:]]]), paper)  # within 5.5 m of the sensor
+    ring = np.array([[12.0 * np.cos(a), 12.0 * np.sin(a), *truck[2:6], a + np.pi / 2] for a in np.linspace(0, 6, 8)])
+    assert not online_pays(ring, paper)  # eight trucks around the sensor: 3.9 rad of azimuth
+    assert online_pays(np.zeros((0, 7)), paper)
