@@ -34,7 +34,8 @@ def octomap_ray_keys(origin, end, res: float) -> list[Key]:
     direction = [e[i] - o[i] for i in range(3)]  # float32
     norm_sq = direction[0] * direction[0] + direction[1] * direction[1] + direction[2] * direction[2]
     length = np.float32(math.sqrt(float(norm_sq)))
-    direction = [d / length for d in direction]  # float32
+    with np.errstate(divide="ignore", invalid="ignore"):  # a zero length gives inf / nan, as in OctoMap's C++
+        direction = [d / length for d in direction]  # float32
     step, t_max, t_delta = [0, 0, 0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
     current = list(key_origin)
     for i in range(3):
