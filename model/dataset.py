@@ -24,7 +24,7 @@ from wysiwyg.pipeline.config import Config
 from wysiwyg.pipeline.objects import ObjectDatabase, ObjectDatabaseError, open_objects
 from wysiwyg.pipeline.online import OnlineScratch
 from wysiwyg.pipeline.raycast import TemporalCounts
-from wysiwyg.pipeline.store import COMPLETE, StoreError, VisibilityStore, encode_counts, probability_table
+from wysiwyg.pipeline.store import COMPLETE, StoreError, VisibilityStore, encode_counts, lookup, probability_table
 from wysiwyg.pipeline.sweeps import read_sample
 
 
@@ -184,7 +184,7 @@ class StoreDataset(Dataset):
             if single:
                 volume = pasted.instantaneous.astype(np.float32)
             else:
-                volume = probability_table(self.store.spec.logodds)[encode_counts(pasted.counts)]
+                volume = lookup(probability_table(self.store.spec.logodds), encode_counts(pasted.counts))
         elif single:
             volume = self.store.instantaneous(i).astype(np.float32)
         else:

@@ -27,6 +27,7 @@ from importlib.metadata import version as package_version
 from pathlib import Path
 from typing import Any
 
+import numba as nb
 import numpy as np
 import zarr
 from wysiwyg.pipeline import objects
@@ -113,6 +114,20 @@ def probability_table(logodds: LogOddsConfig) -> np.ndarray:
     so that a volume's P(occupied) is one lookup per voxel."""
     codes = np.arange(256, dtype=np.uint8)
     return (1.0 / (1.0 + np.exp(-decode_logodds(codes, logodds)))).astype(np.float32)
+
+
+@nb.njit(cache=True, nogil=True)
+def _lookup(table, codes, out):
+    for i in range(codes.size):
+        out[i] = table[codes[i]]
+
+
+def lookup(table: np.ndarray, codes: np.ndarray) -> np.ndarray:
+    """table[codes] for a uint8 volume (numpy's fancy indexing is 4x slower on 5 M voxels)."""
+    codes = np.ascontiguousarray(codes, np.uint8)
+    out = np.empty(codes.shape, table.dtype)
+    _lookup(table, codes.reshape(-1), out.reshape(-1))
+    return out
 
 
 _INDEX_ARRAYS = ("token", "scene", "timestamp", "lidar_to_ego", "ego_to_global", "sweep_count", "sweep_path",
@@ -249,7 +264,7 @@ class VisibilityStore:
 
     def probability(self, i: int) -> np.ndarray:
         """float32 (Z, Y, X) sigmoid(log-odds) of sample i, the network's visibility input."""
-        return probability_table(self.spec.logodds)[self.temporal_raw(i)]
+        return lookup(probability_table(self.spec.logodds), self.temporal_raw(i))
 
     def counts(self, i: int) -> TemporalCounts:
         """The hit and miss counts of a sample (the unclamped ``counts`` encoding only)."""

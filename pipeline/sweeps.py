@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba as nb
 import numpy as np
 from wysiwyg.pipeline.nuscenes_index import SampleIndex
 
@@ -38,17 +39,37 @@ def drop_near_sensor(points: np.ndarray, radius: float) -> np.ndarray:
     return points[~near]
 
 
-def drop_non_finite(points: np.ndarray) -> tuple[np.ndarray, int]:
-    """The finite points and how many were dropped."""
-    ok = np.isfinite(points).all(axis=1)
-    return points[ok], int((~ok).sum())
-
-
 def transform(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     """Applies a 4x4 rigid transform to the xyz of points (N, >=3); other columns are kept."""
     out = points.astype(np.float64, copy=True)
     out[:, :3] = points[:, :3].astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
     return out.astype(points.dtype)
+
+
+@nb.njit(cache=True, nogil=True)
+def _prepare_sweep(raw, matrix, dt, radius, out):
+    """One pass over a sweep's points (N, 5): drops non-finite points and those near the sensor
+    (|x| < r and |y| < r in the sweep's own frame), moves the rest to the keyframe frame (float64
+    arithmetic, as :func:`transform`) and writes dt in the last column. Returns the count kept
+    and the count of non-finite points."""
+    kept, bad = 0, 0
+    for i in range(raw.shape[0]):
+        finite = True
+        for c in range(raw.shape[1]):
+            if not np.isfinite(raw[i, c]):
+                finite = False
+        if not finite:
+            bad += 1
+            continue
+        x, y, z = np.float64(raw[i, 0]), np.float64(raw[i, 1]), np.float64(raw[i, 2])
+        if abs(raw[i, 0]) < radius and abs(raw[i, 1]) < radius:
+            continue
+        for r in range(3):
+            out[kept, r] = matrix[r, 0] * x + matrix[r, 1] * y + matrix[r, 2] * z + matrix[r, 3]
+        out[kept, 3] = raw[i, 3]
+        out[kept, 4] = dt
+        kept += 1
+    return kept, bad
 
 
 def moved_copies(points: np.ndarray, n: int, step: float = 0.5, yaw_deg: float = 0.5
@@ -100,12 +121,12 @@ def load_sample_sweeps(files: list[str], transforms: np.ndarray, dts: np.ndarray
     """
     sweeps, origins, dropped = [], [], 0
     for path, matrix, dt in zip(files, transforms, dts, strict=True):
-        points, bad = drop_non_finite(load_sweep(path))
+        raw = load_sweep(path)
+        out = np.empty(raw.shape, np.float32)  # the ring index is not used downstream; the time lag is
+        kept, bad = _prepare_sweep(raw, np.ascontiguousarray(matrix, np.float64), float(dt), float(near_radius),
+                                   out)
         dropped += bad
-        points = drop_near_sensor(points, near_radius)
-        moved = transform(points, matrix)
-        moved[:, DT] = dt  # the ring index is not used downstream; the time lag is
-        sweeps.append(moved)
+        sweeps.append(out[:kept])
         origins.append(matrix[:3, 3])
     return SampleSweeps(sweeps, np.asarray(origins, dtype=np.float64).reshape(-1, 3),
                         np.asarray(dts, np.float64).reshape(-1), dropped)

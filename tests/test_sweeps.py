@@ -1,0 +1,52 @@
+"""Reading a sample's sweeps: the one-pass kernel against the obvious numpy steps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from wysiwyg.pipeline.sweeps import DT, drop_near_sensor, load_sample_sweeps, transform
+
+
+def reference(raw: np.ndarray, matrix: np.ndarray, dt: float, radius: float) -> tuple[np.ndarray, int]:
+    """Drop the non-finite points, then those near the sensor, move the rest, write dt."""
+    finite = np.isfinite(raw).all(axis=1)
+    points = drop_near_sensor(raw[finite], radius)
+    moved = transform(points, matrix)
+    moved[:, DT] = dt
+    return moved, int((~finite).sum())
+
+
+def rigid(yaw: float, pitch: float, t: np.ndarray) -> np.ndarray:
+    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    m = np.eye(4)
+    m[:3, :3] = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]]) @ np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    m[:3, 3] = t
+    return m
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(-3.2, 3.2), st.floats(-0.05, 0.05), st.floats(0.0, 2.0))
+def test_the_sweep_kernel_equals_the_numpy_steps(tmp_path_factory, seed: int, yaw: float, pitch: float,
+                                                 radius: float) -> None:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(0, 400))
+    raw = np.concatenate([rng.normal(0, 8, (n, 3)), rng.uniform(0, 100, (n, 1)), rng.integers(0, 32, (n, 1))],
+                         1).astype(np.float32)
+    raw[rng.random(n) < 0.2, :2] *= 0.05  # some near the sensor
+    bad = rng.random((n, 5)) < 0.02
+    raw[bad] = rng.choice(np.array([np.nan, np.inf, -np.inf], np.float32), size=int(bad.sum()))
+    path = Path(tmp_path_factory.mktemp("sweep")) / "s.pcd.bin"
+    raw.tofile(path)
+    if n == 0:
+        path.write_bytes(np.zeros(5, np.float32).tobytes())  # one point at the origin: near, dropped
+        raw = np.zeros((1, 5), np.float32)
+    matrix = rigid(yaw, pitch, rng.normal(0, 3, 3))
+    dt = float(rng.uniform(0, 0.5))
+    got = load_sample_sweeps([str(path)], matrix[None], np.array([dt]), radius)
+    want, dropped = reference(raw, matrix, dt, radius)
+    np.testing.assert_array_equal(got.points[0], want)
+    assert got.dropped == dropped and got.points[0].dtype == np.float32
+    np.testing.assert_array_equal(got.origins[0], matrix[:3, 3])
