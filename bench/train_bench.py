@@ -66,7 +66,7 @@ def main() -> None:
     for per_class, label in ((None, "config's objects (up to 2 per class)"), (1, "one object per class")):
         for exact in (False, True):
             rate = loader_rate(args.store, cfg, "drilling", args.samples, exact, per_class)
-            rows.append((f"loader, drilling, {label}, {'full recompute' if exact else 'online pass'}",
+            rows.append((f"loader, drilling, {label}, {'full recompute' if exact else 'path by the cost model'}",
                          f"{rate:.2f} samples/s"))
     ds = StoreDataset(args.store, dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, mode="none")),
                       train=False)
