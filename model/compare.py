@@ -1,5 +1,7 @@
 """Side-by-side report of evaluated runs: one table of mAP, NDS, per-class AP and the
-per-visibility AP (paper Tables 2 and 3), and one picture of the same numbers.
+per-visibility AP (paper Tables 2 and 3), and one picture of the same numbers. A row may hold
+several runs of one configuration (seeds): mean and standard deviation, and the per-seed paired
+differences against the first row.
 
 Reads only what ``wysiwyg evaluate`` wrote (``metrics.json``, ``visibility.json``), so a
 comparison never re-runs a model.
@@ -60,56 +62,119 @@ def load_evaluated(path: Path, name: str | None = None) -> Evaluated:
                      VisibilityBreakdown.from_json(json.loads(visibility.read_text())) if visibility.exists() else None)
 
 
+@dataclass(frozen=True)
+class Row:
+    """One row of a comparison: a configuration's runs, one per seed (or a single run)."""
+
+    name: str
+    runs: list[Evaluated]
+
+    def values(self, metric) -> np.ndarray:
+        """(seeds,) the metric (a function of an Evaluated) of every run."""
+        return np.array([metric(r) for r in self.runs], dtype=np.float64)
+
+
 def _visibility_ap(run: Evaluated, name: str, level: str) -> float:
     if run.visibility is None or name not in run.visibility.classes:
         return float("nan")
     return run.visibility.classes[name][level].ap
 
 
-def comparison_table(runs: list[Evaluated]) -> str:
-    """Markdown: one row per run (overall and per class), then per visibility level; AP in %."""
+def _metrics() -> list[tuple[str, object, float]]:
+    """(column, metric of an Evaluated, scale) of the first table: mAP, NDS, mAOE, AP per class."""
     short = {"construction_vehicle": "c. veh.", "traffic_cone": "cone", "motorcycle": "motorc.", "pedestrian": "ped."}
-    header = ["run", "mAP", "NDS", "mAOE"] + [short.get(c, c) for c in PAPER_COLUMNS]
+    cols = [("mAP", lambda r: r.metrics.mean_ap, 100.0), ("NDS", lambda r: r.metrics.nd_score, 100.0),
+            ("mAOE", lambda r: r.metrics.tp_errors["orient_err"], 1.0)]
+    return cols + [(short.get(c, c), lambda r, c=c: r.metrics.class_ap[c], 100.0) for c in PAPER_COLUMNS]
+
+
+def _cell(values: np.ndarray, scale: float) -> str:
+    digits = 1 if scale == 100.0 else 2
+    mean = f"{scale * np.nanmean(values):.{digits}f}" if np.isfinite(values).any() else "nan"
+    if len(values) < 2:
+        return mean
+    return f"{mean} ± {scale * np.nanstd(values, ddof=1):.{digits}f}"
+
+
+def _spread_exceeded(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether the mean paired difference b - a is larger than either row's seed spread (std)."""
+    return bool(abs(np.mean(b - a)) > max(np.std(a, ddof=1), np.std(b, ddof=1)))
+
+
+def comparison_table(rows: list[Row]) -> str:
+    """Markdown: one line per row (mean +- std over its seeds when it has several) of mAP, NDS,
+    mAOE and AP per class, then AP per visibility level; AP in %. Rows of several seeds each get
+    the per-seed paired differences against the first row, marked * where the mean difference
+    exceeds both rows' seed spread."""
+    metrics = _metrics()
+    header = ["run"] + [m[0] for m in metrics]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for run in runs:
-        m = run.metrics
-        cells = [run.name, f"{100 * m.mean_ap:.1f}", f"{100 * m.nd_score:.1f}", f"{m.tp_errors['orient_err']:.2f}"]
-        cells += [f"{100 * m.class_ap[c]:.1f}" for c in PAPER_COLUMNS]
-        lines.append("| " + " | ".join(cells) + " |")
-    classes = [c for c in VISIBILITY_CLASSES if any(r.visibility and c in r.visibility.classes for r in runs)]
+    for row in rows:
+        name = row.name if len(row.runs) == 1 else f"{row.name} ({len(row.runs)} seeds)"
+        lines.append("| " + " | ".join([name] + [_cell(row.values(f), k) for _, f, k in metrics]) + " |")
+    everyone = [r for row in rows for r in row.runs]
+    classes = [c for c in VISIBILITY_CLASSES if any(r.visibility and c in r.visibility.classes for r in everyone)]
+    levels = [(name, lv) for name in classes for lv in VISIBILITY_LEVELS]
     if classes:
         lines += ["", "| run | class | " + " | ".join(VISIBILITY_BINS) + " |",
                   "|---|---|" + "---|" * len(VISIBILITY_BINS)]
         for name in classes:
-            for run in runs:
-                aps = [f"{100 * _visibility_ap(run, name, lv):.1f}" for lv in VISIBILITY_LEVELS]
-                lines.append(f"| {run.name} | {name} | " + " | ".join(aps) + " |")
-        first = next(r for r in runs if r.visibility)
+            for row in rows:
+                aps = [_cell(row.values(lambda r, n=name, lv=lv: _visibility_ap(r, n, lv)), 100.0)
+                       for lv in VISIBILITY_LEVELS]
+                lines.append(f"| {row.name} | {name} | " + " | ".join(aps) + " |")
+        first = next(r for r in everyone if r.visibility)
         for name in classes:
             shares = first.visibility.classes[name]
             lines.append(f"| share of the ground truth | {name} | "
                          + " | ".join(f"{100 * shares[lv].share:.1f}%" for lv in VISIBILITY_LEVELS) + " |")
+    base = rows[0]
+    paired = [row for row in rows[1:] if len(row.runs) == len(base.runs) >= 2]
+    if paired:
+        columns = [(m[0], m[1], m[2]) for m in metrics] + [
+            (f"{name[:3]}. {VISIBILITY_BINS[int(lv) - 1]}", lambda r, n=name, lv=lv: _visibility_ap(r, n, lv), 100.0)
+            for name, lv in levels]
+        lines += ["", f"Paired differences against {base.name} (seed by seed, mean ± std; * where the mean exceeds "
+                  "both rows' seed spread):", "",
+                  "| run | " + " | ".join(c[0] for c in columns) + " |", "|---|" + "---|" * len(columns)]
+        for row in paired:
+            cells = []
+            for _, f, k in columns:
+                a, b = base.values(f), row.values(f)
+                d = b - a
+                mark = "*" if np.isfinite(d).all() and _spread_exceeded(a, b) else ""
+                cells.append(_cell(d, k) + mark)
+            lines.append(f"| {row.name} - {base.name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def comparison_figure(runs: list[Evaluated], path: Path) -> Path:
-    """Grouped bars: AP per class, and car / pedestrian AP per visibility level, one colour a run."""
+def comparison_figure(rows: list[Row], path: Path) -> Path:
+    """Grouped bars: AP per class, and car / pedestrian AP per visibility level, one colour a row;
+    the whiskers span one standard deviation over the seeds."""
     fig, axes = plt.subplots(1, 3, figsize=(16, 4.2), gridspec_kw={"width_ratios": [3, 1.2, 1.2]})
-    width = 0.8 / len(runs)
+    width = 0.8 / len(rows)
+
+    def bars(ax, xs, row, metric_of, k, label):
+        values = [row.values(m) for m in metric_of]
+        err = [np.nanstd(v, ddof=1) if len(v) > 1 else 0.0 for v in values]
+        ax.bar(xs + k * width, [np.nanmean(v) for v in values], width, yerr=err if len(row.runs) > 1 else None,
+               capsize=2, label=label)
+
     x = np.arange(len(PAPER_COLUMNS))
-    for k, run in enumerate(runs):
-        m = run.metrics
-        axes[0].bar(x + k * width, [m.class_ap[c] for c in PAPER_COLUMNS], width,
-                    label=f"{run.name} (mAP {100 * m.mean_ap:.1f}, NDS {100 * m.nd_score:.1f})")
-    axes[0].set_xticks(x + width * (len(runs) - 1) / 2, PAPER_COLUMNS, rotation=30, ha="right")
+    for k, row in enumerate(rows):
+        m_ap, nds = np.mean(row.values(lambda r: r.metrics.mean_ap)), np.mean(row.values(lambda r: r.metrics.nd_score))
+        bars(axes[0], x, row, [lambda r, c=c: r.metrics.class_ap[c] for c in PAPER_COLUMNS], k,
+             f"{row.name} (mAP {100 * m_ap:.1f}, NDS {100 * nds:.1f})")
+    axes[0].set_xticks(x + width * (len(rows) - 1) / 2, PAPER_COLUMNS, rotation=30, ha="right")
     axes[0].set_ylabel("AP")
     axes[0].set_title("AP per class")
     axes[0].legend(fontsize=8)
     for ax, name in zip(axes[1:], VISIBILITY_CLASSES, strict=True):
         xs = np.arange(len(VISIBILITY_LEVELS))
-        for k, run in enumerate(runs):
-            ax.bar(xs + k * width, [_visibility_ap(run, name, lv) for lv in VISIBILITY_LEVELS], width, label=run.name)
-        ax.set_xticks(xs + width * (len(runs) - 1) / 2, VISIBILITY_BINS, rotation=30, ha="right")
+        for k, row in enumerate(rows):
+            bars(ax, xs, row, [lambda r, n=name, lv=lv: _visibility_ap(r, n, lv) for lv in VISIBILITY_LEVELS], k,
+                 row.name)
+        ax.set_xticks(xs + width * (len(rows) - 1) / 2, VISIBILITY_BINS, rotation=30, ha="right")
         ax.set_title(f"{name} AP per visibility level")
     for ax in axes:
         ax.set_ylim(0, 1)

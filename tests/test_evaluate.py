@@ -144,3 +144,33 @@ def test_set_aside_by_hand() -> None:
     assert set_aside(preds, gt, 4) == [preds[1], preds[2], preds[3]]
     assert set_aside(preds, gt, 1) == [preds[0], preds[2], preds[3]]
     assert set_aside(preds, [], 2) == preds
+
+
+def test_compare_rows_of_seeds_gives_mean_std_and_paired_differences(val_index, mini_dataroot: Path,
+                                                                      tmp_path: Path) -> None:
+    """Two rows of three 'seeds' each (the ground truth with some boxes dropped at random): mean
+    and std per row, and paired differences marked where they exceed the seed spread."""
+    from click.testing import CliRunner
+    from wysiwyg.cli.main import cli
+    from wysiwyg.model.scoring import RESULT_FILE, score_result
+
+    folders = {}
+    for row, keep in (("good", (0.9, 0.85, 0.8)), ("poor", (0.5, 0.45, 0.4))):
+        for seed, fraction in enumerate(keep):
+            rng = np.random.default_rng(seed)
+            folder = tmp_path / f"{row}{seed}" / "eval-mini_val"
+            path = write_result(folder / RESULT_FILE, result_json(val_index, ground_truth_as_detections(
+                val_index, lambda b, f=fraction, r=rng: (b.num_points > 0) & (r.random(len(b)) < f))))
+            score_result(path, val_index, mini_dataroot, "v1.0-mini", "mini_val")
+            folders.setdefault(row, []).append(str(tmp_path / f"{row}{seed}"))
+    res = CliRunner().invoke(cli, ["compare", "--row", "good=" + ",".join(folders["good"]),
+                                   "--row", "poor=" + ",".join(folders["poor"]), "--out", str(tmp_path / "c.png")])
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    good = next(line for line in lines if line.startswith("| good (3 seeds) |")).split(" | ")
+    mean, std = (float(v) for v in good[1].split(" ± "))
+    assert 70 < mean < 95 and 0 < std < 10
+    diff = next(line for line in lines if line.startswith("| poor - good |")).split(" | ")
+    assert diff[1].endswith("*") and float(diff[1].split(" ± ")[0]) < -20  # mAP: far beyond the spread
+    assert "Paired differences against good" in res.output
+    assert (tmp_path / "c.png").stat().st_size > 10_000
