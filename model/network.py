@@ -143,8 +143,10 @@ class TwoStreamPointPillars(nn.Module):
         self.grid, self.cfg = grid, cfg
         nz, ny, nx = grid.shape
         self.map_shape = (ny, nx)
-        widths = cfg.filters if cfg.fusion != "none" else tuple(f * 2 // 3 for f in cfg.filters)
-        ups = cfg.upsample_filters if cfg.fusion != "none" else tuple(f * 2 // 3 for f in cfg.upsample_filters)
+        # vanilla PointPillars is narrower (the paper's two thirds); a wider one is the width control
+        scale = 1.0 if cfg.fusion != "none" else cfg.vanilla_width
+        widths = tuple(int(f * scale + 1e-9) for f in cfg.filters)  # floored, as the paper's 2 / 3
+        ups = tuple(int(f * scale + 1e-9) for f in cfg.upsample_filters)
         args = (cfg.layer_nums, cfg.layer_strides, widths, cfg.upsample_strides, ups)
         self.pfn = PillarFeatureNet(cfg.pillar_channels) if cfg.fusion != "only" else None
         in_channels = {"early": cfg.pillar_channels + nz, "late": cfg.pillar_channels, "none": cfg.pillar_channels,

@@ -177,6 +177,7 @@ class DetectorConfig:
     small_head_range: float = 40.0
     fusion: str = Fusion.EARLY.value
     norm_momentum: float = 0.01  # BatchNorm's running-statistics momentum (the release's 0.01)
+    vanilla_width: float = 2 / 3  # fusion "none": the backbone's widths as a fraction of filters (the paper's)
     class_logits: str = ClassLogits.ALL.value
     regress_velocity: bool = False  # the release regresses none; NDS scores velocity
     nms: str = Nms.CLASS_AGNOSTIC.value

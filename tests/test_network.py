@@ -101,3 +101,17 @@ def test_paper_config_widths() -> None:
     assert vanilla.backbone.out_channels == 384 and vanilla.backbone.blocks[0][0][0].in_channels == 64
     rows, cols = net.small_crop()
     assert (rows.stop - rows.start, cols.stop - cols.start) == (160, 160)
+
+
+def test_a_vanilla_as_wide_as_the_two_stream_network() -> None:
+    """The width control: vanilla PointPillars at full width has the two-stream network's
+    parameter count within 10 %; at the paper's two thirds it has about half."""
+    from dataclasses import replace
+
+    def count(grid, det):
+        return sum(p.numel() for p in TwoStreamPointPillars(grid, det).parameters())
+
+    for cfg in (TINY, load_config("paper")):
+        two_stream = count(cfg.grid, cfg.detector)
+        assert abs(count(cfg.grid, replace(cfg.detector, fusion="none", vanilla_width=1.0)) / two_stream - 1) < 0.1
+        assert count(cfg.grid, replace(cfg.detector, fusion="none")) < 0.6 * two_stream
