@@ -88,12 +88,23 @@ def _metrics() -> list[tuple[str, object, float]]:
     return cols + [(short.get(c, c), lambda r, c=c: r.metrics.class_ap[c], 100.0) for c in PAPER_COLUMNS]
 
 
+def _mean(values: np.ndarray) -> float:
+    """The mean over the seeds that have the value (NaN, without a warning, when none has)."""
+    return float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
+
+
+def _std(values: np.ndarray) -> float:
+    """The standard deviation over the seeds that have the value (0 with fewer than two)."""
+    finite = values[np.isfinite(values)]
+    return float(np.std(finite, ddof=1)) if len(finite) > 1 else 0.0
+
+
 def _cell(values: np.ndarray, scale: float) -> str:
     digits = 1 if scale == 100.0 else 2
-    mean = f"{scale * np.nanmean(values):.{digits}f}" if np.isfinite(values).any() else "nan"
+    mean = f"{scale * _mean(values):.{digits}f}"
     if len(values) < 2:
         return mean
-    return f"{mean} ± {scale * np.nanstd(values, ddof=1):.{digits}f}"
+    return f"{mean} ± {scale * _std(values):.{digits}f}"
 
 
 def _spread_exceeded(a: np.ndarray, b: np.ndarray) -> bool:
@@ -156,8 +167,8 @@ def comparison_figure(rows: list[Row], path: Path) -> Path:
 
     def bars(ax, xs, row, metric_of, k, label):
         values = [row.values(m) for m in metric_of]
-        err = [np.nanstd(v, ddof=1) if len(v) > 1 else 0.0 for v in values]
-        ax.bar(xs + k * width, [np.nanmean(v) for v in values], width, yerr=err if len(row.runs) > 1 else None,
+        err = [_std(v) for v in values]
+        ax.bar(xs + k * width, [_mean(v) for v in values], width, yerr=err if len(row.runs) > 1 else None,
                capsize=2, label=label)
 
     x = np.arange(len(PAPER_COLUMNS))
