@@ -118,10 +118,10 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
           cached: raycast.TemporalCounts | None = None, scratch: OnlineScratch | None = None,
           weight: float = 1.0, path: str = "auto") -> Pasted:
     """Pastes the chosen objects into every sweep and applies Alg. 1 to every sweep, each cast
-    from its own origin: with ``cached`` (the scene's own counts, unclamped), at most
-    when :func:`online_pays` for the chosen boxes, by the online pass (in the caller's ``scratch``);
-    otherwise by the full recompute. The two agree exactly. The pasted
-    boxes get the loss ``weight``. ``path`` "full" or "online" forces one of the two (benchmarks)."""
+    from its own origin: with ``cached`` (the scene's own counts, unclamped) and when
+    :func:`online_pays` for the chosen boxes, by the online pass (in the caller's ``scratch``);
+    otherwise by the full recompute. The two agree exactly. The pasted boxes get the loss
+    ``weight``. ``path`` "full" or "online" forces one of the two (benchmarks)."""
     if mode == Augment.NONE.value:
         raise ValueError("paste needs a pasting mode: naive, culling or drilling")
     removed, pasted, objects = split_pasted(scene, db, chosen, mode)

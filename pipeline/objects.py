@@ -140,12 +140,18 @@ def write_sample(root: zarr.Group, i: int, part: SampleObjects) -> None:
     root[COUNTS_ARRAY][i, :len(part.num_points)] = part.num_points
 
 
-def missing_samples(root: zarr.Group, path: Path, samples: np.ndarray) -> np.ndarray:
-    """Of the given samples, those whose counts name points that are not in the store."""
+def read_counts(root: zarr.Group) -> np.ndarray:
+    """(N, M) the per-box point counts of every sample (one read of N one-sample chunks)."""
+    return root[COUNTS_ARRAY][...]
+
+
+def missing_samples(counts: np.ndarray, path: Path, samples: np.ndarray) -> np.ndarray:
+    """Of the given samples, those whose counts (from :func:`read_counts`) name points that are
+    not in the store at ``path``."""
     if not len(samples):
         return samples
     present = set(os.listdir(Path(path) / POINTS_GROUP)) if (Path(path) / POINTS_GROUP).is_dir() else set()
-    has_points = root[COUNTS_ARRAY][...][samples].sum(axis=1) > 0
+    has_points = counts[samples].sum(axis=1) > 0
     return np.asarray([i for i, h in zip(samples, has_points, strict=True) if h and str(i) not in present],
                       dtype=np.int64)
 
@@ -158,8 +164,8 @@ class ObjectDatabase:
     object, about 50 MB for nuScenes train).
     """
 
-    def __init__(self, root: zarr.Group, index: SampleIndex, samples: np.ndarray) -> None:
-        counts = root[COUNTS_ARRAY][...]
+    def __init__(self, root: zarr.Group, index: SampleIndex, samples: np.ndarray, counts: np.ndarray) -> None:
+        counts = counts.copy()
         counts[np.setdiff1d(np.arange(len(counts)), samples)] = 0  # pending or bad samples hold nothing
         sample, box_no = np.nonzero(counts > 0)  # row-major: sample order, then box order
         self.sample = sample.astype(np.int64)
@@ -216,11 +222,12 @@ def open_objects(root: zarr.Group, index: SampleIndex, samples: np.ndarray, stor
     if COUNTS_ARRAY not in root or not root.attrs.get("objects", False):
         raise ObjectDatabaseError(f"{store_path} has no object database (it was preprocessed with --no-objects, "
                                   f"or is not a train split); rebuild it with: {rebuild}")
-    lost = missing_samples(root, store_path, samples)
+    counts = read_counts(root)
+    lost = missing_samples(counts, store_path, samples)
     if len(lost):
         raise ObjectDatabaseError(f"{store_path}: the object points of {len(lost)} samples are missing (first: "
                                   f"objects/{lost[0]}); rerun the same command to rebuild them: {rebuild}")
-    db = ObjectDatabase(root, index, samples)
+    db = ObjectDatabase(root, index, samples, counts)
     if len(db) == 0:
         raise ObjectDatabaseError(f"{store_path}: the object database is empty over {len(samples)} samples; "
                                   f"rebuild it with: {rebuild}")
