@@ -46,37 +46,60 @@ demo: install
 	@echo "inspect:        $(OUT)/inspect/ (predictions.png, instantaneous.png, temporal.png, bev.png, summary.txt)"
 	@echo "README pictures: $(BIN)/python docs/make_pictures.py $(OUT)/inspect"
 
-# The README's result: the tiny config as two-stream (paper Table 4 row a: early fusion, drilling)
-# and as vanilla PointPillars (row k: no visibility, naive pasting), both multi-frame, on a
-# 40-scene synthetic trainval set. The two runs train side by side, one core each (about 1 h 10
-# min in all on 2 cores) and the comparison goes to $(OUT)/result_compare.png and .md. A quick
-# check of the chain: make result RESULT_SCENES=3 RESULT_EPOCHS=1 RESULT_RUNS=runs/result-check
-RESULT_SCENES ?= 40
-RESULT_EPOCHS ?= 5
+# The README's result, a protocol: three rows of the tiny config on a synthetic trainval set,
+# (a) two-stream (paper Table 4 row a: early fusion, drilling), (k) vanilla PointPillars (row k:
+# no visibility, naive pasting, two thirds of the widths) and (w) the width control (vanilla as
+# wide as the two-stream network, within 1 % of its parameters); three seeds per row (the model's
+# initialisation, the data order and the augmentation draws; the same simulated set), the same
+# step budget for every run. `make -j2` runs two trainings at a time, one core each. Every stage
+# leaves a file behind that make checks: a finished dataset, store, training or evaluation is
+# never redone, a stopped training resumes from its last checkpoint. A quick check of the chain:
+# make result RESULT_SCENES=3 RESULT_STEPS=20 RESULT_RUNS=runs/result-check
+RESULT_SCENES ?= 30
+RESULT_STEPS ?= 1200
+RESULT_SEEDS ?= 0 1 2
+RESULT_ROWS := a k w
 RESULT_DATAROOT ?= data/sim-trainval$(RESULT_SCENES)
 RESULT_RUNS ?= runs/result
 RESULT_TRAIN := cache/$(notdir $(RESULT_DATAROOT))-train-tiny.zarr
 RESULT_VAL := cache/$(notdir $(RESULT_DATAROOT))-val-tiny.zarr
+ROW_a := --fusion early --augment drilling
+ROW_k := --fusion none --augment naive
+ROW_w := --fusion none --augment naive --vanilla-width 1.0
 ONE_CORE := OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1
+RESULT_EVALS := $(foreach r,$(RESULT_ROWS),$(foreach s,$(RESULT_SEEDS),$(RESULT_RUNS)/$(r)-seed$(s)/evaluated))
+comma := ,
+row_runs = $(subst $(eval) ,$(comma),$(foreach s,$(RESULT_SEEDS),$(RESULT_RUNS)/$(1)-seed$(s)))
 
-# The tables are written last, so their presence means a finished dataset; the stores and
-# the runs resume, so `make result` picks up where a stopped one left off.
+# The tables are written last, so their presence means a finished dataset.
 $(RESULT_DATAROOT)/v1.0-trainval/map.json: | install
 	$(BIN)/wysiwyg simulate --dataroot $(RESULT_DATAROOT) --version v1.0-trainval --scenes $(RESULT_SCENES) --seed 1 --quiet
 
-result: install $(RESULT_DATAROOT)/v1.0-trainval/map.json
-	$(BIN)/wysiwyg preprocess --split train --workers 2 --dataroot $(RESULT_DATAROOT) --config tiny \
-		--store $(RESULT_TRAIN)
-	$(BIN)/wysiwyg preprocess --split val --workers 2 --dataroot $(RESULT_DATAROOT) --config tiny \
-		--store $(RESULT_VAL)
-	$(ONE_CORE) $(BIN)/wysiwyg train --config tiny --store $(RESULT_TRAIN) --out $(RESULT_RUNS)/two-stream \
-		--fusion early --augment drilling --epochs $(RESULT_EPOCHS) --resume --quiet & first=$$!; \
-	$(ONE_CORE) $(BIN)/wysiwyg train --config tiny --store $(RESULT_TRAIN) --out $(RESULT_RUNS)/vanilla \
-		--fusion none --augment naive --epochs $(RESULT_EPOCHS) --resume --quiet & second=$$!; \
-	wait $$first && wait $$second
-	$(BIN)/wysiwyg evaluate --run $(RESULT_RUNS)/two-stream --store $(RESULT_VAL)
-	$(BIN)/wysiwyg evaluate --run $(RESULT_RUNS)/vanilla --store $(RESULT_VAL)
-	$(BIN)/wysiwyg compare $(RESULT_RUNS)/two-stream $(RESULT_RUNS)/vanilla --out $(OUT)/result_compare.png
+# A store marks each sample complete as it is written; a finished one is opened and left alone.
+$(RESULT_TRAIN).done: $(RESULT_DATAROOT)/v1.0-trainval/map.json
+	$(BIN)/wysiwyg preprocess --split train --workers 2 --dataroot $(RESULT_DATAROOT) --config tiny --store $(RESULT_TRAIN)
+	touch $@
+$(RESULT_VAL).done: $(RESULT_DATAROOT)/v1.0-trainval/map.json
+	$(BIN)/wysiwyg preprocess --split val --workers 2 --dataroot $(RESULT_DATAROOT) --config tiny --store $(RESULT_VAL)
+	touch $@
+
+# <row>-seed<N>: the row's flags and the seed from the folder's name
+$(RESULT_RUNS)/%/trained: | $(RESULT_TRAIN).done
+	$(ONE_CORE) $(BIN)/wysiwyg train --config tiny --store $(RESULT_TRAIN) --out $(RESULT_RUNS)/$* \
+		$(ROW_$(firstword $(subst -seed, ,$*))) --seed $(lastword $(subst -seed, ,$*)) \
+		--steps $(RESULT_STEPS) --resume --quiet
+	touch $@
+$(RESULT_RUNS)/%/evaluated: $(RESULT_RUNS)/%/trained | $(RESULT_VAL).done
+	$(ONE_CORE) $(BIN)/wysiwyg evaluate --run $(RESULT_RUNS)/$* --store $(RESULT_VAL) --no-curves
+	touch $@
+
+result: install
+	$(MAKE) $(RESULT_TRAIN).done $(RESULT_VAL).done
+	$(MAKE) -j2 $(RESULT_EVALS)
+	$(BIN)/wysiwyg compare --row "two-stream (a)=$(call row_runs,a)" --row "vanilla (k)=$(call row_runs,k)" \
+		--row "width control (w)=$(call row_runs,w)" --out $(OUT)/result_compare.png
+
+.PRECIOUS: $(RESULT_RUNS)/%/trained $(RESULT_RUNS)/%/evaluated
 
 test: install
 	$(BIN)/python -m pytest -q

@@ -21,6 +21,13 @@ from wysiwyg.pipeline.config import Augment, Fusion
               help="Visibility fusion (paper Table 4): early (default), late, none (vanilla PointPillars), only.")
 @click.option("--augment", type=click.Choice([a.value for a in Augment]), default=None,
               help="Object augmentation mode (default: the config's, drilling).")
+@click.option("--vanilla-width", type=click.FloatRange(0.0, 1.0, min_open=True), default=None,
+              help="With --fusion none: the network's widths as a fraction of the two-stream network's "
+              "(default: the config's, the paper's 2/3; 1.0 is the width control, as many parameters "
+              "as the two-stream network within 1 %).")
+@click.option("--seed", type=int, default=None,
+              help="Seed of the model's initialisation, the data order and the augmentation draws "
+              "(default: the config's [train] seed).")
 @click.option("--sweeps", type=int, default=None,
               help="Previous sweeps: the store's (default, multi-frame) or 0 (single-frame: keyframe points, "
               "instantaneous visibility).")
@@ -38,7 +45,8 @@ from wysiwyg.pipeline.config import Augment, Fusion
               help="Augment with the full Alg. 1 recompute over every sweep instead of the online pass "
               "(the two agree exactly; for comparison).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def train(config_name: str, store: Path, out: Path, fusion: str | None, augment: str | None, sweeps: int | None,
+def train(config_name: str, store: Path, out: Path, fusion: str | None, augment: str | None,
+          vanilla_width: float | None, seed: int | None, sweeps: int | None,
           epochs: int | None, steps: int | None, batch_size: int | None, device: str, workers: int | None, resume: bool,
           limit: int | None, exact: bool, quiet: bool) -> None:
     """Train on a store with Adam and the one-cycle schedule; a checkpoint per epoch and on Ctrl-C.
@@ -55,6 +63,13 @@ def train(config_name: str, store: Path, out: Path, fusion: str | None, augment:
         cfg = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, fusion=fusion))
     if augment:
         cfg = dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, mode=augment))
+    if vanilla_width is not None:
+        if cfg.detector.fusion != Fusion.NONE:
+            raise click.BadParameter("applies to vanilla PointPillars only: add --fusion none",
+                                     param_hint="--vanilla-width")
+        cfg = dataclasses.replace(cfg, detector=dataclasses.replace(cfg.detector, vanilla_width=vanilla_width))
+    if seed is not None:
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed))
     device = resolve_device(device)
     if steps is None and epochs is None:
         steps = cfg.train.steps or None

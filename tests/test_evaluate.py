@@ -169,7 +169,7 @@ def test_compare_rows_of_seeds_gives_mean_std_and_paired_differences(val_index, 
     lines = res.output.splitlines()
     good = next(line for line in lines if line.startswith("| good (3 seeds) |")).split(" | ")
     mean, std = (float(v) for v in good[1].split(" ± "))
-    assert 70 < mean < 95 and 0 < std < 10
+    assert 70 < mean < 95 and 0 < std < 20  # classes with a few boxes in 8 samples spread wide
     diff = next(line for line in lines if line.startswith("| poor - good |")).split(" | ")
     assert diff[1].endswith("*") and float(diff[1].split(" ± ")[0]) < -20  # mAP: far beyond the spread
     assert "Paired differences against good" in res.output

@@ -43,8 +43,11 @@ def test_sweeps_look_like_an_hdl32e(mini_dataroot: Path, mini_nusc) -> None:
         assert np.array_equal(ring, np.round(ring)) and ring.min() >= 0 and ring.max() <= 31
         assert np.linalg.norm(pts[:, :3], axis=1).max() < lidar.MAX_RANGE + 0.2
         assert pts[:, 3].min() >= 0
-        # most returns of the lowest beams are ground, 1.84 m below the sensor
-        assert np.mean(np.abs(pts[pts[:, 4] < 4, 2] + 1.84) < 0.08) > 0.3
+        # the low beams' most common return height, where they clear the ego's roof, is the
+        # ground 1.84 m below the sensor
+        low = (pts[:, 4] < 12) & (np.linalg.norm(pts[:, :3], axis=1) > 1.0)
+        heights, edges = np.histogram(pts[low, 2], bins=np.arange(-3.0, 1.0, 0.05))
+        assert abs(edges[np.argmax(heights)] + 0.025 + 1.84) < 0.08
     assert 25_000 < np.mean(counts) < 36_000
 
 
@@ -205,7 +208,7 @@ def test_hidden_box_has_visibility_zero() -> None:
     side = [0.0, 15.0, 1.0, 2.0, 2.0, 2.0, 0.0]
     boxes = np.array([front, hidden, side])
     trace = lidar.trace_sweep(np.array([0.0, 0.0, 1.8]), 0.0, 0.0, boxes)
-    frac = lidar.visible_fraction(trace, boxes, np.array([0, 1, 2]))
+    frac = lidar.visible_fraction(trace, boxes, np.arange(3), np.array([0, 1, 2]))
     assert frac[0] == 1.0 and frac[1] == 0.0 and frac[2] == 1.0
 
 
@@ -243,3 +246,91 @@ def test_cli_simulate_preview_and_overwrite_rules(tmp_path: Path) -> None:
     assert (real / "v1.0-trainval").exists()
     bad = runner.invoke(cli, ["simulate", "--dataroot", str(tmp_path / "x"), "--scenes", "3"])
     assert bad.exit_code == 2 and "v1.0-trainval" in bad.output
+
+
+# Which half of the box stands taller: a car's cabin is set back, a truck's cab is lower than
+# its cargo box, a construction vehicle's cab sits at the rear, a rider sits behind the middle of
+# a cycle, whose handlebars are its top when it is parked.
+TALLER_HALF = {("vehicle.car", False): "back", ("vehicle.truck", False): "back",
+               ("vehicle.construction", False): "back", ("vehicle.bicycle", False): "back",
+               ("vehicle.motorcycle", False): "back", ("vehicle.bicycle", True): "front",
+               ("vehicle.motorcycle", True): "front"}
+
+
+def test_the_heading_is_in_the_points(mini_nusc) -> None:
+    """Point heights differ between the front and back halves of the simulated vehicles' boxes,
+    the same way for most of them (occlusion hides parts of some), so one sweep tells the heading;
+    a trailer's front end holds only its low drawbar."""
+    from nuscenes.utils.data_classes import LidarPointCloud
+
+    taller: dict[tuple[str, bool], list[bool]] = {key: [] for key in TALLER_HALF}
+    drawbar_tops = []
+    for sample in mini_nusc.sample:
+        path, boxes, _ = mini_nusc.get_sample_data(sample["data"]["LIDAR_TOP"])
+        points = LidarPointCloud.from_file(path).points
+        for box in boxes:
+            ann = mini_nusc.get("sample_annotation", box.token)
+            parked = any(mini_nusc.get("attribute", a)["name"] == "cycle.without_rider"
+                         for a in ann["attribute_tokens"])
+            local = _in_box_frame(points, box)[:, _inside(points, box, 0.02)]
+            height = (local[2] + box.wlh[2] / 2) / box.wlh[2]  # 0 at the bottom, 1 at the top
+            if ann["category_name"] == "vehicle.trailer":
+                front_end = local[0] > box.wlh[1] * 0.38  # the last eighth of its length
+                drawbar_tops += list(height[front_end])
+                continue
+            key = (ann["category_name"], parked)
+            front, back = height[local[0] > 0], height[local[0] <= 0]
+            if key in taller and min(front.size, back.size) >= 15:
+                back_taller = back.mean() > front.mean()
+                taller[key].append(back_taller == (TALLER_HALF[key] == "back"))
+    for key, agree in taller.items():
+        if key[0] in ("vehicle.car", "vehicle.truck"):
+            assert len(agree) >= 10, (key, len(agree))
+        if len(agree) >= 4:
+            assert np.mean(agree) >= 0.7, (key, np.mean(agree), len(agree))
+    assert len(drawbar_tops) >= 5 and max(drawbar_tops) < 0.35
+
+
+def _range_stats(points: np.ndarray) -> dict[str, float]:
+    """Range statistics of the returns beyond 1 m (nearer ones are the ego's own body, dropped
+    by the pipeline's near radius): the median and the shares beyond 20, 30 and 50 m."""
+    r = np.linalg.norm(points[:, :3], axis=1)
+    r = r[r > 1.0]
+    return {"median": float(np.median(r)), "beyond_20": float(np.mean(r > 20)),
+            "beyond_30": float(np.mean(r > 30)), "beyond_50": float(np.mean(r > 50))}
+
+
+# Stated tolerance of the synthetic keyframes' range statistics against the real sweep's
+# (the real one: median 9.0 m, 22 % beyond 20 m, 12.4 % beyond 30 m, 3.9 % beyond 50 m).
+RANGE_TOLERANCE = {"median": 1.0, "beyond_20": 0.05, "beyond_30": 0.03, "beyond_50": 0.02}
+
+
+def test_range_statistics_are_the_real_sensors(mini_dataroot: Path, mini_nusc, real_sweep_path: Path) -> None:
+    real = _range_stats(np.fromfile(real_sweep_path, dtype=np.float32).reshape(-1, 5))
+    keyframes = [mini_nusc.get("sample_data", s["data"]["LIDAR_TOP"])["filename"] for s in mini_nusc.sample]
+    sim = _range_stats(np.concatenate([np.fromfile(mini_dataroot / f, dtype=np.float32).reshape(-1, 5)
+                                       for f in keyframes]))
+    for key, tolerance in RANGE_TOLERANCE.items():
+        assert abs(sim[key] - real[key]) <= tolerance, (key, sim[key], real[key])
+
+
+def test_the_lowest_beams_end_on_the_egos_roof(mini_dataroot: Path, mini_nusc) -> None:
+    sd = mini_nusc.get("sample_data", mini_nusc.sample[0]["data"]["LIDAR_TOP"])
+    pts = np.fromfile(mini_dataroot / sd["filename"], dtype=np.float32).reshape(-1, 5)
+    near = np.linalg.norm(pts[:, :3], axis=1) < 1.0
+    assert near[pts[:, 4] == 0].mean() > 0.3  # the lowest beam: on the roof where it is long
+    assert not near[pts[:, 4] >= 8].any()  # higher beams clear it
+
+
+def test_a_part_hidden_behind_another_object_lowers_visibility() -> None:
+    """An object of two parts counts a ray once, whichever of its parts it would hit."""
+    body = [20.0, 0.0, 0.6, 2.0, 4.0, 1.2, 0.0]
+    cabin = [20.0, 0.0, 1.5, 1.8, 2.0, 0.6, 0.0]  # overlaps the body seen from the sensor
+    wall = [10.0, 0.0, 0.5, 0.3, 6.0, 1.0, np.pi / 2]  # hides the body, not the cabin
+    boxes = np.array([body, cabin, wall])
+    owner = np.array([0, 0, -1])
+    open_view = lidar.trace_sweep(np.array([0.0, 0.0, 1.8]), 0.0, 0.0, boxes[:2])
+    assert lidar.visible_fraction(open_view, boxes[:2], owner[:2], np.array([0]))[0] == 1.0
+    hidden = lidar.trace_sweep(np.array([0.0, 0.0, 1.8]), 0.0, 0.0, boxes)
+    frac = lidar.visible_fraction(hidden, boxes, owner, np.array([0]))[0]
+    assert 0.0 < frac < 1.0

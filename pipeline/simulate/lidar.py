@@ -16,7 +16,7 @@ import numpy as np
 ELEVATIONS_DEG = np.linspace(-30.67, 10.67, 32)
 N_AZIMUTH = 1085
 N_BEAMS = len(ELEVATIONS_DEG)
-MAX_RANGE = 70.0
+MAX_RANGE = 100.0  # the HDL-32E's rated range; the real sweep in shared/ reaches 103 m
 RANGE_NOISE = 0.02  # m, one sigma
 DROPOUT = 0.03  # fraction of returns lost at random
 # Reflectivity per material (index from world.py): ground, building, wall, pole, vehicle,
@@ -105,26 +105,30 @@ def cast_sweep(origin, dirs, boxes, col_ptr, col_idx, ground_z, max_range):
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
-def count_box_rays(origin, dirs, boxes, targets, col_ptr, col_idx, max_range):
-    """For each target box, how many rays would hit it if it stood alone (within max_range)."""
+def count_group_rays(origin, dirs, boxes, group_ptr, group_boxes, col_ptr, col_idx, max_range):
+    """For each group of boxes (an actor's parts; CSR group_ptr (G+1,), group_boxes), how many
+    rays would hit one of them if the group stood alone (within max_range)."""
     n_cols = col_ptr.shape[0] - 1
     n_beams = dirs.shape[0] // n_cols
-    counts = np.zeros(targets.shape[0], dtype=np.int64)
-    for i in nb.prange(targets.shape[0]):
-        k = targets[i]
+    counts = np.zeros(group_ptr.shape[0] - 1, dtype=np.int64)
+    for g in nb.prange(group_ptr.shape[0] - 1):
+        first, last = group_ptr[g], group_ptr[g + 1]
         for col in range(n_cols):
             member = False
             for j in range(col_ptr[col], col_ptr[col + 1]):
-                if col_idx[j] == k:
-                    member = True
-                    break
+                for m in range(first, last):
+                    if col_idx[j] == group_boxes[m]:
+                        member = True
             if not member:
                 continue
             for b in range(n_beams):
                 r = col * n_beams + b
-                t = _ray_box(origin[0], origin[1], origin[2], dirs[r, 0], dirs[r, 1], dirs[r, 2], boxes[k])
-                if t < max_range:
-                    counts[i] += 1
+                for m in range(first, last):
+                    t = _ray_box(origin[0], origin[1], origin[2], dirs[r, 0], dirs[r, 1], dirs[r, 2],
+                                 boxes[group_boxes[m]])
+                    if t < max_range:
+                        counts[g] += 1
+                        break
     return counts
 
 
@@ -222,15 +226,20 @@ def sweep_points(rng: np.random.Generator, trace: RayTrace, materials: np.ndarra
     return LidarSweep(points.astype(np.float32), hit)
 
 
-def visible_fraction(trace: RayTrace, boxes: np.ndarray, targets: np.ndarray) -> np.ndarray:
-    """Per target box: the fraction of the rays that would hit it alone that hit it first.
+def visible_fraction(trace: RayTrace, boxes: np.ndarray, owner: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Per target object: the fraction of the rays that would hit it alone that hit it first.
 
-    This is the rule behind the visibility token; noise and dropout do not enter. Targets that
-    no ray reaches get 0.
+    An object is the boxes whose ``owner`` (K,) is its index (an actor's parts). This is the rule
+    behind the visibility token; noise and dropout do not enter. Targets no ray reaches get 0.
     """
-    alone = count_box_rays(trace.sensor_xyz, trace.world_dirs, np.ascontiguousarray(boxes, np.float64),
-                           np.ascontiguousarray(targets, np.int64), trace.col_ptr, trace.col_idx, MAX_RANGE)
-    seen = np.bincount(trace.hit[trace.hit >= 0], minlength=boxes.shape[0])[targets]
+    targets = np.asarray(targets, np.int64)
+    members = [np.flatnonzero(owner == t) for t in targets]
+    group_ptr = np.concatenate([[0], np.cumsum([len(m) for m in members])]).astype(np.int64)
+    group_boxes = np.concatenate([*members, np.zeros(0, np.int64)]).astype(np.int64)
+    alone = count_group_rays(trace.sensor_xyz, trace.world_dirs, np.ascontiguousarray(boxes, np.float64),
+                             group_ptr, group_boxes, trace.col_ptr, trace.col_idx, MAX_RANGE)
+    hit = trace.hit[trace.hit >= 0]
+    seen = np.bincount(owner[hit][owner[hit] >= 0], minlength=int(targets.max(initial=-1)) + 1)[targets]
     return np.where(alone > 0, seen / np.maximum(alone, 1), 0.0)
 
 

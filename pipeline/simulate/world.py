@@ -6,9 +6,10 @@ The writer maps the street frame to the global frame with one rotation and offse
 
 Cross-section of the street (y in metres)::
 
-    +15 ..        buildings                 -15 ..  buildings
+    +15 ..        buildings (set back 0-10)  -15 ..  buildings; a taller row 30-45 m further,
+                  side streets a block apart, lined with buildings to 90 m (the far field)
     +14.2         walls / fences            -14.2   walls / fences
-    +10 .. +14    sidewalk, poles at +10.2  -10 .. -14
+    +10 .. +14    sidewalk, poles at +10.5  -10 .. -14
     +8.6          parking strip             -8.6    parking strip, work zone
     +6.7          bike lane (-x)            -6.7    bike lane (+x), cones at the work zone
     +4.8, +1.6    lanes driving -x          -1.6, -4.8  lanes driving +x (ego at -1.6)
@@ -62,12 +63,66 @@ LANES_BACKWARD = (1.6, 4.8)  # drive -x
 BIKE_LANE = 6.7
 PARKING = 8.6
 SIDEWALK = (10.6, 13.6)
-POLE_LINE = 10.2
+POLE_LINE = 10.5  # clear of the widest parked trailer (8.6 + 3.3 / 2)
 WALL_LINE = 14.2
 BUILDING_LINE = 15.0
 
 EGO_SIZE = (1.9, 4.7, 1.8)
 SAMPLE_STEP = 0.25  # seconds between collision checks of moving actors
+
+
+# Parts of an actor, in fractions of its box: (rear, front) along the length from the rear face,
+# (bottom, top) of the height, and the width; their union's tight box is the actor's box. They are
+# what lets a detector tell front from back: a car's hood is lower than its cabin, which is set
+# back; a truck's cab is lower than its cargo box; a trailer's box stands on wheels at the rear and
+# on a low drawbar in front; a rider sits behind the middle of a cycle, whose handlebars stand
+# above the saddle when it is parked. Buses, pedestrians,
+# cones and barriers stay one block (near-symmetric in reality too).
+Part = tuple[tuple[float, float], tuple[float, float], float]
+_PARTS: dict[str, tuple[Part, ...]] = {
+    "vehicle.car": (((0.0, 1.0), (0.0, 0.52), 1.0),  # body, hood and trunk lid
+                    ((0.12, 0.62), (0.52, 1.0), 0.88)),  # cabin, nearer the rear
+    "vehicle.truck": (((0.0, 0.72), (0.0, 1.0), 1.0),  # cargo box
+                      ((0.72, 0.77), (0.0, 0.35), 0.8),  # chassis between box and cab
+                      ((0.77, 1.0), (0.0, 0.72), 1.0)),  # cab, lower than the box
+    "vehicle.trailer": (((0.0, 0.86), (0.3, 1.0), 1.0),  # box, above the wheels
+                        ((0.04, 0.32), (0.0, 0.3), 0.9),  # axles and wheels at the rear
+                        ((0.86, 1.0), (0.2, 0.3), 0.3)),  # drawbar and hitch at coupling height
+    "vehicle.construction": (((0.0, 1.0), (0.0, 0.45), 1.0),  # chassis
+                             ((0.08, 0.42), (0.45, 1.0), 0.75),  # cab, at the rear
+                             ((0.7, 1.0), (0.3, 0.7), 0.9)),  # bucket in front
+    "vehicle.bicycle": (((0.0, 1.0), (0.0, 0.5), 0.4),  # wheels and frame
+                        ((0.15, 0.5), (0.5, 1.0), 1.0),  # rider, behind the middle
+                        ((0.75, 0.85), (0.5, 0.75), 0.9)),  # handlebars
+    "vehicle.motorcycle": (((0.0, 1.0), (0.0, 0.45), 0.6),
+                           ((0.15, 0.5), (0.45, 1.0), 1.0),
+                           ((0.72, 0.85), (0.45, 0.7), 1.0)),
+}
+# Parked cycles have no rider: the frame and the handlebars, which are then the top.
+_PARTS_WITHOUT_RIDER: dict[str, tuple[Part, ...]] = {
+    "vehicle.bicycle": (((0.0, 1.0), (0.0, 0.7), 0.4), ((0.75, 0.85), (0.7, 1.0), 1.0)),
+    "vehicle.motorcycle": (((0.0, 1.0), (0.0, 0.65), 0.7), ((0.72, 0.85), (0.65, 1.0), 1.0)),
+}
+_ONE_BLOCK: tuple[Part, ...] = (((0.0, 1.0), (0.0, 1.0), 1.0),)
+
+
+def part_fractions(category: str, parked: bool) -> tuple[Part, ...]:
+    """The parts of an actor of this category, as fractions of its box (see ``_PARTS``)."""
+    if parked and category in _PARTS_WITHOUT_RIDER:
+        return _PARTS_WITHOUT_RIDER[category]
+    return _PARTS.get(category, _ONE_BLOCK)
+
+
+def part_boxes(box: np.ndarray, parts: tuple[Part, ...]) -> np.ndarray:
+    """(P, 7) boxes of the parts of an actor whose box (x, y, z, w, l, h, yaw) heads along yaw."""
+    x, y, z, w, l, h, yaw = box
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = np.empty((len(parts), 7))
+    for i, ((rear, front), (bottom, top), width) in enumerate(parts):
+        along = (0.5 * (rear + front) - 0.5) * l  # from the centre towards the front
+        out[i] = (x + c * along, y + s * along, z - h / 2 + 0.5 * (bottom + top) * h,
+                  w * width, l * (front - rear), h * (top - bottom), yaw)
+    return out
 
 
 @dataclass(frozen=True)
@@ -102,6 +157,10 @@ class Actor:
         w, l, h = self.size
         return np.array([x, y, h / 2.0, w, l, h, self.yaw])
 
+    def parts(self, t: float) -> np.ndarray:
+        """(P, 7) boxes of the actor's parts at time t; their tight box is :meth:`box`."""
+        return part_boxes(self.box(t), part_fractions(self.category, self.parked))
+
     @property
     def material(self) -> int:
         return _ACTOR_MATERIAL[self.category]
@@ -125,6 +184,16 @@ class SceneLayout:
         if not self.actors:
             return np.zeros((0, 7))
         return np.stack([a.box(t) for a in self.actors])
+
+    def cast_boxes(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the LiDAR sees at time t: the boxes (K, 7) of every actor's parts, then the static
+        structure; the actor each belongs to (K,), -1 for structure; and their materials (K,)."""
+        parts = [a.parts(t) for a in self.actors]
+        owner = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)] + [np.full(len(self.static_boxes), -1)])
+        material = np.concatenate([np.full(len(p), a.material) for a, p in zip(self.actors, parts, strict=True)]
+                                  + [self.static_material])
+        boxes = np.concatenate([*parts, self.static_boxes.reshape(-1, 7)])
+        return boxes, owner.astype(np.int64), material.astype(np.int64)
 
 
 def _stationary(category: str, size, x: float, y: float, yaw: float, parked: bool, **kw) -> Actor:
@@ -190,23 +259,65 @@ def _pick(rng: np.random.Generator, options: dict[str, float]) -> str:
     return names[int(rng.choice(len(names), p=p / p.sum()))]
 
 
+def _cross_streets(rng: np.random.Generator, x_lo: float, x_hi: float) -> list[tuple[float, float]]:
+    """(x_start, x_end) of the side streets crossing the street, a block apart."""
+    streets = []
+    x = x_lo + rng.uniform(20, 120)
+    while x < x_hi:
+        width = rng.uniform(12, 20)
+        streets.append((x, x + width))
+        x += width + rng.uniform(70, 150)
+    return streets
+
+
+def _building_row(rng: np.random.Generator, lo: float, hi: float, front: float, side: float,
+                  heights: tuple[float, float], along_x: bool, gaps: list[tuple[float, float]],
+                  setback: tuple[float, float] = (0.0, 3.0)) -> list[list[float]]:
+    """Buildings from lo to hi along x (or along y), their fronts on the line ``front`` facing
+    the street on ``side``, with alleys between some, none inside ``gaps``."""
+    boxes = []
+    u = lo - rng.uniform(0, 20)
+    while u < hi:
+        length = rng.uniform(10, 40)
+        depth = rng.uniform(10, 20)
+        height = rng.uniform(*heights)
+        centre = front + side * (rng.uniform(*setback) + depth / 2)
+        a, b = u, u + length
+        for g0, g1 in gaps:  # cut back to the corner of a side street
+            if a < g1 and g0 < b:
+                a, b = (a, g0) if a < g0 else (g1, b)
+        if b - a > 2.0:
+            if along_x:
+                boxes.append([(a + b) / 2, centre, height / 2, depth, b - a, height, 0.0])
+            else:
+                boxes.append([centre, (a + b) / 2, height / 2, b - a, depth, height, 0.0])
+        u += length + (rng.uniform(2, 8) if rng.random() < 0.5 else 0.3)
+    return boxes
+
+
 def _static_structure(rng: np.random.Generator, x_lo: float, x_hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """Buildings along the street with side streets between blocks, a taller row behind them,
+    the buildings lining the side streets, walls and fences, poles. The far field, what a real
+    sensor sees down the side streets and over low buildings, is what the rows behind give."""
     boxes, materials = [], []
+    streets = _cross_streets(rng, x_lo, x_hi)
     for side in (-1.0, 1.0):
-        x = x_lo - rng.uniform(0, 20)
-        while x < x_hi:  # buildings with alleys between them
-            length = rng.uniform(10, 40)
-            depth = rng.uniform(10, 20)
-            height = rng.uniform(6, 30)
-            setback = rng.uniform(0, 3)
-            y = side * (BUILDING_LINE + setback + depth / 2)
-            boxes.append([x + length / 2, y, height / 2, depth, length, height, 0.0])
-            materials.append(BUILDING)
-            x += length + (rng.uniform(2, 8) if rng.random() < 0.5 else 0.3)
+        front = _building_row(rng, x_lo, x_hi, side * BUILDING_LINE, side, (6, 30), True, streets, (0.0, 10.0))
+        behind = _building_row(rng, x_lo, x_hi, side * (BUILDING_LINE + rng.uniform(30, 45)), side,
+                               (10, 45), True, [])
+        boxes += front + behind
+        materials += [BUILDING] * (len(front) + len(behind))
+        for x0, x1 in streets:  # the side street's own buildings, to 90 m from the street
+            for edge, facing in ((x0, -1.0), (x1, 1.0)):
+                row = _building_row(rng, BUILDING_LINE + 20, 90.0, edge, facing, (6, 30), False, [])
+                for box in row:
+                    box[1] *= side
+                boxes += row
+                materials += [BUILDING] * len(row)
         x = x_lo - rng.uniform(0, 10)
         while x < x_hi:  # low walls and fences in front of some buildings
             length = rng.uniform(4, 15)
-            if rng.random() < 0.4:
+            if rng.random() < 0.4 and not any(x < g1 and g0 < x + length for g0, g1 in streets):
                 height = rng.uniform(0.8, 2.5)
                 boxes.append([x + length / 2, side * WALL_LINE, height / 2, 0.3, length, height, 0.0])
                 materials.append(WALL)
@@ -358,7 +469,7 @@ def build_scene(rng: np.random.Generator, duration: float) -> SceneLayout:
     _cyclists(rng, placer, x_lo, x_hi, duration)
     _pedestrians(rng, placer, x_lo + 40, x_hi - 40, duration)
     _ensure_classes(rng, placer, duration)
-    static, material = _static_structure(rng, x_lo - 30, x_hi + 30)
+    static, material = _static_structure(rng, x_lo - 60, x_hi + 60)
     return SceneLayout(duration, ego_speed, static, material, tuple(placer.actors))
 
 

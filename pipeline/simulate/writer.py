@@ -18,7 +18,7 @@ import numpy as np
 from PIL import Image
 from wysiwyg.pipeline.classes import ATTRIBUTES
 from wysiwyg.pipeline.simulate import lidar
-from wysiwyg.pipeline.simulate.world import SceneLayout, build_scene
+from wysiwyg.pipeline.simulate.world import VEHICLE, SceneLayout, build_scene
 
 SWEEP_HZ = 20
 SWEEPS_PER_KEYFRAME = 10  # 2 Hz keyframes
@@ -26,6 +26,9 @@ LEAD_SWEEPS = 10  # sweeps recorded before the first keyframe
 ANNOTATION_RANGE = 60.0  # m from the ego within which objects are annotated
 LIDAR_TRANSLATION = (0.986, 0.0, 1.84)  # LIDAR_TOP in the ego frame
 LIDAR_YAW = -np.pi / 2  # lidar x points to the ego's right
+# The ego's roof and the sensor's mount under LIDAR_TOP, (w, l, top z) centred under the sensor:
+# the lowest beams end on it within a metre, as in real sweeps (where the pipeline drops them).
+EGO_ROOF = (0.9, 1.2, 1.56)
 BASE_TIMESTAMP = 1532402927647951  # microseconds
 LOCATIONS = ("singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage")
 
@@ -183,7 +186,6 @@ def _write_scene(dataroot: Path, tables: _Tables, index: int, name: str, layout:
     sd_tokens = [tables.token("sample_data", name, i) for i in range(n_sweeps)]
     jitter = rng.integers(-800, 800, size=n_sweeps)
     timestamps = [stamp + i * 1_000_000 // SWEEP_HZ + int(jitter[i]) for i in range(n_sweeps)]
-    materials = np.concatenate([[a.material for a in layout.actors], layout.static_material]).astype(np.int64)
     ann_chain: dict[int, list[dict]] = {}
     n_points = []
 
@@ -191,7 +193,9 @@ def _write_scene(dataroot: Path, tables: _Tables, index: int, name: str, layout:
         t = (timestamps[i] - stamp) / 1e6
         ego = layout.ego_xy(t)
         sensor = np.array([ego[0] + LIDAR_TRANSLATION[0], ego[1] + LIDAR_TRANSLATION[1], LIDAR_TRANSLATION[2]])
-        boxes = np.concatenate([layout.actor_boxes(t), layout.static_boxes])
+        boxes, owner, materials = layout.cast_boxes(t)
+        roof = [sensor[0], sensor[1], EGO_ROOF[2] - 0.15, EGO_ROOF[0], EGO_ROOF[1], 0.3, 0.0]
+        boxes, owner, materials = np.vstack([boxes, roof]), np.append(owner, -1), np.append(materials, VEHICLE)
         trace = lidar.trace_sweep(sensor, LIDAR_YAW, float(rng.uniform(0, 2 * np.pi / lidar.N_AZIMUTH)), boxes)
         sweep = lidar.sweep_points(rng, trace, materials)
         key = i in keyframes
@@ -215,7 +219,7 @@ def _write_scene(dataroot: Path, tables: _Tables, index: int, name: str, layout:
                                   "prev": sample_tokens[k - 1] if k > 0 else "",
                                   "next": sample_tokens[k + 1] if k + 1 < n_samples else "",
                                   "scene_token": tables.token("scene", name)})
-            _annotate(tables, name, k, sample_tokens[k], layout, t, ego, boxes, trace,
+            _annotate(tables, name, k, sample_tokens[k], layout, t, ego, boxes, owner, trace,
                       sweep, street_yaw, to_global, attr_tokens, ann_chain)
         tick(1)
 
@@ -228,16 +232,20 @@ def _write_scene(dataroot: Path, tables: _Tables, index: int, name: str, layout:
 
 
 def _annotate(tables: _Tables, name: str, k: int, sample_token: str, layout: SceneLayout, t: float,
-              ego: np.ndarray, boxes: np.ndarray, trace: lidar.RayTrace, sweep: lidar.LidarSweep,
-              street_yaw: float, to_global, attr_tokens: dict[str, str],
+              ego: np.ndarray, boxes: np.ndarray, owner: np.ndarray, trace: lidar.RayTrace,
+              sweep: lidar.LidarSweep, street_yaw: float, to_global, attr_tokens: dict[str, str],
               ann_chain: dict[int, list[dict]]) -> None:
-    """Annotates the actors within range; ``boxes`` (actors first, then static) is what was cast."""
-    actor_boxes = boxes[: len(layout.actors)]
+    """Annotates the actors within range, each by the tight box of its parts; ``boxes`` is what
+    was cast and ``owner`` the actor of each (-1 for the static structure)."""
+    actor_boxes = layout.actor_boxes(t)
+    if not len(actor_boxes):
+        return
     near = np.flatnonzero(np.hypot(actor_boxes[:, 0] - ego[0], actor_boxes[:, 1] - ego[1]) < ANNOTATION_RANGE)
     if near.size == 0:
         return
-    fractions = lidar.visible_fraction(trace, boxes, near)
-    counts = np.bincount(sweep.hit_box[sweep.hit_box >= 0], minlength=boxes.shape[0])
+    fractions = lidar.visible_fraction(trace, boxes, owner, near)
+    hit_owner = owner[sweep.hit_box[sweep.hit_box >= 0]]
+    counts = np.bincount(hit_owner[hit_owner >= 0], minlength=len(actor_boxes))
     for a, frac in zip(near, fractions, strict=True):
         actor = layout.actors[a]
         box = actor_boxes[a]
