@@ -189,7 +189,8 @@ class SceneLayout:
         """What the LiDAR sees at time t: the boxes (K, 7) of every actor's parts, then the static
         structure; the actor each belongs to (K,), -1 for structure; and their materials (K,)."""
         parts = [a.parts(t) for a in self.actors]
-        owner = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)] + [np.full(len(self.static_boxes), -1)])
+        owner = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)]
+                               + [np.full(len(self.static_boxes), -1)])
         material = np.concatenate([np.full(len(p), a.material) for a, p in zip(self.actors, parts, strict=True)]
                                   + [self.static_material])
         boxes = np.concatenate([*parts, self.static_boxes.reshape(-1, 7)])
