@@ -56,7 +56,7 @@ demo: install
 # never redone, a stopped training resumes from its last checkpoint. A quick check of the chain:
 # make result RESULT_SCENES=3 RESULT_STEPS=20 RESULT_RUNS=runs/result-check
 RESULT_SCENES ?= 30
-RESULT_STEPS ?= 1200
+RESULT_STEPS ?= 1000
 RESULT_SEEDS ?= 0 1 2
 RESULT_ROWS := a k w
 RESULT_DATAROOT ?= data/sim-trainval$(RESULT_SCENES)

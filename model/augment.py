@@ -114,37 +114,52 @@ def split_pasted(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, mode: str
     return removed, [q_all[q_sweep == s] for s in range(len(dts))], [q_obj[q_sweep == s] for s in range(len(dts))]
 
 
+class PasteScratch:
+    """The working arrays of both Alg. 1 paths for one grid, made on first use; one per process
+    (DataLoader workers make their own)."""
+
+    def __init__(self, grid: Grid) -> None:
+        self.grid = grid
+        self._online: OnlineScratch | None = None
+        self._full: raycast.AugmentScratch | None = None
+
+    @property
+    def online(self) -> OnlineScratch:
+        if self._online is None:
+            self._online = OnlineScratch(self.grid)
+        return self._online
+
+    @property
+    def full(self) -> raycast.AugmentScratch:
+        if self._full is None:
+            self._full = raycast.AugmentScratch(self.grid)
+        return self._full
+
+
 def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode: str,
-          cached: raycast.TemporalCounts | None = None, scratch: OnlineScratch | None = None,
+          cached: raycast.TemporalCounts | None = None, scratch: PasteScratch | None = None,
           weight: float = 1.0, path: str = "auto") -> Pasted:
     """Pastes the chosen objects into every sweep and applies Alg. 1 to every sweep, each cast
     from its own origin: with ``cached`` (the scene's own counts, unclamped) and when
-    :func:`online_pays` for the chosen boxes, by the online pass (in the caller's ``scratch``);
-    otherwise by the full recompute. The two agree exactly. The pasted boxes get the loss
-    ``weight``. ``path`` "full" or "online" forces one of the two (benchmarks)."""
+    :func:`online_pays` for the chosen boxes, by the online pass; otherwise by the full
+    recompute, one pass over all sweeps. The two agree exactly; both work in the caller's
+    ``scratch``. The pasted boxes get the loss ``weight``. ``path`` "full" or "online" forces one
+    of the two (benchmarks)."""
     if mode == Augment.NONE.value:
         raise ValueError("paste needs a pasting mode: naive, culling or drilling")
     removed, pasted, objects = split_pasted(scene, db, chosen, mode)
     online = path == "online" or (path == "auto" and online_pays(db.box(chosen).reshape(-1, 7), grid))
+    scratch = scratch if scratch is not None and scratch.grid == grid else PasteScratch(grid)
     if cached is not None and online:
         out = online_pass(cached, scene.sample.points, removed, pasted, objects, scene.sample.origins, grid, mode,
-                          scratch)
-        counts, keep_p, keep_q = out.counts, out.keep_points, out.keep_pasted
-        keyframe = np.where(counts.hits > 0, 1, np.where(counts.misses > 0, -1, 0)).astype(np.int8) \
-            if len(scene.sample) == 1 else None
+                          scratch.online)
     else:
-        keep_p, keep_q, labels = [], [], []
-        for pts, r, q, obj, origin in zip(scene.sample.points, removed, pasted, objects, scene.sample.origins,
-                                          strict=True):
-            out = raycast.augmented_visibility(pts[~r], q, obj, origin, grid, mode)
-            keep = np.zeros(len(pts), bool)
-            keep[~r] = out.keep_points
-            keep_p.append(keep)
-            keep_q.append(out.keep_pasted)
-            labels.append(out.labels)
-        counts = raycast.TemporalCounts(sum((lab == 1).astype(np.uint8) for lab in labels),
-                                        sum((lab == -1).astype(np.uint8) for lab in labels))
-        keyframe = labels[0]
+        out = raycast.augmented_counts(scene.sample.points, removed, pasted, objects, scene.sample.origins, grid,
+                                       mode, scratch.full)
+    counts, keep_p, keep_q = out.counts, out.keep_points, out.keep_pasted
+    # one sweep: its labels are its counts (the keyframe's instantaneous volume)
+    keyframe = np.where(counts.hits > 0, 1, np.where(counts.misses > 0, -1, 0)).astype(np.int8) \
+        if len(scene.sample) == 1 else None
     kept = SampleSweeps([pts[kp] for pts, kp in zip(scene.sample.points, keep_p, strict=True)],
                         scene.sample.origins, scene.sample.dts, scene.sample.dropped)
     kept_pasted = np.concatenate([scene.pasted] + [q[kq] for q, kq in zip(pasted, keep_q, strict=True)])

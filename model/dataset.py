@@ -17,12 +17,11 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, HeadAnchors, assign
-from wysiwyg.model.augment import Scene, flip, paste, sample_objects
+from wysiwyg.model.augment import PasteScratch, Scene, flip, paste, sample_objects
 from wysiwyg.model.pillars import Pillars, pillarize
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Config
 from wysiwyg.pipeline.objects import ObjectDatabase, ObjectDatabaseError, open_objects
-from wysiwyg.pipeline.online import OnlineScratch
 from wysiwyg.pipeline.raycast import TemporalCounts
 from wysiwyg.pipeline.store import COMPLETE, StoreError, VisibilityStore, encode_counts, lookup, probability_table
 from wysiwyg.pipeline.sweeps import read_sample
@@ -126,7 +125,7 @@ class StoreDataset(Dataset):
         if stride > 1:  # every stride-th frame in time order, as the release's NuScenesDatasetD2
             complete = complete[np.argsort(self.index.timestamp[complete], kind="stable")][::stride]
         self.samples = complete[:limit]
-        self._scratch: OnlineScratch | None = None
+        self._scratch: PasteScratch | None = None
         self._scratch_pid = 0
         self.db: ObjectDatabase | None = None
         if train and self.mode != "none":
@@ -139,10 +138,10 @@ class StoreDataset(Dataset):
     def __len__(self) -> int:
         return len(self.samples)
 
-    def _online_scratch(self) -> OnlineScratch:
-        """The online pass's working arrays, one set per process (DataLoader workers make their own)."""
+    def _paste_scratch(self) -> PasteScratch:
+        """Alg. 1's working arrays, one set per process (DataLoader workers make their own)."""
         if self._scratch is None or self._scratch_pid != os.getpid():
-            self._scratch, self._scratch_pid = OnlineScratch(self.cfg.grid), os.getpid()
+            self._scratch, self._scratch_pid = PasteScratch(self.cfg.grid), os.getpid()
         return self._scratch
 
     def set_epoch(self, epoch: int) -> None:
@@ -178,7 +177,7 @@ class StoreDataset(Dataset):
                     cached = TemporalCounts((inst == 1).astype(np.uint8), (inst == -1).astype(np.uint8))
                 else:
                     cached = self.store.counts(i)
-            pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode, cached, self._online_scratch(),
+            pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode, cached, self._paste_scratch(),
                            self.cfg.augment.pasted_weight, self.path)
             scene = pasted.scene
             if single:

@@ -57,7 +57,8 @@ from wysiwyg.pipeline.traversal import (
     walk,
 )
 
-__all__ = ["FREE", "MODES", "OCCUPIED", "UNKNOWN", "Mode", "AugmentedSweep", "TemporalCounts", "augmented_visibility",
+__all__ = ["FREE", "MODES", "OCCUPIED", "UNKNOWN", "Mode", "AugmentScratch", "AugmentedCounts", "AugmentedSweep",
+           "TemporalCounts", "augmented_counts", "augmented_visibility",
            "instantaneous_visibility", "temporal_counts", "temporal_logodds", "trace_ray", "voxel_steps"]
 
 MAX_SWEEPS = 63  # per-sweep stamps 2s + 1 and 2s + 2 fit an int8
@@ -253,6 +254,186 @@ def _augmented_kernel(points, pasted, pasted_object, origin, res, lo, dims, mode
     for i in range(pasted.shape[0]):
         if end_q[i] != NO_VOXEL:
             keep_q[i] = labels[end_q[i]] == 1
+
+
+@ngjit
+def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, origins, res, lo, dims, mode,
+                             base, q_stamp, blocker_q, p_stamp, f_stamp, flags, touched, hits, misses,
+                             keep_p, keep_q):
+    """Alg. 1 over every sweep at once, summed into hits and misses: the per-sweep rules of
+    :func:`_augmented_kernel`, with per-voxel stamps (base + s + 1 marks sweep s) in place of
+    arrays zeroed per sweep, and the labels decided only on the voxels a ray touched."""
+    inv_res = 1.0 / res
+    buf = ray_buffer(dims)
+    for s in range(p_off.shape[0] - 1):
+        mark = base + s + 1
+        o = origins[s]
+        n_touched = 0
+        for i in range(q_off[s], q_off[s + 1]):  # pasted endpoints block other objects' rays
+            v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+            if v != NO_VOXEL:
+                k = pasted_object[i] + 1
+                if q_stamp[v] != mark:
+                    q_stamp[v] = mark
+                    blocker_q[v] = k
+                elif blocker_q[v] != k:
+                    blocker_q[v] = -1
+        for i in range(p_off[s], p_off[s + 1]):
+            if not skip[i]:
+                v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
+                if v != NO_VOXEL:
+                    p_stamp[v] = mark
+        for i in range(p_off[s], p_off[s + 1]):  # rays of P, stopped by pasted points
+            if skip[i]:
+                keep_p[i] = False
+                continue
+            m = trace(o[0], o[1], o[2], points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims, buf)
+            stopped = False
+            for j in range(m):
+                v = buf[j]
+                if q_stamp[v] == mark and blocker_q[v] != 0:
+                    stopped = True
+                    break
+                if f_stamp[v] != mark:
+                    f_stamp[v] = mark
+                    flags[v] = 0
+                    touched[n_touched] = v
+                    n_touched += 1
+                flags[v] |= _FREE
+            v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
+            if not stopped and v != NO_VOXEL:
+                if q_stamp[v] == mark and blocker_q[v] != 0:
+                    stopped = True
+                else:
+                    if f_stamp[v] != mark:
+                        f_stamp[v] = mark
+                        flags[v] = 0
+                        touched[n_touched] = v
+                        n_touched += 1
+                    flags[v] |= _OCC_P
+            keep_p[i] = not stopped
+        for i in range(q_off[s], q_off[s + 1]):  # rays of Q: stopped by other objects; P's voxels per mode
+            k = pasted_object[i] + 1
+            m = trace(o[0], o[1], o[2], pasted[i, 0], pasted[i, 1], pasted[i, 2], res, inv_res, lo, dims, buf)
+            stopped = False
+            for j in range(m):
+                v = buf[j]
+                b = blocker_q[v] if q_stamp[v] == mark else 0
+                if b != 0 and b != k:
+                    stopped = True
+                    break
+                if f_stamp[v] != mark:
+                    f_stamp[v] = mark
+                    flags[v] = 0
+                    touched[n_touched] = v
+                    n_touched += 1
+                if p_stamp[v] == mark and b == 0:
+                    if mode == _CULLING:
+                        stopped = True
+                        break
+                    if mode == _DRILLING:
+                        flags[v] |= _DRILLED
+                flags[v] |= _FREE
+            v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+            if not stopped and v != NO_VOXEL:
+                if f_stamp[v] != mark:
+                    f_stamp[v] = mark
+                    flags[v] = 0
+                    touched[n_touched] = v
+                    n_touched += 1
+                flags[v] |= _OCC_Q
+            keep_q[i] = not stopped
+        for t in range(n_touched):  # the sweep's labels, summed; flags keep only the occupied bit
+            v = touched[t]
+            f = flags[v]
+            if (f & _OCC_Q) or ((f & _OCC_P) and not (f & _DRILLED)):
+                hits[v] += 1
+                flags[v] = _OCC_P
+            else:
+                misses[v] += 1  # touched and not occupied: marked free or drilled
+                flags[v] = 0
+        for i in range(p_off[s], p_off[s + 1]):
+            if not skip[i]:
+                v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
+                if v != NO_VOXEL:
+                    keep_p[i] = f_stamp[v] == mark and flags[v] == _OCC_P
+        for i in range(q_off[s], q_off[s + 1]):
+            v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+            if v != NO_VOXEL:
+                keep_q[i] = f_stamp[v] == mark and flags[v] == _OCC_P
+
+
+class AugmentScratch:
+    """The per-voxel stamps and flags of :func:`augmented_counts`, kept between calls (one per
+    loader process): stamps grow by the sweeps of each call, so nothing is zeroed per call.
+    Small dtypes, as the walks touch them at random (65 MB at the paper grid)."""
+
+    def __init__(self, grid: Grid) -> None:
+        n_vox = int(np.prod(grid.shape))
+        self.shape = grid.shape
+        self.q_stamp = np.zeros(n_vox, np.uint16)
+        self.blocker_q = np.zeros(n_vox, np.int16)  # object + 1, or -1 for a voxel of several objects
+        self.p_stamp = np.zeros(n_vox, np.uint16)
+        self.f_stamp = np.zeros(n_vox, np.uint16)
+        self.flags = np.zeros(n_vox, np.uint8)
+        self.touched = np.empty(n_vox, np.int32)
+        self.base = 0
+
+    def marks(self, n_sweeps: int) -> int:
+        """The base of this call's stamps; every stamp array is cleared when they would overflow."""
+        if self.base + n_sweeps > np.iinfo(np.uint16).max:
+            for a in (self.q_stamp, self.p_stamp, self.f_stamp):
+                a[:] = 0
+            self.base = 0
+        base, self.base = self.base, self.base + n_sweeps
+        return base
+
+
+@dataclass(frozen=True)
+class AugmentedCounts:
+    """Alg. 1 over a sample's sweeps: the summed counts and, per sweep, which points survive."""
+
+    counts: TemporalCounts
+    keep_points: list[np.ndarray]  # bool (N_s,) per sweep
+    keep_pasted: list[np.ndarray]  # bool (M_s,) per sweep
+
+
+def augmented_counts(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray], pasted: Sequence[np.ndarray],
+                     pasted_objects: Sequence[np.ndarray], origins: np.ndarray, grid: Grid, mode: str = "drilling",
+                     scratch: AugmentScratch | None = None) -> AugmentedCounts:
+    """:func:`augmented_visibility` on every sweep (the points ``removed`` (N_s,) bool left out,
+    as naive pasting drops them), its labels summed as hits and misses, in one pass that touches
+    only the voxels the rays visit. Equal to the per-sweep function, voxel for voxel."""
+    code = int(Mode.parse(mode))
+    p, p_off, orig = _stack_sweeps(sweeps, origins)
+    if len(pasted) != len(sweeps) or len(pasted_objects) != len(sweeps) or len(removed) != len(sweeps):
+        raise ValueError("removed, pasted and pasted_objects need one entry per sweep")
+    q_list = [as_points(q, f"pasted points of sweep {i}") for i, q in enumerate(pasted)]
+    q_off = np.zeros(len(q_list) + 1, dtype=np.int64)
+    q_off[1:] = np.cumsum([len(q) for q in q_list])
+    q = np.concatenate(q_list) if q_off[-1] else np.zeros((0, 3), np.float32)
+    obj = np.concatenate([np.asarray(o, np.int64).reshape(-1) for o in pasted_objects])
+    if obj.shape[0] != q.shape[0]:
+        raise ValueError(f"pasted_objects have {obj.shape[0]} entries for {q.shape[0]} pasted points")
+    if len(obj) and not 0 <= obj.min() <= obj.max() < np.iinfo(np.int16).max:
+        raise ValueError("pasted object numbers must lie in [0, 32766]")
+    skip = np.concatenate([np.asarray(r, np.bool_).reshape(-1) for r in removed]) if len(p) else np.zeros(0, np.bool_)
+    if skip.shape[0] != p.shape[0]:
+        raise ValueError(f"removed has {skip.shape[0]} entries for {p.shape[0]} points")
+    if scratch is None or scratch.shape != grid.shape:
+        scratch = AugmentScratch(grid)
+    res, lo, dims = grid_args(grid)
+    n_vox = int(np.prod(grid.shape))
+    hits = np.zeros(n_vox, np.uint8)
+    misses = np.zeros(n_vox, np.uint8)
+    keep_p = np.zeros(p.shape[0], np.bool_)
+    keep_q = np.zeros(q.shape[0], np.bool_)
+    _augmented_counts_kernel(p, p_off, skip, q, q_off, obj, orig, res, lo, dims, code, scratch.marks(len(sweeps)),
+                             scratch.q_stamp, scratch.blocker_q, scratch.p_stamp, scratch.f_stamp, scratch.flags,
+                             scratch.touched, hits, misses, keep_p, keep_q)
+    return AugmentedCounts(TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape)),
+                           [keep_p[p_off[i]:p_off[i + 1]] for i in range(len(sweeps))],
+                           [keep_q[q_off[i]:q_off[i + 1]] for i in range(len(sweeps))])
 
 
 def instantaneous_visibility(points: np.ndarray, origin: np.ndarray, grid: Grid,

@@ -276,3 +276,57 @@ def test_alg1_equals_reference_and_invariants(scene) -> None:
 def test_alg1_rejects_a_bad_mode() -> None:
     with pytest.raises(ValueError, match="mode"):
         raycast.augmented_visibility(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1), (0, 0, 0), GRID, "drill")
+
+
+sweep_scenes = st.tuples(
+    st.lists(st.tuples(clouds, st.lists(st.tuples(point3, st.integers(0, 2)), max_size=20), origin3,
+                       st.lists(st.booleans(), min_size=40, max_size=40)), min_size=1, max_size=4),
+    st.sampled_from(raycast.MODES))
+
+
+@PROPERTY
+@given(sweep_scenes)
+def test_fused_alg1_over_sweeps_equals_the_per_sweep_reference(scene) -> None:
+    """One pass over every sweep with stamps, reusing its scratch across calls, equals Alg. 1
+    applied per sweep (the reference) with its labels summed; removed points take no part."""
+    sweeps, mode = scene
+    p = [np.asarray(c, np.float32).reshape(-1, 3) for c, _, _, _ in sweeps]
+    q = [np.asarray([x for x, _ in qo], np.float32).reshape(-1, 3) for _, qo, _, _ in sweeps]
+    obj = [np.asarray([k for _, k in qo], np.int64) for _, qo, _, _ in sweeps]
+    removed = [np.asarray(r[: len(c)], bool) for (_, _, _, r), c in zip(sweeps, p, strict=True)]
+    origins = np.array([o for _, _, o, _ in sweeps], dtype=np.float64)
+    hits = np.zeros(GRID.shape, np.uint8)
+    misses = np.zeros(GRID.shape, np.uint8)
+    keep_p, keep_q = [], []
+    for pts, r, qq, oo, origin in zip(p, removed, q, obj, origins, strict=True):
+        labels, kp, kq = alg1_reference(pts[~r], qq, oo, origin, GRID, mode)
+        hits += labels == 1
+        misses += labels == -1
+        keep = np.zeros(len(pts), bool)
+        keep[~r] = kp
+        keep_p.append(keep)
+        keep_q.append(kq)
+    scratch = raycast.AugmentScratch(GRID)
+    for _ in range(2):  # the second call reuses the stamps of the first
+        out = raycast.augmented_counts(p, removed, q, obj, origins, GRID, mode, scratch)
+        np.testing.assert_array_equal(out.counts.hits, hits)
+        np.testing.assert_array_equal(out.counts.misses, misses)
+        for ours, ref in zip(out.keep_points + out.keep_pasted, keep_p + keep_q, strict=True):
+            np.testing.assert_array_equal(ours, ref)
+
+
+def test_fused_alg1_clears_its_stamps_before_they_overflow() -> None:
+    rng = np.random.default_rng(0)
+    p = [rng.uniform(-3, 3, (30, 3)).astype(np.float32) for _ in range(3)]
+    q = [rng.uniform(-3, 3, (10, 3)).astype(np.float32) for _ in range(3)]
+    obj = [np.zeros(10, np.int64)] * 3
+    removed = [np.zeros(30, bool)] * 3
+    origins = np.zeros((3, 3))
+    fresh = raycast.augmented_counts(p, removed, q, obj, origins, GRID, "drilling")
+    scratch = raycast.AugmentScratch(GRID)
+    raycast.augmented_counts(p, removed, q, obj, origins, GRID, "drilling", scratch)
+    scratch.base = np.iinfo(np.uint16).max - 2  # the next call would overflow
+    again = raycast.augmented_counts(p, removed, q, obj, origins, GRID, "drilling", scratch)
+    assert scratch.base == 3
+    np.testing.assert_array_equal(again.counts.hits, fresh.counts.hits)
+    np.testing.assert_array_equal(again.counts.misses, fresh.counts.misses)

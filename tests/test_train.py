@@ -221,3 +221,23 @@ def test_a_schedule_in_steps_runs_as_many_epochs_as_it_needs(small_store: Path, 
     again = train(SMALL, TrainOptions(small_store, tmp_path / "steps", epochs=1, batch_size=1, limit=2, steps=3,
                                       resume=True))
     assert again == []  # finished: resuming runs nothing
+
+
+def test_train_takes_the_seed_and_the_width_control(tiny_train_store: Path, tmp_path: Path) -> None:
+    """--seed and --vanilla-width land in the run's config (so resume and evaluate see them); the
+    width control builds vanilla PointPillars within 10 % of the two-stream network's parameters."""
+    from wysiwyg.model.run import load_run
+
+    base = ["train", "--config", "tiny", "--store", str(tiny_train_store), "--steps", "1", "--batch-size", "1",
+            "--samples", "1", "--quiet"]
+    refused = CliRunner().invoke(cli, [*base, "--out", str(tmp_path / "x"), "--vanilla-width", "1.0"])
+    assert refused.exit_code == 2 and "--fusion none" in refused.output
+    res = CliRunner().invoke(cli, [*base, "--out", str(tmp_path / "w"), "--fusion", "none", "--augment", "naive",
+                                   "--vanilla-width", "1.0", "--seed", "7"])
+    assert res.exit_code == 0, res.output
+    cfg = load_run(tmp_path / "w").settings.config
+    assert cfg.detector.vanilla_width == 1.0 and cfg.train.seed == 7
+    tiny = load_config("tiny")
+    vanilla = dataclasses.replace(tiny, detector=dataclasses.replace(tiny.detector, fusion="none"))
+    n_params = [sum(p.numel() for p in build_model(c).parameters()) for c in (cfg, tiny, vanilla)]
+    assert abs(n_params[0] - n_params[1]) <= 0.1 * n_params[1] and n_params[2] < 0.8 * n_params[1]
