@@ -51,7 +51,7 @@ demo: install
 # no visibility, naive pasting, two thirds of the widths) and (w) the width control (vanilla as
 # wide as the two-stream network, within 1 % of its parameters); three seeds per row (the model's
 # initialisation, the data order and the augmentation draws; the same simulated set), the same
-# step budget for every run. `make -j2` runs two trainings at a time, one core each. Every stage
+# step budget for every run; two trainings at a time (make -j2), one core each. Every stage
 # leaves a file behind that make checks: a finished dataset, store, training or evaluation is
 # never redone, a stopped training resumes from its last checkpoint. A quick check of the chain:
 # make result RESULT_SCENES=3 RESULT_STEPS=20 RESULT_RUNS=runs/result-check
