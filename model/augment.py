@@ -6,6 +6,7 @@ augmentation is a function of its seed.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -137,10 +138,11 @@ class PasteScratch:
 
 
 def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode: str,
-          cached: raycast.TemporalCounts | None = None, scratch: PasteScratch | None = None,
+          cached: Callable[[], raycast.TemporalCounts] | None = None, scratch: PasteScratch | None = None,
           weight: float = 1.0, path: str = "auto") -> Pasted:
     """Pastes the chosen objects into every sweep and applies Alg. 1 to every sweep, each cast
-    from its own origin: with ``cached`` (the scene's own counts, unclamped) and when
+    from its own origin: with ``cached`` (which reads the scene's own counts, unclamped; called
+    only when the online pass is taken) and when
     :func:`online_pays` for the chosen boxes, by the online pass; otherwise by the full
     recompute, one pass over all sweeps. The two agree exactly; both work in the caller's
     ``scratch``. The pasted boxes get the loss ``weight``. ``path`` "full" or "online" forces one
@@ -151,7 +153,7 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
     online = path == "online" or (path == "auto" and online_pays(db.box(chosen).reshape(-1, 7), grid))
     scratch = scratch if scratch is not None and scratch.grid == grid else PasteScratch(grid)
     if cached is not None and online:
-        out = online_pass(cached, scene.sample.points, removed, pasted, objects, scene.sample.origins, grid, mode,
+        out = online_pass(cached(), scene.sample.points, removed, pasted, objects, scene.sample.origins, grid, mode,
                           scratch.online)
     else:
         out = raycast.augmented_counts(scene.sample.points, removed, pasted, objects, scene.sample.origins, grid,

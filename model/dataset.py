@@ -144,6 +144,13 @@ class StoreDataset(Dataset):
             self._scratch, self._scratch_pid = PasteScratch(self.cfg.grid), os.getpid()
         return self._scratch
 
+    def _own_counts(self, i: int, single: bool) -> TemporalCounts:
+        """The stored counts of sample i's own scene (the keyframe's labels when single-frame)."""
+        if single:
+            inst = self.store.instantaneous(i)
+            return TemporalCounts((inst == 1).astype(np.uint8), (inst == -1).astype(np.uint8))
+        return self.store.counts(i)
+
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
@@ -170,13 +177,7 @@ class StoreDataset(Dataset):
         if self.db is not None:
             chosen = sample_objects(self.db, scene.boxes, scene.labels, self.cfg.augment, rng)
             n_pasted = len(chosen)
-            cached = None
-            if not self.exact:
-                if single:
-                    inst = self.store.instantaneous(i)
-                    cached = TemporalCounts((inst == 1).astype(np.uint8), (inst == -1).astype(np.uint8))
-                else:
-                    cached = self.store.counts(i)
+            cached = None if self.exact else lambda: self._own_counts(i, single)
             pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode, cached, self._paste_scratch(),
                            self.cfg.augment.pasted_weight, self.path)
             scene = pasted.scene
