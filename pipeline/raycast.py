@@ -257,6 +257,17 @@ def _augmented_kernel(points, pasted, pasted_object, origin, res, lo, dims, mode
 
 
 @ngjit
+def _touch(v, mark, f_stamp, flags, touched, n_touched):
+    """Voxel v's flags, fresh for this sweep on its first touch (listed); the new list length."""
+    if f_stamp[v] != mark:
+        f_stamp[v] = mark
+        flags[v] = 0
+        touched[n_touched] = v
+        return n_touched + 1
+    return n_touched
+
+
+@ngjit
 def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, origins, res, lo, dims, mode,
                              base, q_stamp, blocker_q, p_stamp, f_stamp, flags, touched, hits, misses,
                              keep_p, keep_q):
@@ -294,22 +305,14 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                 if q_stamp[v] == mark and blocker_q[v] != 0:
                     stopped = True
                     break
-                if f_stamp[v] != mark:
-                    f_stamp[v] = mark
-                    flags[v] = 0
-                    touched[n_touched] = v
-                    n_touched += 1
+                n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
                 flags[v] |= _FREE
             v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
             if not stopped and v != NO_VOXEL:
                 if q_stamp[v] == mark and blocker_q[v] != 0:
                     stopped = True
                 else:
-                    if f_stamp[v] != mark:
-                        f_stamp[v] = mark
-                        flags[v] = 0
-                        touched[n_touched] = v
-                        n_touched += 1
+                    n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
                     flags[v] |= _OCC_P
             keep_p[i] = not stopped
         for i in range(q_off[s], q_off[s + 1]):  # rays of Q: stopped by other objects; P's voxels per mode
@@ -322,11 +325,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                 if b != 0 and b != k:
                     stopped = True
                     break
-                if f_stamp[v] != mark:
-                    f_stamp[v] = mark
-                    flags[v] = 0
-                    touched[n_touched] = v
-                    n_touched += 1
+                n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
                 if p_stamp[v] == mark and b == 0:
                     if mode == _CULLING:
                         stopped = True
@@ -336,11 +335,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                 flags[v] |= _FREE
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
             if not stopped and v != NO_VOXEL:
-                if f_stamp[v] != mark:
-                    f_stamp[v] = mark
-                    flags[v] = 0
-                    touched[n_touched] = v
-                    n_touched += 1
+                n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
                 flags[v] |= _OCC_Q
             keep_q[i] = not stopped
         for t in range(n_touched):  # the sweep's labels, summed; flags keep only the occupied bit
