@@ -178,85 +178,6 @@ _CULLING, _DRILLING = int(Mode.CULLING), int(Mode.DRILLING)
 
 
 @ngjit
-def _augmented_kernel(points, pasted, pasted_object, origin, res, lo, dims, mode, labels, keep_p, keep_q):
-    inv_res = 1.0 / res
-    n_vox = labels.shape[0]
-    blocker_q = np.zeros(n_vox, dtype=np.int32)  # 0: none, k + 1: object k, -1: several objects
-    holds_p = np.zeros(n_vox, dtype=np.bool_)
-    flags = np.zeros(n_vox, dtype=np.uint8)
-    end_p = np.empty(points.shape[0], dtype=np.int64)
-    end_q = np.empty(pasted.shape[0], dtype=np.int64)
-    buf = ray_buffer(dims)
-    for i in range(pasted.shape[0]):
-        v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
-        end_q[i] = v
-        if v != NO_VOXEL:
-            k = pasted_object[i] + 1
-            if blocker_q[v] == 0:
-                blocker_q[v] = k
-            elif blocker_q[v] != k:
-                blocker_q[v] = -1
-    for i in range(points.shape[0]):
-        v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
-        end_p[i] = v
-        if v != NO_VOXEL:
-            holds_p[v] = True
-    # rays of P, stopped by pasted points
-    for i in range(points.shape[0]):
-        m = trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
-                   res, inv_res, lo, dims, buf)
-        stopped = False
-        for j in range(m):
-            v = buf[j]
-            if blocker_q[v] != 0:
-                stopped = True
-                break
-            flags[v] |= _FREE
-        v = end_p[i]
-        if not stopped and v != NO_VOXEL:
-            if blocker_q[v] != 0:
-                stopped = True  # the voxel is the pasted object's; it decides
-            else:
-                flags[v] |= _OCC_P
-        keep_p[i] = not stopped  # final for points outside the grid
-    # rays of Q: stopped by other pasted objects; P's voxels per mode
-    for i in range(pasted.shape[0]):
-        k = pasted_object[i] + 1
-        m = trace(origin[0], origin[1], origin[2], pasted[i, 0], pasted[i, 1], pasted[i, 2],
-                   res, inv_res, lo, dims, buf)
-        stopped = False
-        for j in range(m):
-            v = buf[j]
-            b = blocker_q[v]
-            if b != 0 and b != k:
-                stopped = True
-                break
-            if holds_p[v] and b == 0:
-                if mode == _CULLING:
-                    stopped = True
-                    break
-                if mode == _DRILLING:
-                    flags[v] |= _DRILLED
-            flags[v] |= _FREE
-        v = end_q[i]
-        if not stopped and v != NO_VOXEL:
-            flags[v] |= _OCC_Q
-        keep_q[i] = not stopped
-    for v in range(n_vox):
-        f = flags[v]
-        if (f & _OCC_Q) or ((f & _OCC_P) and not (f & _DRILLED)):
-            labels[v] = 1
-        elif f & (_FREE | _DRILLED):
-            labels[v] = -1
-    for i in range(points.shape[0]):
-        if end_p[i] != NO_VOXEL:
-            keep_p[i] = labels[end_p[i]] == 1
-    for i in range(pasted.shape[0]):
-        if end_q[i] != NO_VOXEL:
-            keep_q[i] = labels[end_q[i]] == 1
-
-
-@ngjit
 def _touch(v, mark, f_stamp, flags, touched, n_touched):
     """Voxel v's flags, fresh for this sweep on its first touch (listed); the new list length."""
     if f_stamp[v] != mark:
@@ -271,9 +192,13 @@ def _touch(v, mark, f_stamp, flags, touched, n_touched):
 def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, origins, res, lo, dims, mode,
                              base, q_stamp, blocker_q, p_stamp, f_stamp, flags, touched, hits, misses,
                              keep_p, keep_q):
-    """Alg. 1 over every sweep at once, summed into hits and misses: the per-sweep rules of
-    :func:`_augmented_kernel`, with per-voxel stamps (base + s + 1 marks sweep s) in place of
-    arrays zeroed per sweep, and the labels decided only on the voxels a ray touched."""
+    """Alg. 1 over every sweep at once, summed into hits and misses. Per sweep s: the pasted
+    endpoints' voxels block (q_stamp, blocker_q: object + 1, -1 for several objects), the real
+    endpoints' voxels are marked (p_stamp); rays of P stop at a pasted voxel; rays of Q stop at
+    another object's voxel and, per mode, at (culling) or through (drilling) P's voxels; a voxel
+    is occupied if a reached pasted endpoint, or a real endpoint not drilled, lies in it, else free
+    if a ray touched it. Stamps (base + s + 1 marks sweep s) stand in for arrays zeroed per sweep;
+    the labels are decided only on the voxels a ray touched."""
     inv_res = 1.0 / res
     buf = ray_buffer(dims)
     for s in range(p_off.shape[0] - 1):
@@ -325,13 +250,13 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                 if b != 0 and b != k:
                     stopped = True
                     break
+                real = p_stamp[v] == mark and b == 0
+                if real and mode == _CULLING:
+                    stopped = True  # the voxel it stops at keeps what the other rays made it
+                    break
                 n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
-                if p_stamp[v] == mark and b == 0:
-                    if mode == _CULLING:
-                        stopped = True
-                        break
-                    if mode == _DRILLING:
-                        flags[v] |= _DRILLED
+                if real and mode == _DRILLING:
+                    flags[v] |= _DRILLED
                 flags[v] |= _FREE
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
             if not stopped and v != NO_VOXEL:
@@ -345,7 +270,8 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                 hits[v] += 1
                 flags[v] = _OCC_P
             else:
-                misses[v] += 1  # touched and not occupied: marked free or drilled
+                if f & (_FREE | _DRILLED):
+                    misses[v] += 1
                 flags[v] = 0
         for i in range(p_off[s], p_off[s + 1]):
             if not skip[i]:
@@ -530,15 +456,13 @@ def augmented_visibility(points: np.ndarray, pasted: np.ndarray, pasted_object: 
 
     points (N, >=3) the original sweep, pasted (M, >=3) the pasted objects' points and
     pasted_object (M,) which object each belongs to, all in the grid's frame; origin (3,).
+    :func:`augmented_counts` of the one sweep: its hits are the occupied voxels, its misses the
+    free ones.
     """
-    code = int(Mode.parse(mode))
     p, q, o = as_points(points, "points"), as_points(pasted, "pasted points"), as_origin(origin)
     obj = np.ascontiguousarray(pasted_object, dtype=np.int64).reshape(-1)
     if obj.shape[0] != q.shape[0]:
         raise ValueError(f"pasted_object has {obj.shape[0]} entries for {q.shape[0]} pasted points")
-    res, lo, dims = grid_args(grid)
-    labels = np.zeros(int(np.prod(grid.shape)), dtype=np.int8)
-    keep_p = np.zeros(p.shape[0], dtype=np.bool_)
-    keep_q = np.zeros(q.shape[0], dtype=np.bool_)
-    _augmented_kernel(p, q, obj, o, res, lo, dims, code, labels, keep_p, keep_q)
-    return AugmentedSweep(labels.reshape(grid.shape), keep_p, keep_q)
+    out = augmented_counts([p], [np.zeros(len(p), np.bool_)], [q], [obj], o.astype(np.float64)[None], grid, mode)
+    labels = np.where(out.counts.hits > 0, OCCUPIED, np.where(out.counts.misses > 0, FREE, UNKNOWN)).astype(np.int8)
+    return AugmentedSweep(labels, out.keep_points[0], out.keep_pasted[0])

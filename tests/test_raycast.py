@@ -330,3 +330,27 @@ def test_fused_alg1_clears_its_stamps_before_they_overflow() -> None:
     assert scratch.base == 3
     np.testing.assert_array_equal(again.counts.hits, fresh.counts.hits)
     np.testing.assert_array_equal(again.counts.misses, fresh.counts.misses)
+
+
+@pytest.mark.parametrize("mode", raycast.MODES)
+def test_alg1_a_culled_ray_leaves_the_voxel_it_stops_at_alone(mode) -> None:
+    """A real point behind pasted object 0 (its ray is stopped there), and a ray of the same
+    object passing on through the real point's voxel: culling stops that ray at the voxel, which
+    then stays unknown (no ray of this sweep decided it)."""
+    p = _row(2.25)
+    q = np.concatenate([_row(1.25), _row(3.25)])
+    obj = np.array([0, 0])
+    origin = np.array([0.1, 0.25, 0.25])
+    labels, keep_p, keep_q = alg1_reference(p, q, obj, origin, GRID, mode)
+    for out in (raycast.augmented_visibility(p, q, obj, origin, GRID, mode),
+                raycast.augmented_counts([p], [np.zeros(1, bool)], [q], [obj], origin[None], GRID, mode)):
+        got = out.labels if hasattr(out, "labels") else \
+            np.where(out.counts.hits > 0, 1, np.where(out.counts.misses > 0, -1, 0))
+        kp = out.keep_points if hasattr(out, "labels") else out.keep_points[0]
+        kq = out.keep_pasted if hasattr(out, "labels") else out.keep_pasted[0]
+        np.testing.assert_array_equal(got, labels)
+        np.testing.assert_array_equal(kp, keep_p)
+        np.testing.assert_array_equal(kq, keep_q)
+    if mode == "culling":
+        real_voxel = _linear([key_of(p[0], GRID.voxel)])[0]
+        assert not keep_q[1] and labels.reshape(-1)[real_voxel] == 0
