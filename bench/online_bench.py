@@ -48,22 +48,17 @@ def main() -> None:
     points = drop_near_sensor(load_sweep(REAL_SWEEP), 1.0)[:, :3]
     sweeps, origins = moved_copies(points, 11)
     cached = raycast.temporal_counts(sweeps, origins, grid)
+    scratch = raycast.AugmentScratch(grid)
     rows = []
     exact = True
     for n in (1, 4, 8):
         pasted, objects = object_points(origins, n)
         removed = [np.zeros(len(p), bool) for p in sweeps]
 
-        def full(pasted=pasted, objects=objects):
-            labels, kp, kq = [], [], []
-            for p, q, k, o in zip(sweeps, pasted, objects, origins, strict=True):
-                out = raycast.augmented_visibility(p, q, k, o, grid, "drilling")
-                labels.append(out.labels)
-                kp.append(out.keep_points)
-                kq.append(out.keep_pasted)
-            hits = sum((lab == 1).astype(np.uint8) for lab in labels)
-            misses = sum((lab == -1).astype(np.uint8) for lab in labels)
-            return hits, misses, kp, kq
+        def full(pasted=pasted, objects=objects, removed=removed):
+            # the full recompute as the loader runs it: one pass over every sweep, its scratch kept
+            out = raycast.augmented_counts(sweeps, removed, pasted, objects, origins, grid, "drilling", scratch)
+            return out.counts.hits, out.counts.misses, out.keep_points, out.keep_pasted
 
         def online(pasted=pasted, objects=objects, removed=removed):
             return online_pass(cached, sweeps, removed, pasted, objects, origins, grid, "drilling")
