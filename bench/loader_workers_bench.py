@@ -3,17 +3,20 @@
     .venv/bin/python bench/loader_workers_bench.py --store cache/v1.0-mini-mini_train-paper.zarr \\
         [--config paper] [--items 20] [--workers 2] [--mode drilling] [--json PATH]
 
-Resident memory of this process at start (imports done), with the train dataset open (the store's
-index and the object database's index), and after --items items in this process (the scratch of
-both Alg. 1 paths made, the opened object arrays cached); then items/s in this process and with
---workers DataLoader worker processes over as many other items each, and the peak resident memory
-of a worker. The dataset's own memory is projected to nuScenes train (28,130 samples) by scaling
-what opening it added by the samples. Each process runs one thread.
+Resident memory of this process at start (imports done), with the train dataset open, and after
+--items items (the scratch of both Alg. 1 paths made, the opened object arrays cached); the
+arrays the dataset holds (the store's index and the object database's index: what grows with
+the dataset), projected to nuScenes train (28,130 samples) by the store's samples; then items/s
+over the same --items x --workers items, batches of one through the training's collate, in this
+process and with --workers DataLoader worker processes (forked from the warm process), and the
+peak resident memory of a worker. Each process
+runs one thread.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -25,7 +28,8 @@ import psutil
 import torch
 from common import machine, table
 from torch.utils.data import DataLoader
-from wysiwyg.model.dataset import StoreDataset
+from wysiwyg.model.anchors import head_anchors
+from wysiwyg.model.dataset import Collate, StoreDataset
 from wysiwyg.pipeline.config import load_config
 
 NUSCENES_TRAIN_SAMPLES = 28_130
@@ -35,8 +39,24 @@ def rss_mb(process: psutil.Process) -> float:
     return process.memory_info().rss / 2**20
 
 
-def items_as_they_are(items: list) -> list:
-    return items  # the items' cost, not the batching's
+def held_array_bytes(obj: object, depth: int = 0, seen: set | None = None) -> int:
+    """Bytes of the numpy arrays an object holds, through its attributes (what grows with the
+    dataset: the store's index, the object database's index)."""
+    seen = set() if seen is None else seen
+    if id(obj) in seen or depth > 4:
+        return 0
+    seen.add(id(obj))
+    if isinstance(obj, np.ndarray):
+        return obj.nbytes
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        children = [getattr(obj, f.name) for f in dataclasses.fields(obj)]
+    elif hasattr(obj, "__dict__"):
+        children = list(vars(obj).values())
+    elif isinstance(obj, (list, tuple)):
+        children = list(obj)
+    else:
+        children = []
+    return sum(held_array_bytes(c, depth + 1, seen) for c in children)
 
 
 def one_thread(_worker: int = 0) -> None:
@@ -59,16 +79,21 @@ def main() -> None:
     start = rss_mb(me)
     ds = StoreDataset(args.store, cfg, train=True, augment_mode=args.mode)
     opened = rss_mb(me)
+    held = held_array_bytes(ds) / 2**20
     n = min(args.items, len(ds) // (args.workers + 1))
-    begin = time.perf_counter()
-    pasted = [ds[k].pasted for k in range(n)]
-    single = n / (time.perf_counter() - begin)
+    for k in range(n):  # warm: compiled kernels, scratch, opened object arrays
+        ds[k]
     after = rss_mb(me)
-
-    # the workers take other items than the ones above, so that no cache is shared
-    rest = torch.utils.data.Subset(ds, range(n, n + n * args.workers))
-    loader = DataLoader(rest, batch_size=1, shuffle=False, num_workers=args.workers, worker_init_fn=one_thread,
-                        collate_fn=items_as_they_are)
+    # the same items timed in this process and by the workers (forked from this warm process)
+    timed = range(n, n + n * args.workers)
+    # batches of one through the training's collate (targets of both heads, tensors), as training
+    # takes them: what a worker hands over is tensors in shared memory
+    collate = Collate(cfg, head_anchors(cfg.grid, cfg.detector), train=True)
+    begin = time.perf_counter()
+    pasted = [collate([ds[k]]).pasted[0] for k in timed]
+    single = len(timed) / (time.perf_counter() - begin)
+    loader = DataLoader(torch.utils.data.Subset(ds, timed), batch_size=1, shuffle=False, num_workers=args.workers,
+                        worker_init_fn=one_thread, collate_fn=collate)
     peak_worker = 0.0
     items = 0
     begin = time.perf_counter()
@@ -82,12 +107,13 @@ def main() -> None:
             except psutil.NoSuchProcess:
                 pass
     parallel = (items - 1) / (time.perf_counter() - begin)
-    dataset_mb = opened - start
-    projected = dataset_mb * NUSCENES_TRAIN_SAMPLES / len(ds.samples)
+    n_store = len(ds.status)
+    projected = held * NUSCENES_TRAIN_SAMPLES / n_store
     rows = [
         ("resident at start (imports)", f"{start:.0f} MB"),
-        ("with the train dataset open", f"{opened:.0f} MB (+{dataset_mb:.1f} MB for {len(ds.samples)} samples)"),
-        ("dataset's part, projected to nuScenes train", f"{projected:.0f} MB ({NUSCENES_TRAIN_SAMPLES:,} samples)"),
+        ("with the train dataset open", f"{opened:.0f} MB (+{opened - start:.1f} MB)"),
+        ("arrays the dataset holds (store and object indices)", f"{held:.1f} MB for {n_store} samples"),
+        ("those, projected to nuScenes train", f"{projected:.0f} MB ({NUSCENES_TRAIN_SAMPLES:,} samples)"),
         (f"after {n} items in this process", f"{after:.0f} MB"),
         ("peak resident of a DataLoader worker", f"{peak_worker:.0f} MB"),
         ("items/s, this process", f"{single:.2f}"),
@@ -95,14 +121,14 @@ def main() -> None:
         ("objects pasted per item", f"{np.mean(pasted):.2f}"),
     ]
     print(f"machine: {machine()}")
-    print(f"store: {args.store} ({len(ds.samples)} samples), config {cfg.name}, augmentation {args.mode}, "
-          f"{n} items in this process, {items} with workers")
+    print(f"store: {args.store} ({n_store} samples, {len(ds)} train frames), config {cfg.name}, augmentation "
+          f"{args.mode}; {n} items to warm, then the same {len(timed)} timed in this process and with workers")
     print(table(rows, ("", "")))
     if args.json:
         args.json.write_text(json.dumps({
             "start_mb": start, "opened_mb": opened, "after_items_mb": after, "worker_peak_mb": peak_worker,
-            "projected_dataset_mb": projected, "items_per_s": single, "items_per_s_workers": parallel,
-            "workers": args.workers, "speedup": parallel / single, "samples": len(ds.samples),
+            "held_mb": held, "projected_held_mb": projected, "items_per_s": single, "items_per_s_workers": parallel,
+            "workers": args.workers, "speedup": parallel / single, "samples": n_store,
         }, indent=2))
 
 
