@@ -1,5 +1,6 @@
 # The two front-door commands: `make demo` (the main job end to end on the synthetic set)
 # and `make test`. Both create .venv and install the project on first use.
+THIS_MAKEFILE := $(abspath $(firstword $(MAKEFILE_LIST)))
 VENV ?= .venv
 PYTHON ?= python3
 BIN := $(VENV)/bin
@@ -94,8 +95,8 @@ $(RESULT_RUNS)/%/evaluated: $(RESULT_RUNS)/%/trained | $(RESULT_VAL).done
 	touch $@
 
 result: install
-	$(MAKE) $(RESULT_TRAIN).done $(RESULT_VAL).done
-	$(MAKE) -j2 $(RESULT_EVALS)
+	$(MAKE) -f $(THIS_MAKEFILE) $(RESULT_TRAIN).done $(RESULT_VAL).done
+	$(MAKE) -f $(THIS_MAKEFILE) -j2 $(RESULT_EVALS)
 	$(BIN)/wysiwyg compare --row "two-stream (a)=$(call row_runs,a)" --row "vanilla (k)=$(call row_runs,k)" \
 		--row "width control (w)=$(call row_runs,w)" --out $(OUT)/result_compare.png
 
