@@ -60,23 +60,15 @@ def _bin_of(dx, dy, dz):
 
 @ngjit
 def _ray_bins(points, origin):
-    """CSR of ray indices per direction bin: (ptr (N_EL * N_AZ + 1,), idx)."""
+    """The direction bin of every ray (N,): membership tests against the marked bins are one scan
+    over the rays, cheaper than sorting them into the 259,200 bins."""
     n = points.shape[0]
-    nb_ = N_EL * N_AZ
-    bins = np.empty(n, np.int64)
-    counts = np.zeros(nb_ + 1, np.int64)
+    bins = np.empty(n, np.int32)
     for i in range(n):
-        b = _bin_of(np.float64(points[i, 0]) - np.float64(origin[0]), np.float64(points[i, 1]) - np.float64(origin[1]),
-                    np.float64(points[i, 2]) - np.float64(origin[2]))
-        bins[i] = b
-        counts[b + 1] += 1
-    ptr = np.cumsum(counts)
-    fill = ptr[:-1].copy()
-    idx = np.empty(n, np.int64)
-    for i in range(n):
-        idx[fill[bins[i]]] = i
-        fill[bins[i]] += 1
-    return ptr, idx
+        bins[i] = _bin_of(np.float64(points[i, 0]) - np.float64(origin[0]),
+                          np.float64(points[i, 1]) - np.float64(origin[1]),
+                          np.float64(points[i, 2]) - np.float64(origin[2]))
+    return bins
 
 
 @ngjit
@@ -201,17 +193,12 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             if not removed[i]:
                 holds_p[v] = True
     # the window: rays in the bins of the pasted voxels, and the removed points' rays
-    ptr, idx = _ray_bins(points, origin)
+    bins = _ray_bins(points, origin)
     for j in range(n_touched):
         _mark_voxel_bins(touched[j], origin, res, lo, dims, bin_mark, 1)
-    in_w = np.zeros(n_p, np.bool_)
-    for b in range(bin_mark.shape[0]):
-        if bin_mark[b] == 1:
-            for t in range(ptr[b], ptr[b + 1]):
-                in_w[idx[t]] = True
+    in_w = np.empty(n_p, np.bool_)
     for i in range(n_p):
-        if removed[i]:
-            in_w[i] = True
+        in_w[i] = removed[i] or bin_mark[bins[i]] == 1
     stopped = np.zeros(n_p, np.bool_)
     # 2. W's rays: original marks, and Alg. 1 marks (stopped at pasted voxels)
     for i in range(n_p):
@@ -311,19 +298,16 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         elif undecided_old or undecided_new:
             _mark_voxel_bins(v, origin, res, lo, dims, bin_mark, 2)
             need = True
-    if need:
-        for b in range(bin_mark.shape[0]):
-            if bin_mark[b] == 2:
-                for t in range(ptr[b], ptr[b + 1]):
-                    i = idx[t]
-                    if in_w[i]:
-                        continue
-                    m = trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
-                               res, inv_res, lo, dims, buf)
-                    for j in range(m):
-                        v = buf[j]
-                        if in_u[v]:
-                            flags_old[v] |= _FREED_OUTSIDE_W
+    if need:  # (the order of these rays does not matter: they only add a flag)
+        for i in range(n_p):
+            if in_w[i] or bin_mark[bins[i]] != 2:
+                continue
+            m = trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
+                       res, inv_res, lo, dims, buf)
+            for j in range(m):
+                v = buf[j]
+                if in_u[v]:
+                    flags_old[v] |= _FREED_OUTSIDE_W
     # 4. old and new labels of U -> counts
     for j in range(n_u):
         v = touched[j]
