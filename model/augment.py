@@ -150,18 +150,17 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
     if mode == Augment.NONE.value:
         raise ValueError("paste needs a pasting mode: naive, culling or drilling")
     removed, pasted, objects = split_pasted(scene, db, chosen, mode)
-    online = path == "online" or (path == "auto" and online_pays(db.box(chosen).reshape(-1, 7), grid))
+    online = cached is not None and (path == "online" or (path == "auto"
+                                                          and online_pays(db.box(chosen).reshape(-1, 7), grid)))
     scratch = scratch if scratch is not None and scratch.grid == grid else PasteScratch(grid)
-    if cached is not None and online:
+    if online:
         out = online_pass(cached(), scene.sample.points, removed, pasted, objects, scene.sample.origins, grid, mode,
                           scratch.online)
     else:
         out = raycast.augmented_counts(scene.sample.points, removed, pasted, objects, scene.sample.origins, grid,
                                        mode, scratch.full)
     counts, keep_p, keep_q = out.counts, out.keep_points, out.keep_pasted
-    # one sweep: its labels are its counts (the keyframe's instantaneous volume)
-    keyframe = np.where(counts.hits > 0, 1, np.where(counts.misses > 0, -1, 0)).astype(np.int8) \
-        if len(scene.sample) == 1 else None
+    keyframe = counts.labels() if len(scene.sample) == 1 else None  # one sweep: the keyframe's volume
     kept = SampleSweeps([pts[kp] for pts, kp in zip(scene.sample.points, keep_p, strict=True)],
                         scene.sample.origins, scene.sample.dts, scene.sample.dropped)
     kept_pasted = np.concatenate([scene.pasted] + [q[kq] for q, kq in zip(pasted, keep_q, strict=True)])

@@ -322,9 +322,11 @@ class AugmentedCounts:
 def augmented_counts(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray], pasted: Sequence[np.ndarray],
                      pasted_objects: Sequence[np.ndarray], origins: np.ndarray, grid: Grid, mode: str = "drilling",
                      scratch: AugmentScratch | None = None) -> AugmentedCounts:
-    """:func:`augmented_visibility` on every sweep (the points ``removed`` (N_s,) bool left out,
-    as naive pasting drops them), its labels summed as hits and misses, in one pass that touches
-    only the voxels the rays visit. Equal to the per-sweep function, voxel for voxel."""
+    """Alg. 1 (the module docstring) on every sweep, each cast from its own origin: sweeps[s]
+    (N_s, >=3) with ``removed[s]`` (N_s,) bool left out (naive pasting drops them), the pasted
+    points pasted[s] (M_s, >=3) of objects pasted_objects[s]; the labels summed as hits and misses
+    and, per sweep, which points survive. One pass that touches only the voxels the rays visit;
+    ``scratch`` is kept between calls (a new one costs a full-grid allocation)."""
     code = int(Mode.parse(mode))
     p, p_off, orig = _stack_sweeps(sweeps, origins)
     if len(pasted) != len(sweeps) or len(pasted_objects) != len(sweeps) or len(removed) != len(sweeps):
@@ -387,6 +389,10 @@ class TemporalCounts:
     @property
     def known(self) -> np.ndarray:
         return (self.hits > 0) | (self.misses > 0)
+
+    def labels(self) -> np.ndarray:
+        """int8 labels of the counts of one sweep: OCCUPIED where hit, FREE where missed."""
+        return np.where(self.hits > 0, OCCUPIED, np.where(self.misses > 0, FREE, UNKNOWN)).astype(np.int8)
 
 
 def _stack_sweeps(sweeps: Sequence[np.ndarray], origins: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -459,10 +465,7 @@ def augmented_visibility(points: np.ndarray, pasted: np.ndarray, pasted_object: 
     :func:`augmented_counts` of the one sweep: its hits are the occupied voxels, its misses the
     free ones.
     """
-    p, q, o = as_points(points, "points"), as_points(pasted, "pasted points"), as_origin(origin)
-    obj = np.ascontiguousarray(pasted_object, dtype=np.int64).reshape(-1)
-    if obj.shape[0] != q.shape[0]:
-        raise ValueError(f"pasted_object has {obj.shape[0]} entries for {q.shape[0]} pasted points")
-    out = augmented_counts([p], [np.zeros(len(p), np.bool_)], [q], [obj], o.astype(np.float64)[None], grid, mode)
-    labels = np.where(out.counts.hits > 0, OCCUPIED, np.where(out.counts.misses > 0, FREE, UNKNOWN)).astype(np.int8)
-    return AugmentedSweep(labels, out.keep_points[0], out.keep_pasted[0])
+    p = as_points(points, "points")
+    out = augmented_counts([p], [np.zeros(len(p), np.bool_)], [pasted], [pasted_object],
+                           as_origin(origin).astype(np.float64)[None], grid, mode)
+    return AugmentedSweep(out.counts.labels(), out.keep_points[0], out.keep_pasted[0])

@@ -344,8 +344,7 @@ def test_alg1_a_culled_ray_leaves_the_voxel_it_stops_at_alone(mode) -> None:
     labels, keep_p, keep_q = alg1_reference(p, q, obj, origin, GRID, mode)
     for out in (raycast.augmented_visibility(p, q, obj, origin, GRID, mode),
                 raycast.augmented_counts([p], [np.zeros(1, bool)], [q], [obj], origin[None], GRID, mode)):
-        got = out.labels if hasattr(out, "labels") else \
-            np.where(out.counts.hits > 0, 1, np.where(out.counts.misses > 0, -1, 0))
+        got = out.labels if hasattr(out, "labels") else out.counts.labels()
         kp = out.keep_points if hasattr(out, "labels") else out.keep_points[0]
         kq = out.keep_pasted if hasattr(out, "labels") else out.keep_pasted[0]
         np.testing.assert_array_equal(got, labels)

@@ -119,6 +119,8 @@ def count_group_rays(origin, dirs, boxes, group_ptr, group_boxes, col_ptr, col_i
                 for m in range(first, last):
                     if col_idx[j] == group_boxes[m]:
                         member = True
+                if member:
+                    break
             if not member:
                 continue
             for b in range(n_beams):

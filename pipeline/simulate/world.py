@@ -76,8 +76,8 @@ SAMPLE_STEP = 0.25  # seconds between collision checks of moving actors
 # what lets a detector tell front from back: a car's hood is lower than its cabin, which is set
 # back; a truck's cab is lower than its cargo box; a trailer's box stands on wheels at the rear and
 # on a low drawbar in front; a rider sits behind the middle of a cycle, whose handlebars stand
-# above the saddle when it is parked. Buses, pedestrians,
-# cones and barriers stay one block (near-symmetric in reality too).
+# above the saddle when it is parked. Buses, pedestrians, cones and barriers stay one block
+# (near-symmetric in reality too).
 Part = tuple[tuple[float, float], tuple[float, float], float]
 _PARTS: dict[str, tuple[Part, ...]] = {
     "vehicle.car": (((0.0, 1.0), (0.0, 0.52), 1.0),  # body, hood and trunk lid

@@ -238,8 +238,6 @@ def _annotate(tables: _Tables, name: str, k: int, sample_token: str, layout: Sce
     """Annotates the actors within range, each by the tight box of its parts; ``boxes`` is what
     was cast and ``owner`` the actor of each (-1 for the static structure)."""
     actor_boxes = layout.actor_boxes(t)
-    if not len(actor_boxes):
-        return
     near = np.flatnonzero(np.hypot(actor_boxes[:, 0] - ego[0], actor_boxes[:, 1] - ego[1]) < ANNOTATION_RANGE)
     if near.size == 0:
         return
