@@ -69,6 +69,18 @@ def test_axis_aligned_rays_equal_octomap_port(origin, axis, delta) -> None:
     assert kernel_ray(origin, point) == _linear(octomap_ray_keys(origin, point, GRID.voxel))
 
 
+PAPER_GRID = Grid(x_min=-50.0, x_max=50.0, y_min=-50.0, y_max=50.0, z_min=-5.0, z_max=3.0, voxel=0.25)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.tuples(_coord(-49.75, 49.75), _coord(-49.75, 49.75), _coord(-4.75, 2.75)),
+       st.tuples(_coord(-130, 130), _coord(-130, 130), _coord(-12, 8)))
+def test_long_rays_at_the_paper_grid_equal_octomap_port(origin, point) -> None:
+    """Rays of hundreds of steps, most of them in the walk's fast phase, leaving the grid or not."""
+    ours = kernel_ray(origin, point, PAPER_GRID)
+    assert ours == _linear(octomap_ray_keys(origin, point, PAPER_GRID.voxel), PAPER_GRID)
+
+
 @PROPERTY
 @given(st.integers(0, 2**32 - 1))
 def test_generic_rays_cross_exactly_the_voxels_of_the_segment(seed) -> None:
@@ -353,3 +365,27 @@ def test_alg1_a_culled_ray_leaves_the_voxel_it_stops_at_alone(mode) -> None:
     if mode == "culling":
         real_voxel = _linear([key_of(p[0], GRID.voxel)])[0]
         assert not keep_q[1] and labels.reshape(-1)[real_voxel] == 0
+
+
+def test_kernel_caches_are_dropped_when_the_inlined_walk_changes(tmp_path) -> None:
+    from wysiwyg.pipeline.traversal import drop_stale_kernel_caches
+
+    source = tmp_path / "walk.py"
+    source.write_text("def walk(): return 1\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+
+    def cache_files() -> list[str]:
+        for name in ("raycast._kernel-10.py311.nbi", "raycast._kernel-10.py311.0.nbc", "other.f-3.py311.nbi"):
+            (cache / name).touch()
+        return sorted(p.name for p in cache.glob("*.nb?"))
+
+    cache_files()
+    assert drop_stale_kernel_caches(source, ("raycast",))  # no record yet: dropped
+    assert sorted(p.name for p in cache.glob("*.nb?")) == ["other.f-3.py311.nbi"]
+    before = cache_files()
+    assert not drop_stale_kernel_caches(source, ("raycast",))  # unchanged source: kept
+    assert sorted(p.name for p in cache.glob("*.nb?")) == before
+    source.write_text("def walk(): return 2\n")
+    assert drop_stale_kernel_caches(source, ("raycast",))
+    assert sorted(p.name for p in cache.glob("*.nb?")) == ["other.f-3.py311.nbi"]
