@@ -25,7 +25,7 @@ import numba
 import numpy as np
 import torch
 from common import machine, table
-from wysiwyg.model.augment import online_pays
+from wysiwyg.model.augment import online_pays, pasted_footprint
 from wysiwyg.model.dataset import StoreDataset
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import load_config
@@ -76,9 +76,11 @@ def main() -> None:
                            and np.array_equal(items[name].visibility, items["full"].visibility))
                 for name in ("auto", "online")}
         exact &= all(same.values())
-        took = "online" if online_pays(items["full"].boxes[len(items["full"].boxes) - objects:, :7], cfg.grid) \
-            else "full"
-        per_sample.append({"sample": i, "objects": objects, "path": took, "none_ms": t_none,
+        pasted_boxes = items["full"].boxes[len(items["full"].boxes) - objects:, :7]
+        took = "online" if online_pays(pasted_boxes, cfg.grid) else "full"
+        span, nearest = pasted_footprint(pasted_boxes)
+        per_sample.append({"sample": i, "objects": objects, "path": took, "span": span, "nearest": nearest,
+                           "none_ms": t_none,
                            "drilling_ms": times["auto"], "full_ms": times["full"], "online_ms": times["online"],
                            "raycast_ms": t_ray, "exact": same})
     mean = {key: float(np.mean([s[key] for s in per_sample])) for key in

@@ -20,12 +20,26 @@ from wysiwyg.pipeline.sweeps import DT, NETWORK_COLUMNS, SAMPLE_COLUMNS, SampleS
 
 # Both paths are exact. The online pass re-traces the rays in the pasted objects' angular
 # footprint, so its cost follows that footprint, not the object count: measured on the paper grid
-# (bench/loader_bench.py, 20 samples of 1 to 6 objects), it is 0.3x-0.8x of the full recompute
-# while the objects' summed azimuth span stays under 2 rad and none comes within 5.5 m of the
-# sensor, and 1.1x-3.9x beyond. At the tiny grid the full recompute is cheaper whatever the count.
-ONLINE_MAX_SPAN = 2.0  # rad, the pasted boxes' azimuth spans summed, seen from the keyframe sensor
-ONLINE_MIN_DISTANCE = 5.5  # m, the nearest pasted box corner from the keyframe sensor (BEV)
+# (bench/loader_bench.py --samples 120, 0 to 6 objects), it is 0.2x-1.0x of the full recompute
+# while the objects' summed azimuth span stays under 2.5 rad, and 1.2x-1.6x beyond; a box within
+# 2 m of the sensor puts every direction in its window. At the tiny grid the full recompute is
+# cheaper whatever the count.
+ONLINE_MAX_SPAN = 2.5  # rad, the pasted boxes' azimuth spans summed, seen from the keyframe sensor
+ONLINE_MIN_DISTANCE = 2.0  # m, the nearest pasted box corner from the keyframe sensor (BEV)
 ONLINE_MIN_VOXELS = 2_000_000
+
+
+def pasted_footprint(boxes: np.ndarray) -> tuple[float, float]:
+    """What the online pass's cost follows, for boxes (K, >=7) seen from the keyframe sensor: their
+    azimuth spans summed (rad) and the nearest corner's distance (m, BEV; inf with no boxes)."""
+    corners = bev_corners(np.asarray(boxes)[:, :7].reshape(-1, 7)) if len(boxes) else np.zeros((0, 4, 2))
+    nearest = float(np.hypot(corners[..., 0], corners[..., 1]).min()) if len(corners) else float("inf")
+    span = 0.0
+    for c in corners:
+        azimuth = np.sort(np.arctan2(c[:, 1], c[:, 0]))
+        gaps = np.diff(np.concatenate([azimuth, azimuth[:1] + 2 * np.pi]))
+        span += 2 * np.pi - gaps.max()  # the smallest arc holding the four corners
+    return span, nearest
 
 
 def online_pays(boxes: np.ndarray, grid: Grid) -> bool:
@@ -33,15 +47,8 @@ def online_pays(boxes: np.ndarray, grid: Grid) -> bool:
     boxes (K, >=7) on this grid."""
     if np.prod(grid.shape) < ONLINE_MIN_VOXELS:
         return False
-    corners = bev_corners(boxes) if len(boxes) else np.zeros((0, 4, 2))
-    if len(corners) and np.hypot(corners[..., 0], corners[..., 1]).min() < ONLINE_MIN_DISTANCE:
-        return False
-    span = 0.0
-    for c in corners:
-        azimuth = np.sort(np.arctan2(c[:, 1], c[:, 0]))
-        gaps = np.diff(np.concatenate([azimuth, azimuth[:1] + 2 * np.pi]))
-        span += 2 * np.pi - gaps.max()  # the smallest arc holding the four corners
-    return span <= ONLINE_MAX_SPAN
+    span, nearest = pasted_footprint(boxes)
+    return nearest >= ONLINE_MIN_DISTANCE and span <= ONLINE_MAX_SPAN
 
 
 @dataclass(frozen=True)
@@ -161,9 +168,11 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
                                        mode, scratch.full)
     counts, keep_p, keep_q = out.counts, out.keep_points, out.keep_pasted
     keyframe = counts.labels() if len(scene.sample) == 1 else None  # one sweep: the keyframe's volume
-    kept = SampleSweeps([pts[kp] for pts, kp in zip(scene.sample.points, keep_p, strict=True)],
+    # np.compress: a sixth of boolean indexing's time on (N, 5) rows
+    kept = SampleSweeps([np.compress(kp, pts, axis=0) for pts, kp in zip(scene.sample.points, keep_p, strict=True)],
                         scene.sample.origins, scene.sample.dts, scene.sample.dropped)
-    kept_pasted = np.concatenate([scene.pasted] + [q[kq] for q, kq in zip(pasted, keep_q, strict=True)])
+    kept_pasted = np.concatenate([scene.pasted] + [np.compress(kq, q, axis=0) for q, kq in zip(pasted, keep_q,
+                                                                                              strict=True)])
     new_boxes = np.concatenate([scene.boxes, np.nan_to_num(np.concatenate([db.box(chosen), db.velocity(chosen)], 1))])
     new_labels = np.concatenate([scene.labels, db.label[chosen]])
     new_weights = np.concatenate([scene.weights, np.full(len(chosen), weight)])

@@ -174,9 +174,13 @@ class StoreDataset(Dataset):
         scene = self.scene(i)
         single = self.n_sweeps == 0
         n_pasted = 0
+        chosen = None
         if self.db is not None:
             chosen = sample_objects(self.db, scene.boxes, scene.labels, self.cfg.augment, rng)
             n_pasted = len(chosen)
+            if not n_pasted and self.path == "auto":
+                chosen = None  # nothing to paste: the stored volume is Alg. 1's (benchmarks force a path to check it)
+        if chosen is not None:
             cached = None if self.exact else lambda: self._own_counts(i, single)
             pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode, cached, self._paste_scratch(),
                            self.cfg.augment.pasted_weight, self.path)

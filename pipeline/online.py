@@ -50,9 +50,32 @@ _CULLING, _DRILLING = int(Mode.CULLING), int(Mode.DRILLING)
 
 
 @ngjit
+def atan2_approx(y, x):
+    """atan2 within 2e-5 rad (a polynomial on the octant), at half of libm's cost. The bins of
+    voxels and discs are marked from exact angles with a bin's margin on each side (0.5 degree,
+    over 400 times this error), so a ray binned by it still falls in every marked range that its
+    true direction does."""
+    ax, ay = abs(x), abs(y)
+    big, small = max(ax, ay), min(ax, ay)
+    if big == 0.0:
+        return 0.0
+    a = small / big
+    s = a * a
+    # Abramowitz & Stegun 4.4.49 on [0, 1], |error| <= 1e-5
+    r = a * (0.9998660 + s * (-0.3302995 + s * (0.1801410 + s * (-0.0851330 + s * 0.0208351))))
+    if ay > ax:
+        r = 0.5 * math.pi - r
+    if x < 0.0:
+        r = math.pi - r
+    if y < 0.0:
+        r = -r
+    return r
+
+
+@ngjit
 def _bin_of(dx, dy, dz):
-    az = math.atan2(dy, dx) + math.pi
-    el = math.atan2(dz, math.sqrt(dx * dx + dy * dy)) + math.pi / 2
+    az = atan2_approx(dy, dx) + math.pi
+    el = atan2_approx(dz, math.sqrt(dx * dx + dy * dy)) + math.pi / 2
     a = min(int(az / BIN), N_AZ - 1)
     e = min(int(el / BIN), N_EL - 1)
     return e * N_AZ + a
@@ -71,9 +94,13 @@ def _ray_bins(points, origin):
     return bins
 
 
+_ALL = (0, N_EL - 1, 0, N_AZ - 1)  # a range of every bin
+
+
 @ngjit
-def _mark_voxel_bins(v, origin, res, lo, dims, bin_mark, mark):
-    """Marks the direction bins a voxel's box can be seen in from the origin (conservatively)."""
+def _voxel_bins(v, origin, res, lo, dims):
+    """The direction bins (e0, e1, a0, a1; a may run past N_AZ and wraps) a voxel's box can be
+    seen in from the origin (conservatively)."""
     nx, ny = dims[0], dims[1]
     gx = v % nx
     gy = (v // nx) % ny
@@ -84,9 +111,7 @@ def _mark_voxel_bins(v, origin, res, lo, dims, bin_mark, mark):
     x1, y1, z1 = x0 + res, y0 + res, z0 + res
     pad = 1e-6
     if x0 - pad <= 0.0 <= x1 + pad and y0 - pad <= 0.0 <= y1 + pad and z0 - pad <= 0.0 <= z1 + pad:
-        # the origin's own voxel (or one it touches): every ray starts there
-        bin_mark[:] = mark
-        return
+        return _ALL  # the origin's own voxel (or one it touches): every ray starts there
     if x0 - pad <= 0.0 <= x1 + pad and y0 - pad <= 0.0 <= y1 + pad:
         a_lo, a_hi = 0, N_AZ - 1  # above or below the origin: every azimuth
         d_min = 0.0
@@ -112,18 +137,15 @@ def _mark_voxel_bins(v, origin, res, lo, dims, bin_mark, mark):
     e1 = min(N_EL - 1, int(math.floor((e_hi + math.pi / 2) / BIN)) + 1)
     if a_hi - a_lo >= N_AZ:
         a_lo, a_hi = 0, N_AZ - 1
-    for e in range(e0, e1 + 1):
-        for a in range(a_lo, a_hi + 1):
-            bin_mark[e * N_AZ + (a % N_AZ)] = mark
+    return e0, e1, a_lo, a_hi
 
 
 @ngjit
-def _mark_ray_disc(dx, dy, dz, d_min, half_diag, bin_mark, mark):
-    """Marks the bins within 2 asin(h / d_min) of a ray's direction: every voxel beyond distance
-    d_min that the ray crosses lies inside (h: a voxel's half diagonal)."""
+def _ray_disc_bins(dx, dy, dz, d_min, half_diag):
+    """The bins within 2 asin(h / d_min) of a ray's direction: every voxel beyond distance d_min
+    that the ray crosses lies inside (h: a voxel's half diagonal). As :func:`_voxel_bins`."""
     if d_min <= 2.0 * half_diag:
-        bin_mark[:] = mark
-        return
+        return _ALL
     r = 2.0 * math.asin(half_diag / d_min) + 1.5 * BIN
     el = math.atan2(dz, math.sqrt(dx * dx + dy * dy))
     az = math.atan2(dy, dx)
@@ -138,9 +160,69 @@ def _mark_ray_disc(dx, dy, dz, d_min, half_diag, bin_mark, mark):
         a1 = int(math.floor((az + daz + math.pi) / BIN)) + 1
         if a1 - a0 >= N_AZ:
             a0, a1 = 0, N_AZ - 1
+    return e0, e1, a0, a1
+
+
+@ngjit
+def _fill_bins(bins, bin_mark, mark):
+    e0, e1, a0, a1 = bins
+    if e0 == 0 and e1 == N_EL - 1 and a1 - a0 >= N_AZ - 1:
+        bin_mark[:] = mark
+        return
     for e in range(e0, e1 + 1):
         for a in range(a0, a1 + 1):
             bin_mark[e * N_AZ + (a % N_AZ)] = mark
+
+
+_COVER_W = N_AZ + 1  # a row of the cover's difference array
+
+
+@ngjit
+def _cover_range(cover, rows, e0, e1, a0, a1):
+    cover[e0 * _COVER_W + a0] += 1
+    cover[e0 * _COVER_W + a1 + 1] -= 1
+    cover[(e1 + 1) * _COVER_W + a0] -= 1
+    cover[(e1 + 1) * _COVER_W + a1 + 1] += 1
+    rows[0] = min(rows[0], e0)
+    rows[1] = max(rows[1], e1 + 1)
+
+
+@ngjit
+def _cover_bins(bins, cover, rows):
+    """Adds a range of bins to the cover: a 2D difference array (O(1) a range, however large; the
+    ranges of nearby rays and voxels overlap heavily), resolved once by :func:`_resolve_cover`;
+    rows (2,) keeps the rows used."""
+    e0, e1, a0, a1 = bins
+    if a1 - a0 >= N_AZ - 1:
+        _cover_range(cover, rows, e0, e1, 0, N_AZ - 1)
+        return
+    width = a1 - a0
+    a0 %= N_AZ
+    a1 = a0 + width
+    if a1 >= N_AZ:  # wraps: two ranges
+        _cover_range(cover, rows, e0, e1, 0, a1 - N_AZ)
+        a1 = N_AZ - 1
+    _cover_range(cover, rows, e0, e1, a0, a1)
+
+
+@ngjit
+def _resolve_cover(cover, rows, bin_mark, mark):
+    """Marks every bin the cover's ranges hold, and clears the cover."""
+    if rows[0] > rows[1]:
+        return
+    for a in range(_COVER_W):  # prefix sums down the rows, then along each row
+        run = 0
+        for e in range(rows[0], rows[1] + 1):
+            run += cover[e * _COVER_W + a]
+            cover[e * _COVER_W + a] = run
+    for e in range(rows[0], rows[1] + 1):
+        run = 0
+        for a in range(_COVER_W):
+            run += cover[e * _COVER_W + a]
+            cover[e * _COVER_W + a] = 0
+            if run > 0 and a < N_AZ and e < N_EL:
+                bin_mark[e * N_AZ + a] = mark
+    rows[0], rows[1] = N_EL + 1, -1
 
 
 # per-voxel flags of a sweep's pass: flags_old for the original labels, flags_new for Alg. 1's
@@ -168,7 +250,11 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     in_u = scratch.in_u
     bin_mark = scratch.bin_mark
     prefix = scratch.prefix  # == stamp: marked free by a W ray before any pasted voxel (old and new alike)
+    stats = scratch.stats
+    cover = scratch.cover  # the bins whose rays outside W step 3 traces, as ranges
+    cover_rows = scratch.cover_rows
     n_p, n_q = points.shape[0], pasted.shape[0]
+    stats[0] += n_p
     end_p = np.empty(n_p, np.int64)
     end_q = np.empty(n_q, np.int64)
     # endpoint tables (cleared through the touched list at the end)
@@ -195,7 +281,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     # the window: rays in the bins of the pasted voxels, and the removed points' rays
     bins = _ray_bins(points, origin)
     for j in range(n_touched):
-        _mark_voxel_bins(touched[j], origin, res, lo, dims, bin_mark, 1)
+        _fill_bins(_voxel_bins(touched[j], origin, res, lo, dims), bin_mark, 1)
     in_w = np.empty(n_p, np.bool_)
     for i in range(n_p):
         in_w[i] = removed[i] or bin_mark[bins[i]] == 1
@@ -206,6 +292,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             continue
         m = trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
                    res, inv_res, lo, dims, buf)
+        stats[1] += 1
+        stats[2] += m
         alive = not removed[i]
         stop_at = -1
         for j in range(m):
@@ -244,7 +332,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             dx = np.float64(points[i, 0]) - np.float64(origin[0])
             dy = np.float64(points[i, 1]) - np.float64(origin[1])
             dz = np.float64(points[i, 2]) - np.float64(origin[2])
-            _mark_ray_disc(dx, dy, dz, math.sqrt(cx * cx + cy * cy + cz * cz) - 2 * h, h, bin_mark, 2)
+            _cover_bins(_ray_disc_bins(dx, dy, dz, math.sqrt(cx * cx + cy * cy + cz * cz) - 2 * h, h), cover,
+                        cover_rows)
         stopped[i] = not alive and not removed[i]
         if alive and v != NO_VOXEL:
             ends_new[v] += 1
@@ -257,6 +346,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         k = np.int16(pasted_object[i] + 1)
         m = trace(origin[0], origin[1], origin[2], pasted[i, 0], pasted[i, 1], pasted[i, 2],
                    res, inv_res, lo, dims, buf)
+        stats[3] += 1
+        stats[4] += m
         alive = True
         for j in range(m):
             v = buf[j]
@@ -296,14 +387,17 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         if undecided_new and (flags_new[v] & _LOST_REMAINDER) and not undecided_old:
             need = True  # covered by its ray's disc
         elif undecided_old or undecided_new:
-            _mark_voxel_bins(v, origin, res, lo, dims, bin_mark, 2)
+            _cover_bins(_voxel_bins(v, origin, res, lo, dims), cover, cover_rows)
             need = True
+    _resolve_cover(cover, cover_rows, bin_mark, 2)
     if need:  # (the order of these rays does not matter: they only add a flag)
         for i in range(n_p):
             if in_w[i] or bin_mark[bins[i]] != 2:
                 continue
             m = trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
                        res, inv_res, lo, dims, buf)
+            stats[5] += 1
+            stats[6] += m
             for j in range(m):
                 v = buf[j]
                 if in_u[v]:
@@ -367,7 +461,9 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
 
 
 _Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_new flags_old flags_new in_u touched label bin_mark "
-                                  "prefix")
+                                  "prefix stats cover cover_rows")
+# what the passes made of a scratch traced, summed over its calls (benchmarks read it)
+STATS = ("rays", "window rays", "window steps", "pasted rays", "pasted steps", "outside rays", "outside steps")
 
 
 class OnlineScratch:
@@ -383,7 +479,9 @@ class OnlineScratch:
         self.arrays = _Scratch(np.zeros(n, np.int16), np.zeros(n, np.bool_), np.zeros(n, np.uint16),
                                np.zeros(n, np.uint16), np.zeros(n, np.uint8), np.zeros(n, np.uint8),
                                np.zeros(n, np.bool_), np.zeros(n, np.int32), np.zeros(n, np.int8),
-                               np.zeros(N_EL * N_AZ, np.uint8), np.zeros(n, np.uint16))
+                               np.zeros(N_EL * N_AZ, np.uint8), np.zeros(n, np.uint16),
+                               np.zeros(len(STATS), np.int64), np.zeros((N_EL + 1) * _COVER_W, np.int32),
+                               np.array([N_EL + 1, -1], np.int64))
         self.stamp = 0
 
     def next_stamp(self) -> int:

@@ -334,7 +334,7 @@ def augmented_counts(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray]
     q_list = [as_points(q, f"pasted points of sweep {i}") for i, q in enumerate(pasted)]
     q_off = np.zeros(len(q_list) + 1, dtype=np.int64)
     q_off[1:] = np.cumsum([len(q) for q in q_list])
-    q = np.concatenate(q_list) if q_off[-1] else np.zeros((0, 3), np.float32)
+    q = np.concatenate([q[:, :3] for q in q_list]) if q_off[-1] else np.zeros((0, 3), np.float32)
     obj = np.concatenate([np.asarray(o, np.int64).reshape(-1) for o in pasted_objects])
     if obj.shape[0] != q.shape[0]:
         raise ValueError(f"pasted_objects have {obj.shape[0]} entries for {q.shape[0]} pasted points")
@@ -406,7 +406,9 @@ def _stack_sweeps(sweeps: Sequence[np.ndarray], origins: np.ndarray) -> tuple[np
     pts = [as_points(s, f"sweep {i}") for i, s in enumerate(sweeps)]
     offsets = np.zeros(len(pts) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(p) for p in pts])
-    stacked = np.concatenate(pts) if offsets[-1] else np.zeros((0, 3), np.float32)
+    stacked = np.empty((offsets[-1], 3), np.float32)
+    for p, a, b in zip(pts, offsets[:-1], offsets[1:], strict=True):
+        stacked[a:b] = p[:, :3]
     return stacked, offsets, np.ascontiguousarray(orig.astype(np.float32))
 
 

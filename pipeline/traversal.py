@@ -310,15 +310,28 @@ def ray_buffer(dims):
     return np.empty(dims[0] + dims[1] + dims[2] + 3, dtype=np.int64)
 
 
+@ngjit
+def _count_non_finite(points):
+    bad = 0
+    for i in range(points.shape[0]):
+        if not (math.isfinite(points[i, 0]) and math.isfinite(points[i, 1]) and math.isfinite(points[i, 2])):
+            bad += 1
+    return bad
+
+
 def as_points(points: np.ndarray, what: str) -> np.ndarray:
+    """Points (N, >=3) as the kernels read them: float32, C-contiguous, x y z finite. The kernels
+    read only the first three columns, so an array that is already float32 and C-contiguous is
+    passed on as it is (no copy: sweeps are read as float32 (N, 5))."""
     arr = np.asarray(points)
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise ValueError(f"{what} must be an (N, >=3) array, got shape {arr.shape}")
-    xyz = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
-    bad = ~np.isfinite(xyz).all(axis=1)
-    if bad.any():
-        raise ValueError(f"{what} holds {int(bad.sum())} non-finite points; drop them before casting")
-    return xyz
+    if arr.dtype != np.float32 or not arr.flags.c_contiguous:
+        arr = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
+    bad = int(_count_non_finite(arr))
+    if bad:
+        raise ValueError(f"{what} holds {bad} non-finite points; drop them before casting")
+    return arr
 
 
 def as_origin(origin: np.ndarray) -> np.ndarray:

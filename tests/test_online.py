@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import Grid, load_config
 from wysiwyg.pipeline.objects import points_in_box
-from wysiwyg.pipeline.online import OnlineScratch, online_pass
+from wysiwyg.pipeline.online import BIN, OnlineScratch, atan2_approx, online_pass
 from wysiwyg.pipeline.simulate import lidar
 from wysiwyg.pipeline.sweeps import drop_near_sensor, load_sweep, moved_copies
 
@@ -120,6 +122,29 @@ def test_loader_online_equals_exact_on_the_synthetic_store(tiny_train_store) -> 
         assert compared == 3, f"{mode}: only {compared} samples had objects pasted"
 
 
+def test_an_item_with_nothing_to_paste_is_the_stored_scene_and_equals_alg1(tiny_train_store) -> None:
+    """When the sampler finds nothing to paste, the loader serves the stored volume: the full recompute
+    with nothing pasted gives the same item."""
+    import dataclasses
+
+    from wysiwyg.model.dataset import StoreDataset
+
+    cfg = load_config("tiny")
+    cfg = dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, max_per_class=0, flip_x=False,
+                                                               flip_y=False))
+    shortcut = StoreDataset(tiny_train_store, cfg, train=True, augment_mode="drilling")
+    full = StoreDataset(tiny_train_store, cfg, train=True, augment_mode="drilling")
+    full.path = "full"
+    plain = StoreDataset(tiny_train_store, cfg, train=True, augment_mode="none")
+    for k in range(3):
+        a, b, c = shortcut[k], full[k], plain[k]
+        assert a.pasted == 0
+        for x in (b, c):
+            np.testing.assert_array_equal(a.points, x.points)
+            np.testing.assert_array_equal(a.visibility, x.visibility)
+            np.testing.assert_array_equal(a.boxes, x.boxes)
+
+
 # trucks, a bus and a trailer on the ground (1.84 m below the sensor): two a few metres away, in
 # front of the real structure, two far out, behind it
 REAL_BOXES = np.array([[6.0, 3.0, -0.48, 2.46, 6.74, 2.73, 0.3], [-5.0, -7.0, -0.1, 2.94, 11.19, 3.47, 1.2],
@@ -171,7 +196,21 @@ def test_the_cost_model_takes_the_online_pass_for_narrow_far_objects() -> None:
     truck = [0.0, 0.0, -0.5, 2.5, 6.7, 2.7, 0.0]
     far = np.array([[30.0, 5.0, *truck[2:]], [-25.0, -20.0, *truck[2:]]])
     assert online_pays(far, paper) and not online_pays(far, tiny)  # the tiny grid: the full recompute
-    assert not online_pays(np.array([[4.0, 0.0, *truck[2:]]]), paper)  # within 5.5 m of the sensor
+    assert not online_pays(np.array([[4.0, 0.0, *truck[2:]]]), paper)  # 1.4 m from the sensor
     ring = np.array([[12.0 * np.cos(a), 12.0 * np.sin(a), *truck[2:6], a + np.pi / 2] for a in np.linspace(0, 6, 8)])
     assert not online_pays(ring, paper)  # eight trucks around the sensor: 3.9 rad of azimuth
     assert online_pays(np.zeros((0, 7)), paper)
+
+
+_component = st.one_of(st.floats(-1e3, 1e3, allow_nan=False), st.sampled_from([0.0, -0.0, 1e-30, -1e-30, 1.0, -1.0]))
+
+
+@settings(max_examples=2000, deadline=None)
+@given(_component, _component)
+def test_ray_bins_use_an_atan2_far_inside_the_bins_margin(y, x) -> None:
+    """The rays' bins come from an approximate atan2; the marked ranges have a bin's margin.
+    (A vertical ray, x = y = 0, has no azimuth: the voxels above and below the origin mark all.)"""
+    assume(x != 0.0 or y != 0.0)
+    err = abs(atan2_approx(y, x) - math.atan2(y, x))
+    err = min(err, abs(err - 2 * math.pi))  # -pi and pi are the same direction
+    assert err <= 2e-5 < BIN / 400
