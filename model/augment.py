@@ -108,7 +108,7 @@ def split_pasted(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, mode: str
     """Per sweep: the scene points naive mode drops (inside a pasted box, as SECOND), the pasted
     points (each to the sweep nearest its dt, keeping its dt) and their object numbers."""
     dts = scene.sample.dts
-    q_points = [db.object_points(int(k)) for k in chosen]
+    q_points = db.points_of(chosen)
     q_all = np.concatenate(q_points) if q_points else np.zeros((0, 5), np.float32)
     q_obj = np.concatenate([np.full(len(p), j) for j, p in enumerate(q_points)]) if q_points else np.zeros(0, int)
     q_sweep = np.abs(q_all[:, DT][:, None] - dts[None, :]).argmin(axis=1) if len(q_all) else np.zeros(0, int)

@@ -304,6 +304,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             if alive:
                 prefix[v] = np.uint16(stamp)  # the same mark before and after: no need to look at v for this ray
                 continue
+            if prefix[v] == stamp and not in_u[v]:
+                continue  # another ray marks it free before any pasted voxel, before and after alike
             if not in_u[v]:
                 in_u[v] = True
                 touched[n_touched] = v
@@ -355,12 +357,15 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             if b != 0 and b != k:
                 alive = False
                 break
-            if holds_p[v] and b == 0:
+            real = holds_p[v] and b == 0
+            if real:
                 if mode == _CULLING:
                     alive = False
                     break
                 if mode == _DRILLING:
                     flags_new[v] |= _DRILLED
+            elif prefix[v] == stamp and not in_u[v]:
+                continue  # free before and after through a ray of W, and no endpoint changes here
             if not in_u[v]:
                 in_u[v] = True
                 touched[n_touched] = v
@@ -372,6 +377,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         keep_q[i] = alive
     # 3. voxels the traced rays leave undecided: rays outside W may still mark them free
     n_u = n_touched
+    stats[7] += n_u
     need = False
     for j in range(n_u):
         v = touched[j]
@@ -388,6 +394,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             need = True  # covered by its ray's disc
         elif undecided_old or undecided_new:
             _cover_bins(_voxel_bins(v, origin, res, lo, dims), cover, cover_rows)
+            stats[8] += 1
             need = True
     _resolve_cover(cover, cover_rows, bin_mark, 2)
     if need:  # (the order of these rays does not matter: they only add a flag)
@@ -463,7 +470,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
 _Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_new flags_old flags_new in_u touched label bin_mark "
                                   "prefix stats cover cover_rows")
 # what the passes made of a scratch traced, summed over its calls (benchmarks read it)
-STATS = ("rays", "window rays", "window steps", "pasted rays", "pasted steps", "outside rays", "outside steps")
+STATS = ("rays", "window rays", "window steps", "pasted rays", "pasted steps", "outside rays", "outside steps",
+         "changed voxels", "undecided voxels")
 
 
 class OnlineScratch:
