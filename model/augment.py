@@ -15,7 +15,8 @@ from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Augment, AugmentConfig, Grid
 from wysiwyg.pipeline.objects import ObjectDatabase, points_in_box
-from wysiwyg.pipeline.online import OnlineScratch, online_pass
+from wysiwyg.pipeline.online import OnlineScratch, online_codes
+from wysiwyg.pipeline.store import decode_counts, encode_counts
 from wysiwyg.pipeline.sweeps import DT, NETWORK_COLUMNS, SAMPLE_COLUMNS, SampleSweeps
 
 # Both paths are exact. The online pass re-traces the rays in the pasted objects' angular
@@ -73,10 +74,14 @@ class Pasted:
     """The result of pasting: the scene's sweeps and the kept pasted points, and the volume."""
 
     scene: Scene
-    counts: raycast.TemporalCounts  # over all sweeps, after Alg. 1
+    codes: np.ndarray  # uint8 (Z, Y, X): the counts over all sweeps after Alg. 1, as the store codes them
     instantaneous: np.ndarray | None  # int8, the keyframe sweep after Alg. 1 (full recompute, or one sweep)
     keep_points: list[np.ndarray]  # per sweep: which original points survive
     keep_pasted: list[np.ndarray]  # per sweep: which pasted points survive
+
+    @property
+    def counts(self) -> raycast.TemporalCounts:
+        return decode_counts(self.codes)
 
 
 def sample_objects(db: ObjectDatabase, boxes: np.ndarray, labels: np.ndarray, cfg: AugmentConfig,
@@ -145,11 +150,12 @@ class PasteScratch:
 
 
 def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode: str,
-          cached: Callable[[], raycast.TemporalCounts] | None = None, scratch: PasteScratch | None = None,
+          cached: Callable[[], np.ndarray] | None = None, scratch: PasteScratch | None = None,
           weight: float = 1.0, path: str = "auto") -> Pasted:
     """Pastes the chosen objects into every sweep and applies Alg. 1 to every sweep, each cast
-    from its own origin: with ``cached`` (which reads the scene's own counts, unclamped; called
-    only when the online pass is taken) and when
+    from its own origin: with ``cached`` (which reads the scene's own counts, unclamped, as the
+    store codes them, into an array the pass may overwrite; called only when the online pass is
+    taken) and when
     :func:`online_pays` for the chosen boxes, by the online pass; otherwise by the full
     recompute, one pass over all sweeps. The two agree exactly; both work in the caller's
     ``scratch``. The pasted boxes get the loss ``weight``. ``path`` "full" or "online" forces one
@@ -161,13 +167,14 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
                                                           and online_pays(db.box(chosen).reshape(-1, 7), grid)))
     scratch = scratch if scratch is not None and scratch.grid == grid else PasteScratch(grid)
     if online:
-        out = online_pass(cached(), scene.sample.points, removed, pasted, objects, scene.sample.origins, grid, mode,
-                          scratch.online)
+        codes = np.ascontiguousarray(cached(), np.uint8).reshape(grid.shape)
+        keep_p, keep_q = online_codes(codes, scene.sample.points, removed, pasted, objects, scene.sample.origins,
+                                      grid, mode, scratch.online)
     else:
         out = raycast.augmented_counts(scene.sample.points, removed, pasted, objects, scene.sample.origins, grid,
                                        mode, scratch.full)
-    counts, keep_p, keep_q = out.counts, out.keep_points, out.keep_pasted
-    keyframe = counts.labels() if len(scene.sample) == 1 else None  # one sweep: the keyframe's volume
+        codes, keep_p, keep_q = encode_counts(out.counts), out.keep_points, out.keep_pasted
+    keyframe = decode_counts(codes).labels() if len(scene.sample) == 1 else None  # one sweep: the keyframe's volume
     # np.compress: a sixth of boolean indexing's time on (N, 5) rows
     kept = SampleSweeps([np.compress(kp, pts, axis=0) for pts, kp in zip(scene.sample.points, keep_p, strict=True)],
                         scene.sample.origins, scene.sample.dts, scene.sample.dropped)
@@ -176,7 +183,7 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
     new_boxes = np.concatenate([scene.boxes, np.nan_to_num(np.concatenate([db.box(chosen), db.velocity(chosen)], 1))])
     new_labels = np.concatenate([scene.labels, db.label[chosen]])
     new_weights = np.concatenate([scene.weights, np.full(len(chosen), weight)])
-    return Pasted(Scene(kept, new_boxes, new_labels, new_weights, kept_pasted), counts, keyframe, keep_p, keep_q)
+    return Pasted(Scene(kept, new_boxes, new_labels, new_weights, kept_pasted), codes, keyframe, keep_p, keep_q)
 
 
 def flip(points: np.ndarray, boxes: np.ndarray, volume: np.ndarray, axis: str) -> tuple[np.ndarray, np.ndarray,

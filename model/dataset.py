@@ -144,12 +144,13 @@ class StoreDataset(Dataset):
             self._scratch, self._scratch_pid = PasteScratch(self.cfg.grid), os.getpid()
         return self._scratch
 
-    def _own_counts(self, i: int, single: bool) -> TemporalCounts:
-        """The stored counts of sample i's own scene (the keyframe's labels when single-frame)."""
+    def _own_codes(self, i: int, single: bool) -> np.ndarray:
+        """The stored counts of sample i's own scene as the store codes them (the keyframe's labels
+        when single-frame)."""
         if single:
             inst = self.store.instantaneous(i)
-            return TemporalCounts((inst == 1).astype(np.uint8), (inst == -1).astype(np.uint8))
-        return self.store.counts(i)
+            return encode_counts(TemporalCounts((inst == 1).astype(np.uint8), (inst == -1).astype(np.uint8)))
+        return self.store.codes(i)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -181,14 +182,14 @@ class StoreDataset(Dataset):
             if not n_pasted and self.path == "auto":
                 chosen = None  # nothing to paste: the stored volume is Alg. 1's (benchmarks force a path to check it)
         if chosen is not None:
-            cached = None if self.exact else lambda: self._own_counts(i, single)
+            cached = None if self.exact else lambda: self._own_codes(i, single)
             pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode, cached, self._paste_scratch(),
                            self.cfg.augment.pasted_weight, self.path)
             scene = pasted.scene
             if single:
                 volume = pasted.instantaneous.astype(np.float32)
             else:
-                volume = lookup(probability_table(self.store.spec.logodds), encode_counts(pasted.counts))
+                volume = lookup(probability_table(self.store.spec.logodds), pasted.codes)
         elif single:
             volume = self.store.instantaneous(i).astype(np.float32)
         else:

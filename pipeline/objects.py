@@ -29,9 +29,9 @@ from pathlib import Path
 import numba as nb
 import numpy as np
 import zarr
-from zarr.core.sync import sync
 from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex
 from wysiwyg.pipeline.sweeps import SampleSweeps
+from zarr.core.sync import sync
 
 MOVING_SPEED = 0.5  # m/s: above it an object is cropped per sweep
 COUNTS_ARRAY = "object_points"

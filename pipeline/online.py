@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from wysiwyg.pipeline.config import Grid
 from wysiwyg.pipeline.raycast import TemporalCounts
+from wysiwyg.pipeline.store import COUNT_BITS, HIT_STEP, MISS_STEP, decode_counts, encode_counts
 from wysiwyg.pipeline.traversal import (
     NO_VOXEL,
     Mode,
@@ -235,9 +236,11 @@ _SEEN_EVERY_SWEEP = 32  # observed in every sweep without an endpoint here: free
 
 
 @ngjit
-def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, mode, hits, misses, seen, n_sweeps,
+def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, mode, codes, hit_step, miss_step, seen,
+                n_sweeps,
                 stamp, keep_p, keep_q, scratch, buf):
-    """One sweep: updates hits / misses in place from the original to the augmented labels."""
+    """One sweep: updates the codes (a hit adds hit_step, a miss miss_step) in place from the original
+    to the augmented labels."""
     inv_res = 1.0 / res
     blocker_q = scratch.blocker_q
     holds_p = scratch.holds_p
@@ -427,13 +430,13 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         else:
             new = 0
         if old == 1:
-            hits[v] -= 1
+            codes[v] -= hit_step
         elif old == -1:
-            misses[v] -= 1
+            codes[v] -= miss_step
         if new == 1:
-            hits[v] += 1
+            codes[v] += hit_step
         elif new == -1:
-            misses[v] += 1
+            codes[v] += miss_step
         scratch.label[v] = new
     for i in range(n_p):
         v = end_p[i]
@@ -500,6 +503,14 @@ class OnlineScratch:
         return self.stamp
 
 
+@ngjit
+def _observed_sweeps(codes, bits, seen):
+    """hits + misses of every voxel from its code ((hits << bits) | misses)."""
+    mask = (1 << bits) - 1
+    for v in range(codes.size):
+        seen[v] = (codes[v] >> bits) + (codes[v] & mask)
+
+
 @dataclass(frozen=True)
 class OnlineResult:
     counts: TemporalCounts  # the augmented sample's counts over every sweep
@@ -517,16 +528,30 @@ def online_pass(cached: TemporalCounts, sweeps: list[np.ndarray], removed: list[
     sweep, origins (S, 3); all in the grid's frame. Equal to a full recompute. ``scratch``: the
     caller's working arrays for this grid (a new set when None, which costs a full-grid zeroing).
     """
-    code = Mode.parse(mode)
+    codes = encode_counts(cached)
+    keep_p, keep_q = online_codes(codes, sweeps, removed, pasted, pasted_object, origins, grid, mode, scratch)
+    return OnlineResult(decode_counts(codes), keep_p, keep_q)
+
+
+def online_codes(codes: np.ndarray, sweeps: list[np.ndarray], removed: list[np.ndarray],
+                 pasted: list[np.ndarray], pasted_object: list[np.ndarray], origins: np.ndarray, grid: Grid,
+                 mode: str = "drilling", scratch: OnlineScratch | None = None) -> tuple[list[np.ndarray],
+                                                                                      list[np.ndarray]]:
+    """:func:`online_pass` on the store's codes of the counts (uint8 (Z, Y, X), C-contiguous),
+    updated in place: no decoding and encoding of the volume, for the loader, which owns the
+    codes it read. Returns the keep masks of the original and the pasted points, per sweep."""
+    mode_code = Mode.parse(mode)
     res, lo, dims = grid_args(grid)
     n_vox = int(np.prod(grid.shape))
     if scratch is None:
         scratch = OnlineScratch(grid)
     elif scratch.n_vox != n_vox:
         raise ValueError(f"the scratch is for a grid of {scratch.n_vox} voxels, this one has {n_vox}")
-    hits = cached.hits.reshape(-1).copy()
-    misses = cached.misses.reshape(-1).copy()
-    seen = hits + misses  # sweeps in which the original scene observed each voxel
+    if codes.dtype != np.uint8 or codes.size != n_vox or not codes.flags.c_contiguous:
+        raise ValueError(f"codes must be a C-contiguous uint8 volume of {n_vox} voxels")
+    flat = codes.reshape(-1)
+    seen = np.empty(n_vox, np.uint8)  # sweeps in which the original scene observed each voxel
+    _observed_sweeps(flat, COUNT_BITS, seen)
     buf = ray_buffer(dims)
     keep_p, keep_q = [], []
     for s, origin in enumerate(np.asarray(origins)):
@@ -537,7 +562,8 @@ def online_pass(cached: TemporalCounts, sweeps: list[np.ndarray], removed: list[
         kq = np.zeros(len(q), np.bool_)
         _sweep_pass(p, np.ascontiguousarray(removed[s], np.bool_), q,
                     np.ascontiguousarray(pasted_object[s], np.int64), as_origin(origin),
-                    res, lo, dims, int(code), hits, misses, seen, len(origins), stamp, kp, kq, scratch.arrays, buf)
+                    res, lo, dims, int(mode_code), flat, HIT_STEP, MISS_STEP, seen, len(origins), stamp, kp, kq,
+                    scratch.arrays, buf)
         keep_p.append(kp)
         keep_q.append(kq)
-    return OnlineResult(TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape)), keep_p, keep_q)
+    return keep_p, keep_q

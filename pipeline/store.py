@@ -40,7 +40,7 @@ from zarr.codecs import ZstdCodec
 STORE_FORMAT = 2  # 2: the object database written per sample, no join
 PENDING, COMPLETE, BAD = 0, 1, -1
 _COMPRESSOR = ZstdCodec(level=3)
-_COUNT_BITS = 4  # hits and misses, one nibble each: at most 15 sweeps
+COUNT_BITS = 4  # hits and misses, one nibble each: at most 15 sweeps
 
 
 class StoreError(ValueError):
@@ -84,11 +84,20 @@ class StoreSpec:
                    str(attrs.get("config_name", "")))
 
 
+HIT_STEP = 1 << COUNT_BITS  # what one hit adds to a code, and one miss
+MISS_STEP = 1
+
+
+def decode_counts(codes: np.ndarray) -> TemporalCounts:
+    """The hits and misses of uint8 codes of the unclamped rule."""
+    return TemporalCounts(codes >> COUNT_BITS, codes & ((1 << COUNT_BITS) - 1))
+
+
 def encode_counts(counts: TemporalCounts) -> np.ndarray:
     """uint8 temporal volume of the unclamped rule: (hits << 4) | misses, lossless."""
-    if counts.hits.max(initial=0) >= 1 << _COUNT_BITS or counts.misses.max(initial=0) >= 1 << _COUNT_BITS:
+    if counts.hits.max(initial=0) >= 1 << COUNT_BITS or counts.misses.max(initial=0) >= 1 << COUNT_BITS:
         raise StoreError("more than 15 sweeps per sample do not fit the counts encoding; lower n_sweeps")
-    return (counts.hits << _COUNT_BITS) | counts.misses
+    return (counts.hits << COUNT_BITS) | counts.misses
 
 
 def encode_clamped(logodds: np.ndarray, known: np.ndarray, cfg: LogOddsConfig) -> np.ndarray:
@@ -101,8 +110,8 @@ def encode_clamped(logodds: np.ndarray, known: np.ndarray, cfg: LogOddsConfig) -
 def decode_logodds(temporal: np.ndarray, logodds: LogOddsConfig) -> np.ndarray:
     """float32 log-odds from a stored temporal volume (0 where unknown)."""
     if not logodds.clamp:
-        hits = (temporal >> _COUNT_BITS).astype(np.float32)
-        misses = (temporal & ((1 << _COUNT_BITS) - 1)).astype(np.float32)
+        hits = (temporal >> COUNT_BITS).astype(np.float32)
+        misses = (temporal & ((1 << COUNT_BITS) - 1)).astype(np.float32)
         return hits * np.float32(logodds.hit) + misses * np.float32(logodds.miss)
     lo, hi = np.float32(logodds.clamp_min), np.float32(logodds.clamp_max)
     values = lo + (temporal.astype(np.float32) - 1) * (hi - lo) / 254
@@ -266,13 +275,17 @@ class VisibilityStore:
         """float32 (Z, Y, X) sigmoid(log-odds) of sample i, the network's visibility input."""
         return lookup(probability_table(self.spec.logodds), self.temporal_raw(i))
 
-    def counts(self, i: int) -> TemporalCounts:
-        """The hit and miss counts of a sample (the unclamped ``counts`` encoding only)."""
+    def codes(self, i: int) -> np.ndarray:
+        """The coded hit and miss counts of a sample, uint8 (hits << 4) | misses (the unclamped
+        ``counts`` encoding only)."""
         if self.spec.logodds.clamp:
             raise StoreError(f"{self.path} stores clamped log-odds, not counts: the online pass needs the "
                              "unclamped rule (use the full recompute)")
-        raw = self.temporal_raw(i)
-        return TemporalCounts(raw >> _COUNT_BITS, raw & ((1 << _COUNT_BITS) - 1))
+        return self.temporal_raw(i)
+
+    def counts(self, i: int) -> TemporalCounts:
+        """The hit and miss counts of a sample (the unclamped ``counts`` encoding only)."""
+        return decode_counts(self.codes(i))
 
     def known(self, i: int) -> np.ndarray:
         return self.temporal_raw(i) > 0
