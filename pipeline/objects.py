@@ -179,7 +179,7 @@ class ObjectDatabase:
         self._boxes = index.boxes_all
         self.label = self._boxes.label[self.row]
         self._group = root[POINTS_GROUP]
-        self._open: dict[int, zarr.Array] = {}  # opened sample arrays (opening one reads its metadata)
+        self._open: dict = {}  # opened sample arrays (zarr AsyncArray)
         self._classes: dict[tuple[int, int], np.ndarray] = {}
 
     def of_class(self, label: int, min_points: int = 0) -> np.ndarray:
@@ -204,22 +204,26 @@ class ObjectDatabase:
         """The annotation token(s)."""
         return self._boxes.token[self.row[k]]
 
-    def _array(self, i: int) -> zarr.Array:
+    async def _array(self, i: int):
+        """Sample i's array of object points (AsyncArray), opened once (opening reads its metadata)."""
         if i not in self._open:
             if len(self._open) >= OPEN_ARRAYS:
                 self._open.clear()
-            self._open[i] = self._group[str(i)]
+            path = f"{self._group.path}/{i}" if self._group.path else str(i)
+            self._open[i] = await zarr.api.asynchronous.open_array(store=self._group.store, path=path, mode="r")
         return self._open[i]
 
     def points_of(self, ks) -> list[np.ndarray]:
         """(n, 5) float32 points of each object in ks, reading only the chunks that hold them. The
-        reads go out together (zarr reads asynchronously, and a read's fixed cost is most of an
-        object's: 40 bus objects, 3.8 -> 0.9 ms an object)."""
-        parts = [(self._array(int(self.sample[k])).async_array, int(self.start[k]), int(self.num_points[k]))
-                 for k in ks]
+        opens and reads go out together (zarr works asynchronously, and a read's fixed cost is most
+        of an object's: 40 bus objects, 3.8 -> 0.9 ms an object)."""
+        parts = [(int(self.sample[k]), int(self.start[k]), int(self.num_points[k])) for k in ks]
+
+        async def read(i: int, start: int, n: int) -> np.ndarray:
+            return await (await self._array(i)).getitem(slice(start, start + n))
 
         async def read_all():
-            return await asyncio.gather(*(a.getitem(slice(s, s + n)) for a, s, n in parts))
+            return await asyncio.gather(*(read(*p) for p in parts))
 
         return list(sync(read_all())) if parts else []
 

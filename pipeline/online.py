@@ -56,21 +56,16 @@ def atan2_approx(y, x):
     voxels and discs are marked from exact angles with a bin's margin on each side (0.5 degree,
     over 400 times this error), so a ray binned by it still falls in every marked range that its
     true direction does."""
+    # selects, not branches, so that the loop over a sweep's rays vectorises
     ax, ay = abs(x), abs(y)
     big, small = max(ax, ay), min(ax, ay)
-    if big == 0.0:
-        return 0.0
-    a = small / big
+    a = small / max(big, 1e-300)  # 0 for the zero vector, whose azimuth is arbitrary
     s = a * a
     # Abramowitz & Stegun 4.4.49 on [0, 1], |error| <= 1e-5
     r = a * (0.9998660 + s * (-0.3302995 + s * (0.1801410 + s * (-0.0851330 + s * 0.0208351))))
-    if ay > ax:
-        r = 0.5 * math.pi - r
-    if x < 0.0:
-        r = math.pi - r
-    if y < 0.0:
-        r = -r
-    return r
+    r = 0.5 * math.pi - r if ay > ax else r
+    r = math.pi - r if x < 0.0 else r
+    return -r if y < 0.0 else r
 
 
 @ngjit
