@@ -59,7 +59,7 @@ def atan2_approx(y, x):
     # selects, not branches, so that the loop over a sweep's rays vectorises
     ax, ay = abs(x), abs(y)
     big, small = max(ax, ay), min(ax, ay)
-    a = small / max(big, 1e-300)  # 0 for the zero vector, whose azimuth is arbitrary
+    a = small / (big if big > 0.0 else 1.0)  # 0 for the zero vector, whose azimuth is arbitrary
     s = a * a
     # Abramowitz & Stegun 4.4.49 on [0, 1], |error| <= 1e-5
     r = a * (0.9998660 + s * (-0.3302995 + s * (0.1801410 + s * (-0.0851330 + s * 0.0208351))))
