@@ -69,25 +69,30 @@ def atan2_approx(y, x):
 
 
 @ngjit
-def _bin_of(dx, dy, dz):
-    az = atan2_approx(dy, dx) + math.pi
-    el = atan2_approx(dz, math.sqrt(dx * dx + dy * dy)) + math.pi / 2
-    a = min(int(az / BIN), N_AZ - 1)
-    e = min(int(el / BIN), N_EL - 1)
-    return e * N_AZ + a
+def _ray_direction(points, i, origin):
+    return (np.float64(points[i, 0]) - np.float64(origin[0]), np.float64(points[i, 1]) - np.float64(origin[1]),
+            np.float64(points[i, 2]) - np.float64(origin[2]))
 
 
 @ngjit
-def _ray_bins(points, origin):
-    """The direction bin of every ray (N,): membership tests against the marked bins are one scan
-    over the rays, cheaper than sorting them into the 259,200 bins."""
+def _ray_bin(points, i, origin, az):
+    """Ray i's direction bin, given its azimuth bin."""
+    dx, dy, dz = _ray_direction(points, i, origin)
+    el = atan2_approx(dz, math.sqrt(dx * dx + dy * dy)) + math.pi / 2
+    return min(int(el / BIN), N_EL - 1) * N_AZ + az
+
+
+@ngjit
+def _ray_azimuths(points, origin):
+    """The azimuth bin of every ray (N,); the elevation is computed only for the rays in a marked
+    column of bins (most rays are in none), and membership is one scan over the rays, cheaper than
+    sorting them into the 259,200 bins."""
     n = points.shape[0]
-    bins = np.empty(n, np.int32)
+    az = np.empty(n, np.int32)
     for i in range(n):
-        bins[i] = _bin_of(np.float64(points[i, 0]) - np.float64(origin[0]),
-                          np.float64(points[i, 1]) - np.float64(origin[1]),
-                          np.float64(points[i, 2]) - np.float64(origin[2]))
-    return bins
+        dx, dy, _ = _ray_direction(points, i, origin)
+        az[i] = min(int((atan2_approx(dy, dx) + math.pi) / BIN), N_AZ - 1)
+    return az
 
 
 _ALL = (0, N_EL - 1, 0, N_AZ - 1)  # a range of every bin
@@ -160,11 +165,16 @@ def _ray_disc_bins(dx, dy, dz, d_min, half_diag):
 
 
 @ngjit
-def _fill_bins(bins, bin_mark, mark):
+def _fill_bins(bins, bin_mark, columns, mark):
+    """Marks a range of bins, and its columns (azimuths) with the bit ``mark``."""
     e0, e1, a0, a1 = bins
     if e0 == 0 and e1 == N_EL - 1 and a1 - a0 >= N_AZ - 1:
         bin_mark[:] = mark
+        for a in range(N_AZ):
+            columns[a] |= mark
         return
+    for a in range(a0, a1 + 1):
+        columns[a % N_AZ] |= mark
     for e in range(e0, e1 + 1):
         for a in range(a0, a1 + 1):
             bin_mark[e * N_AZ + (a % N_AZ)] = mark
@@ -202,8 +212,9 @@ def _cover_bins(bins, cover, rows):
 
 
 @ngjit
-def _resolve_cover(cover, rows, bin_mark, mark):
-    """Marks every bin the cover's ranges hold, and clears the cover."""
+def _resolve_cover(cover, rows, bin_mark, columns, mark):
+    """Marks every bin the cover's ranges hold (and their columns, with the bit mark), and clears
+    the cover."""
     if rows[0] > rows[1]:
         return
     for a in range(_COVER_W):  # prefix sums down the rows, then along each row
@@ -218,6 +229,7 @@ def _resolve_cover(cover, rows, bin_mark, mark):
             cover[e * _COVER_W + a] = 0
             if run > 0 and a < N_AZ and e < N_EL:
                 bin_mark[e * N_AZ + a] = mark
+                columns[a] |= mark
     rows[0], rows[1] = N_EL + 1, -1
 
 
@@ -277,12 +289,17 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             if not removed[i]:
                 holds_p[v] = True
     # the window: rays in the bins of the pasted voxels, and the removed points' rays
-    bins = _ray_bins(points, origin)
+    az = _ray_azimuths(points, origin)
+    bins = np.full(n_p, -1, np.int32)  # computed where a column is marked
+    columns = scratch.columns
     for j in range(n_touched):
-        _fill_bins(_voxel_bins(touched[j], origin, res, lo, dims), bin_mark, 1)
+        _fill_bins(_voxel_bins(touched[j], origin, res, lo, dims), bin_mark, columns, 1)
     in_w = np.empty(n_p, np.bool_)
     for i in range(n_p):
-        in_w[i] = removed[i] or bin_mark[bins[i]] == 1
+        in_w[i] = removed[i]
+        if columns[az[i]] & 1:
+            bins[i] = _ray_bin(points, i, origin, az[i])
+            in_w[i] |= bin_mark[bins[i]] == 1
     stopped = np.zeros(n_p, np.bool_)
     # 2. W's rays: original marks, and Alg. 1 marks (stopped at pasted voxels)
     for i in range(n_p):
@@ -394,10 +411,14 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             _cover_bins(_voxel_bins(v, origin, res, lo, dims), cover, cover_rows)
             stats[8] += 1
             need = True
-    _resolve_cover(cover, cover_rows, bin_mark, 2)
+    _resolve_cover(cover, cover_rows, bin_mark, columns, 2)
     if need:  # (the order of these rays does not matter: they only add a flag)
         for i in range(n_p):
-            if in_w[i] or bin_mark[bins[i]] != 2:
+            if in_w[i] or not columns[az[i]] & 2:
+                continue
+            if bins[i] < 0:
+                bins[i] = _ray_bin(points, i, origin, az[i])
+            if bin_mark[bins[i]] != 2:
                 continue
             m = trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
                        res, inv_res, lo, dims, buf)
@@ -463,10 +484,11 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             ends_new[v] = 0
             holds_p[v] = False
     bin_mark[:] = 0
+    columns[:] = 0
 
 
 _Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_new flags_old flags_new in_u touched label bin_mark "
-                                  "prefix stats cover cover_rows")
+                                  "prefix stats cover cover_rows columns")
 # what the passes made of a scratch traced, summed over its calls (benchmarks read it)
 STATS = ("rays", "window rays", "window steps", "pasted rays", "pasted steps", "outside rays", "outside steps",
          "changed voxels", "undecided voxels")
@@ -487,7 +509,7 @@ class OnlineScratch:
                                np.zeros(n, np.bool_), np.zeros(n, np.int32), np.zeros(n, np.int8),
                                np.zeros(N_EL * N_AZ, np.uint8), np.zeros(n, np.uint16),
                                np.zeros(len(STATS), np.int64), np.zeros((N_EL + 1) * _COVER_W, np.int32),
-                               np.array([N_EL + 1, -1], np.int64))
+                               np.array([N_EL + 1, -1], np.int64), np.zeros(N_AZ, np.uint8))
         self.stamp = 0
 
     def next_stamp(self) -> int:
