@@ -59,6 +59,8 @@ def main() -> None:
     n = min(args.samples, len(plain))
     for ds in (plain, *paths.values()):
         ds[0]  # compile and warm the caches
+    warm = read_sample(plain.index, int(plain.samples[0]), spec.dataroot, spec.sweeps.near_radius)
+    raycast.temporal_counts(warm.points, warm.origins, cfg.grid, 1)
     rows, per_sample, exact = [], [], True
     for k in range(1, n + 1):
         k %= len(plain)
