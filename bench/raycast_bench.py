@@ -52,16 +52,19 @@ def main() -> None:
     raycast.instantaneous_visibility(points, np.zeros(3), grid)  # compile (or load the cache)
     raycast.temporal_counts(sweeps, origins, grid)
 
-    rows = []
+    rows, timed = [], {}
     for threads in (1, 2):
         numba.set_num_threads(threads)
         inst = median_ms(lambda t=threads: raycast.instantaneous_visibility(points, np.zeros(3), grid, threads=t),
                          args.repeat)
         temp = median_ms(lambda t=threads: raycast.temporal_counts(sweeps, origins, grid, threads=t),
                          max(3, args.repeat // 3))
+        timed[threads] = (inst, temp)
         rows.append((f"wysiwyg, {threads} thread{'s' if threads > 1 else ''}", f"{inst:.1f}", f"{temp:.0f}",
                      f"{1e6 * inst / steps:.2f}", f"{1e6 * temp / steps_seq:.2f}"))
     numba.set_num_threads(1)
+    rows.append(("two threads / one (speed-up)", f"{timed[1][0] / timed[2][0]:.2f}x",
+                 f"{timed[1][1] / timed[2][1]:.2f}x", "", ""))
     clamped = median_ms(lambda: raycast.temporal_logodds(sweeps, origins, grid, LogOddsConfig(clamp=True)),
                         max(3, args.repeat // 3))
     rows.append(("wysiwyg, clamped (serial)", "", f"{clamped:.0f}", "", f"{1e6 * clamped / steps_seq:.2f}"))
@@ -74,6 +77,7 @@ def main() -> None:
         ("anchor: paper, i9-9980XE", "24.4", "", "", ""),
         ("anchor: OctoMap 1.10 C++, here", "150-240", "", "", ""),
         ("target", "<= 4", "<= 50", "", ""),
+        ("target, two threads / one", ">= 1.7x", ">= 1.7x", "", ""),
     ]
     print(f"machine: {machine()}")
     print(f"input: {REAL_SWEEP.name}, {len(points)} points after dropping |x|,|y| < 1 m; "
