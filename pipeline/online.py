@@ -252,7 +252,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     blocker_q = scratch.blocker_q
     holds_p = scratch.holds_p
     ends_old = scratch.ends_old
-    ends_new = scratch.ends_new
+    ends_lost = scratch.ends_lost  # endpoints of rays that Alg. 1 stops or drops: ends_old - ends_lost remain
     flags_old = scratch.flags_old
     flags_new = scratch.flags_new
     touched = scratch.touched
@@ -352,12 +352,9 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             _cover_bins(_ray_disc_bins(dx, dy, dz, math.sqrt(cx * cx + cy * cy + cz * cz) - 2 * h, h), cover,
                         cover_rows)
         stopped[i] = not alive and not removed[i]
-        if alive and v != NO_VOXEL:
-            ends_new[v] += 1
-    # rays outside W keep their endpoint (a pasted voxel is never inside another bin's rays)
-    for i in range(n_p):
-        if not in_w[i] and end_p[i] != NO_VOXEL:
-            ends_new[end_p[i]] += 1
+        if not alive and v != NO_VOXEL:
+            ends_lost[v] += 1  # (v is in U) rays outside W keep their endpoint: a pasted voxel is
+            # never inside another bin's rays
     # the pasted rays
     for i in range(n_q):
         k = np.int16(pasted_object[i] + 1)
@@ -403,7 +400,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         undecided_old = ends_old[v] == 0 and not (flags_old[v] & _MARKED_FREE) and 0 < seen[v] < n_sweeps
         if ends_old[v] == 0 and not (flags_old[v] & _MARKED_FREE) and seen[v] == n_sweeps:
             flags_old[v] |= _SEEN_EVERY_SWEEP
-        undecided_new = (not (flags_new[v] & _PASTED_END)) and ends_new[v] == 0 \
+        undecided_new = (not (flags_new[v] & _PASTED_END)) and ends_old[v] == ends_lost[v] \
             and not (flags_new[v] & (_MARKED_FREE | _DRILLED))
         if undecided_new and (flags_new[v] & _LOST_REMAINDER) and not undecided_old:
             need = True  # covered by its ray's disc
@@ -439,7 +436,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         else:
             old = 0
         drilled = (flags_new[v] & _DRILLED) != 0
-        if (flags_new[v] & _PASTED_END) or (ends_new[v] > 0 and not drilled):
+        if (flags_new[v] & _PASTED_END) or (ends_old[v] > ends_lost[v] and not drilled):
             new = 1
         elif (flags_new[v] & _MARKED_FREE) or drilled or outside:
             new = -1
@@ -472,7 +469,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         blocker_q[v] = 0
         holds_p[v] = False
         ends_old[v] = 0
-        ends_new[v] = 0
+        ends_lost[v] = 0
         flags_old[v] = 0
         flags_new[v] = 0
         in_u[v] = False
@@ -481,13 +478,12 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         v = end_p[i]
         if v != NO_VOXEL:
             ends_old[v] = 0
-            ends_new[v] = 0
             holds_p[v] = False
     bin_mark[:] = 0
     columns[:] = 0
 
 
-_Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_new flags_old flags_new in_u touched label bin_mark "
+_Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_lost flags_old flags_new in_u touched label bin_mark "
                                   "prefix stats cover cover_rows columns")
 # what the passes made of a scratch traced, summed over its calls (benchmarks read it)
 STATS = ("rays", "window rays", "window steps", "pasted rays", "pasted steps", "outside rays", "outside steps",
