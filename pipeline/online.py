@@ -483,8 +483,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     columns[:] = 0
 
 
-_Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_lost flags_old flags_new in_u touched label bin_mark "
-                                  "prefix stats cover cover_rows columns")
+_Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_lost flags_old flags_new in_u touched label "
+                                  "bin_mark prefix stats cover cover_rows columns")
 # what the passes made of a scratch traced, summed over its calls (benchmarks read it)
 STATS = ("rays", "window rays", "window steps", "pasted rays", "pasted steps", "outside rays", "outside steps",
          "changed voxels", "undecided voxels")
