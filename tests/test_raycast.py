@@ -166,6 +166,18 @@ def test_threads_give_the_same_volume() -> None:
     np.testing.assert_array_equal(one, two)
 
 
+@pytest.mark.parametrize("n_sweeps", [2, 3, 11])
+def test_temporal_counts_on_two_threads_equal_one(n_sweeps) -> None:
+    """The sweeps dealt to the threads, each with its own stamps, and folded: the same counts."""
+    rng = np.random.default_rng(n_sweeps)
+    sweeps = [rng.uniform(-6, 6, size=(400, 3)).astype(np.float32) for _ in range(n_sweeps)]
+    origins = rng.uniform(-1, 1, size=(n_sweeps, 3))
+    one = raycast.temporal_counts(sweeps, origins, GRID, threads=1)
+    two = raycast.temporal_counts(sweeps, origins, GRID, threads=2)
+    np.testing.assert_array_equal(one.hits, two.hits)
+    np.testing.assert_array_equal(one.misses, two.misses)
+
+
 sweep_sets = st.lists(st.tuples(clouds, origin3), min_size=1, max_size=5)
 
 
