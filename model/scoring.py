@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from wysiwyg.model.submission import MAX_BOXES, to_global
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
-from wysiwyg.pipeline.nuscenes_index import SampleIndex
+from wysiwyg.pipeline.nuscenes_index import SampleIndex, as_text
 
 PAPER_COLUMNS = ("car", "pedestrian", "barrier", "traffic_cone", "truck", "bus", "trailer", "construction_vehicle",
                  "motorcycle", "bicycle")  # the order of the paper's tables
@@ -132,7 +132,7 @@ def _gt_boxes_by_level(index: SampleIndex, nusc) -> dict[int, object]:
                                  rotation=tuple(g.rotation[k]), velocity=tuple(g.velocity[k]),
                                  num_pts=int(b.num_points[keep][k]),
                                  detection_name=DETECTION_CLASSES[int(b.label[keep][k])],
-                                 attribute_name=b.attribute[keep][k]) for k in range(int(keep.sum()))]
+                                 attribute_name=as_text(b.attribute[keep][k])) for k in range(int(keep.sum()))]
             boxes.add_boxes(str(token), rows)
         boxes = add_center_dist(nusc, boxes)
         levels[level] = filter_eval_boxes(nusc, boxes, cfg.class_range, verbose=False)

@@ -61,8 +61,8 @@ class Boxes:
     label: np.ndarray  # (K,) int64: index into DETECTION_CLASSES
     num_points: np.ndarray  # (K,) int64: num_lidar_pts
     visibility: np.ndarray  # (K,) int64: visibility token 1..4
-    attribute: np.ndarray  # (K,) str ('' for none)
-    token: np.ndarray  # (K,) str: sample_annotation token
+    attribute: np.ndarray  # (K,) str ('' for none); ASCII bytes as a store loads it (see as_text)
+    token: np.ndarray  # (K,) str: sample_annotation token; ASCII bytes as a store loads it
 
     def __len__(self) -> int:
         return int(self.box.shape[0])
@@ -78,7 +78,8 @@ class SampleIndex:
     lidar_to_ego: np.ndarray  # (N, 4, 4)
     ego_to_global: np.ndarray  # (N, 4, 4)
     sweep_count: np.ndarray  # (N,) int64: keyframe + previous sweeps found
-    sweep_path: np.ndarray  # (N, S) str, relative to the dataroot, keyframe first ('' padding)
+    sweep_path: np.ndarray  # (N, S) str, relative to the dataroot, keyframe first ('' padding); ASCII
+    # bytes as a store loads it: a quarter of numpy's 4-byte characters, for an index held in every loader process
     sweep_transform: np.ndarray  # (N, S, 4, 4): sweep lidar -> keyframe lidar
     sweep_dt: np.ndarray  # (N, S) float64, seconds, t_keyframe - t_sweep
     box_offsets: np.ndarray  # (N + 1,) int64: rows of sample i are box_offsets[i]:box_offsets[i+1]
@@ -100,6 +101,11 @@ class SampleIndex:
             raise KeyError(f"token prefix {token_or_prefix!r} matches {len(hits)} samples; give more characters")
         near = sorted(self.token, key=lambda t: _mismatch(str(t), token_or_prefix))[:3]
         raise KeyError(f"no sample {token_or_prefix!r} in this store; nearest tokens: {', '.join(near)}")
+
+
+def as_text(value) -> str:
+    """A string of the index, held as str or as ASCII bytes."""
+    return value.decode("ascii") if isinstance(value, bytes) else str(value)
 
 
 def _mismatch(token: str, query: str) -> int:
@@ -225,7 +231,7 @@ def check_tables(dataroot: Path, version: str) -> None:
 
 def missing_sweeps(index: SampleIndex, dataroot: Path) -> list[tuple[int, str]]:
     """(sample, file) of every sweep file the index needs that is not under the dataroot."""
-    return [(i, str(p)) for i in range(len(index)) for p in index.sweep_path[i, :int(index.sweep_count[i])]
+    return [(i, as_text(p)) for i in range(len(index)) for p in index.sweep_path[i, :int(index.sweep_count[i])]
             if not (Path(dataroot) / p).exists()]
 
 

@@ -202,7 +202,8 @@ class ObjectDatabase:
 
     def token(self, k) -> str | np.ndarray:
         """The annotation token(s)."""
-        return self._boxes.token[self.row[k]]
+        tokens = np.asarray(self._boxes.token[self.row[k]]).astype(str)
+        return str(tokens) if tokens.ndim == 0 else tokens
 
     async def _array(self, i: int):
         """Sample i's array of object points (AsyncArray), opened once (opening reads its metadata)."""

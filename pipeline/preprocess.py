@@ -21,7 +21,7 @@ import numpy as np
 from wysiwyg.pipeline import objects as object_db
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import Config, Grid, LogOddsConfig, SweepConfig
-from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex, load_index, missing_sweeps
+from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex, as_text, load_index, missing_sweeps
 from wysiwyg.pipeline.store import (
     BAD,
     COMPLETE,
@@ -79,8 +79,8 @@ def plan(index: SampleIndex, todo: np.ndarray, dataroot: Path, with_objects: boo
     jobs = []
     for i in todo:
         n = int(index.sweep_count[i])
-        jobs.append(Job(int(i), str(index.token[i]), tuple(str(Path(dataroot) / p) for p in index.sweep_path[i, :n]),
-                        index.sweep_transform[i, :n], index.sweep_dt[i, :n],
+        files = tuple(str(Path(dataroot) / as_text(p)) for p in index.sweep_path[i, :n])
+        jobs.append(Job(int(i), str(index.token[i]), files, index.sweep_transform[i, :n], index.sweep_dt[i, :n],
                         index.boxes(int(i)) if with_objects else None))
     return jobs
 

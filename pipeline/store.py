@@ -229,9 +229,12 @@ class VisibilityStore:
             g = self.group["index"]
             read = {name: g[name][...] for name in _INDEX_ARRAYS}
             boxes = Boxes(**{name: g["box" if name == "box" else f"box_{name}"][...] for name in _BOX_ARRAYS})
-            for name in ("token", "scene", "sweep_path"):
+            for name in ("token", "scene"):
                 read[name] = read[name].astype(str)
-            boxes = dataclasses.replace(boxes, attribute=boxes.attribute.astype(str), token=boxes.token.astype(str))
+            # the strings that grow with the dataset as ASCII bytes (1 byte a character, not 4)
+            read["sweep_path"] = read["sweep_path"].astype(str).astype(np.bytes_)
+            boxes = dataclasses.replace(boxes, attribute=boxes.attribute.astype(str).astype(np.bytes_),
+                                        token=boxes.token.astype(str).astype(np.bytes_))
             self._index = SampleIndex(**read, boxes_all=boxes)
         return self._index
 

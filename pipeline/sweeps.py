@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numba as nb
 import numpy as np
-from wysiwyg.pipeline.nuscenes_index import SampleIndex
+from wysiwyg.pipeline.nuscenes_index import SampleIndex, as_text
 
 POINT_DIMS = 5  # x, y, z, intensity, ring index (nuScenes .pcd.bin)
 # the columns of a sample's points (keyframe lidar frame): the file's, the ring index replaced by
@@ -136,5 +136,5 @@ def read_sample(index: SampleIndex, i: int, dataroot: str | Path, near_radius: f
                 n: int | None = None) -> SampleSweeps:
     """Sample i of an index: its keyframe and up to n - 1 previous sweeps (default all it has)."""
     n = int(index.sweep_count[i]) if n is None else min(n, int(index.sweep_count[i]))
-    files = [str(Path(dataroot) / p) for p in index.sweep_path[i, :n]]
+    files = [str(Path(dataroot) / as_text(p)) for p in index.sweep_path[i, :n]]
     return load_sample_sweeps(files, index.sweep_transform[i, :n], index.sweep_dt[i, :n], near_radius)

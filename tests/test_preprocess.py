@@ -17,6 +17,7 @@ from click.testing import CliRunner
 from wysiwyg.cli.main import cli
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import LogOddsConfig, load_config
+from wysiwyg.pipeline.nuscenes_index import as_text
 from wysiwyg.pipeline.objects import ObjectDatabaseError, open_objects, points_in_box
 from wysiwyg.pipeline.preprocess import compute_volumes, preprocess
 from wysiwyg.pipeline.simulate.writer import simulate_dataset
@@ -56,8 +57,10 @@ def test_index_matches_the_devkit(train_store: Path, mini_nusc) -> None:
     mine = index.boxes(i)
     by_token = {b.token: b for b in boxes}
     for row, token in zip(mine.box, mine.token, strict=True):
-        np.testing.assert_allclose(row[:3], by_token[token].center, atol=1e-6)
-        assert row[6] == pytest.approx(by_token[token].orientation.yaw_pitch_roll[0], abs=1e-6)
+        np.testing.assert_allclose(row[:3], by_token[as_text(token)].center, atol=1e-6)
+        assert row[6] == pytest.approx(by_token[as_text(token)].orientation.yaw_pitch_roll[0], abs=1e-6)
+    # the strings that grow with the dataset are held as ASCII bytes, a quarter of numpy's str
+    assert {a.dtype.kind for a in (index.boxes_all.token, index.boxes_all.attribute, index.sweep_path)} == {"S"}
 
 
 def test_store_round_trips_the_kernels_output(train_store: Path) -> None:
@@ -268,7 +271,7 @@ def test_object_database(train_store: Path) -> None:
     multi_sweep = 0
     for k in range(0, len(db), 37):
         i = int(db.sample[k])
-        row = int(np.flatnonzero(index.boxes(i).token == db.token(k))[0])
+        row = int(np.flatnonzero(index.boxes(i).token.astype(str) == db.token(k))[0])
         np.testing.assert_array_equal(db.box(k), index.boxes(i).box[row])  # the index's own box
         pts = db.object_points(k)
         assert len(pts) == db.num_points[k]
