@@ -56,7 +56,7 @@ def atan2_approx(y, x):
     voxels and discs are marked from exact angles with a bin's margin on each side (0.5 degree,
     over 400 times this error), so a ray binned by it still falls in every marked range that its
     true direction does."""
-    # selects, not branches, so that the loop over a sweep's rays vectorises
+    # selects, not branches: the signs and octants of a sweep's successive rays are unpredictable
     ax, ay = abs(x), abs(y)
     big, small = max(ax, ay), min(ax, ay)
     a = small / (big if big > 0.0 else 1.0)  # 0 for the zero vector, whose azimuth is arbitrary

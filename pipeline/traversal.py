@@ -38,9 +38,14 @@ def drop_stale_kernel_caches(source: Path = Path(__file__), dependents: tuple[st
     #1833). The cache files of the dependent modules are removed when this file's hash differs
     from the one recorded beside them; returns whether they were. Races between processes are
     harmless: a missing cache file only means a compile."""
-    cache_dirs = [source.parent / "__pycache__"]
     if nb.config.CACHE_DIR:
-        cache_dirs.append(Path(nb.config.CACHE_DIR) / source.parent.resolve().relative_to(source.anchor))
+        # numba's layout there (numba.core.caching.UserProvidedCacheLocator): the source folder's
+        # name and the SHA-1 of its absolute path
+        folder = os.path.dirname(os.path.abspath(source))
+        hashed = hashlib.sha1(folder.encode()).hexdigest()
+        cache_dirs = [Path(nb.config.CACHE_DIR) / f"{os.path.basename(folder)}_{hashed}"]
+    else:
+        cache_dirs = [source.parent / "__pycache__"]
     digest = hashlib.sha256(source.read_bytes()).hexdigest()
     dropped = False
     for cache in cache_dirs:

@@ -401,3 +401,22 @@ def test_kernel_caches_are_dropped_when_the_inlined_walk_changes(tmp_path) -> No
     source.write_text("def walk(): return 2\n")
     assert drop_stale_kernel_caches(source, ("raycast",))
     assert sorted(p.name for p in cache.glob("*.nb?")) == ["other.f-3.py311.nbi"]
+
+
+def test_kernel_caches_under_numba_cache_dir_are_dropped_too(tmp_path, monkeypatch) -> None:
+    import hashlib
+
+    import numba
+    from wysiwyg.pipeline.traversal import drop_stale_kernel_caches
+
+    source = tmp_path / "src" / "walk.py"
+    source.parent.mkdir()
+    source.write_text("def walk(): return 1\n")
+    monkeypatch.setattr(numba.config, "CACHE_DIR", str(tmp_path / "cache"))
+    # numba's layout under NUMBA_CACHE_DIR: the folder's name and the SHA-1 of its path
+    cache = tmp_path / "cache" / f"src_{hashlib.sha1(str(source.parent).encode()).hexdigest()}"
+    cache.mkdir(parents=True)
+    (cache / "raycast._kernel-10.py311.nbi").touch()
+    assert drop_stale_kernel_caches(source, ("raycast",))
+    assert not list(cache.glob("*.nbi")) and (cache / "walk.source-sha256").exists()
+    assert not (source.parent / "__pycache__").exists()
