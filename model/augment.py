@@ -115,8 +115,8 @@ def split_pasted(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, mode: str
     dts = scene.sample.dts
     q_points = db.points_of(chosen)
     q_all = np.concatenate(q_points) if q_points else np.zeros((0, 5), np.float32)
-    q_obj = np.concatenate([np.full(len(p), j) for j, p in enumerate(q_points)]) if q_points else np.zeros(0, int)
-    q_sweep = np.abs(q_all[:, DT][:, None] - dts[None, :]).argmin(axis=1) if len(q_all) else np.zeros(0, int)
+    q_obj = np.repeat(np.arange(len(q_points)), [len(p) for p in q_points])
+    q_sweep = nearest_sweep(q_all[:, DT], dts)
     removed = []
     for pts in scene.sample.points:
         inside = np.zeros(len(pts), bool)
@@ -124,7 +124,27 @@ def split_pasted(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, mode: str
             for b in db.box(chosen):
                 inside |= points_in_box(pts, b)
         removed.append(inside)
-    return removed, [q_all[q_sweep == s] for s in range(len(dts))], [q_obj[q_sweep == s] for s in range(len(dts))]
+    order = np.argsort(q_sweep, kind="stable")  # by sweep, each sweep's points in their order
+    cuts = np.cumsum(np.bincount(q_sweep, minlength=len(dts)))[:-1]
+    return removed, np.split(q_all[order], cuts), np.split(q_obj[order], cuts)
+
+
+def nearest_sweep(dt: np.ndarray, dts: np.ndarray) -> np.ndarray:
+    """The sweep whose dt is nearest each dt (the earlier sweep on a tie), for dts ascending as a
+    sample's are (keyframe 0, then older sweeps): |dt - dts|.argmin(axis=1) in O(log S) a point."""
+    dt = np.asarray(dt, np.float64)
+    if len(dts) == 1 or not len(dt):
+        return np.zeros(len(dt), np.int64)
+    if (np.diff(dts) <= 0).any():
+        return np.abs(dt[:, None] - dts[None, :]).argmin(axis=1)
+    after = np.clip(np.searchsorted(dts, dt), 1, len(dts) - 1)
+    before = after - 1
+    nearest = np.where(np.abs(dt - dts[before]) <= np.abs(dt - dts[after]), before, after)
+    # a tie with a sweep further back (only where rounding makes distinct dts equally far)
+    tied = (nearest > 0) & (np.abs(dt - dts[np.maximum(nearest - 1, 0)]) == np.abs(dt - dts[nearest]))
+    if tied.any():
+        nearest[tied] = np.abs(dt[tied, None] - dts[None, :]).argmin(axis=1)
+    return nearest
 
 
 class PasteScratch:

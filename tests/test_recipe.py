@@ -9,8 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from wysiwyg.model.anchors import ANCHORS, IGNORE, NEGATIVE, assign
-from wysiwyg.model.augment import paste, sample_objects
+from wysiwyg.model.augment import nearest_sweep, paste, sample_objects
 from wysiwyg.model.boxes import bev_overlaps
 from wysiwyg.model.dataset import Collate, StoreDataset
 from wysiwyg.model.network import TwoStreamPointPillars
@@ -172,3 +174,15 @@ def test_the_log_counts_the_objects_pasted(tiny_train_store: Path, tmp_path: Pat
         lines = [json.loads(x) for x in (tmp_path / mode / "metrics.jsonl").read_text().splitlines()]
         assert [x["pasted"] for x in lines] == [s.pasted for s in logs]
         assert (sum(s.pasted for s in logs) > 0) == some
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(0, 0.6, allow_nan=False), min_size=1, max_size=11, unique=True),
+       st.lists(st.one_of(st.floats(-0.1, 0.7, allow_nan=False), st.sampled_from([0.0, 0.05, 0.1, 0.25])),
+                max_size=50))
+def test_nearest_sweep_is_the_argmin_of_the_dt_distance(dts, dt) -> None:
+    """Pasted points go to the sweep of the nearest dt, the earlier one on a tie."""
+    dts = np.sort(np.asarray(dts))
+    dt = np.asarray(dt, np.float32)
+    expected = np.abs(dt.astype(np.float64)[:, None] - dts[None, :]).argmin(axis=1) if len(dt) else np.zeros(0)
+    np.testing.assert_array_equal(nearest_sweep(dt, dts), expected)
