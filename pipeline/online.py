@@ -52,10 +52,10 @@ _CULLING, _DRILLING = int(Mode.CULLING), int(Mode.DRILLING)
 
 @ngjit
 def atan2_approx(y, x):
-    """atan2 within 2e-5 rad (a polynomial on the octant), at half of libm's cost. The bins of
-    voxels and discs are marked from exact angles with a bin's margin on each side (0.5 degree,
-    over 400 times this error), so a ray binned by it still falls in every marked range that its
-    true direction does."""
+    """atan2 within 2e-5 rad (a polynomial on the octant), at half of libm's cost. Rays are binned
+    by it and voxels' ranges of bins computed with it; every marked range keeps a bin's margin on
+    each side (0.5 degree, over 200 times the two errors together), so a ray still falls in every
+    range that its true direction does."""
     # selects, not branches: the signs and octants of a sweep's successive rays are unpredictable
     ax, ay = abs(x), abs(y)
     big, small = max(ax, ay), min(ax, ay)
@@ -122,11 +122,11 @@ def _voxel_bins(v, origin, res, lo, dims):
         d_min = 0.0
     else:
         cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
-        centre = math.atan2(cy, cx)
+        centre = atan2_approx(cy, cx)
         lo_rel, hi_rel = 0.0, 0.0
         for px in (x0, x1):
             for py in (y0, y1):
-                rel = math.atan2(py, px) - centre
+                rel = atan2_approx(py, px) - centre
                 rel = (rel + math.pi) % (2 * math.pi) - math.pi
                 lo_rel = min(lo_rel, rel)
                 hi_rel = max(hi_rel, rel)
@@ -136,8 +136,8 @@ def _voxel_bins(v, origin, res, lo, dims):
         nyp = min(max(0.0, y0), y1) if not (y0 <= 0.0 <= y1) else 0.0
         d_min = math.sqrt(nxp * nxp + nyp * nyp)
     d_max = math.sqrt(max(x0 * x0, x1 * x1) + max(y0 * y0, y1 * y1))
-    e_hi = math.atan2(z1, d_min if z1 >= 0 else d_max)
-    e_lo = math.atan2(z0, d_max if z0 >= 0 else d_min)
+    e_hi = atan2_approx(z1, d_min if z1 >= 0 else d_max)
+    e_lo = atan2_approx(z0, d_max if z0 >= 0 else d_min)
     e0 = max(0, int(math.floor((e_lo + math.pi / 2) / BIN)) - 1)
     e1 = min(N_EL - 1, int(math.floor((e_hi + math.pi / 2) / BIN)) + 1)
     if a_hi - a_lo >= N_AZ:
