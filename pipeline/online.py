@@ -248,8 +248,7 @@ _SEEN_EVERY_SWEEP = 32  # observed in every sweep without an endpoint here: free
 
 @ngjit
 def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, mode, codes, hit_step, miss_step, seen,
-                n_sweeps,
-                stamp, keep_p, keep_q, scratch, buf):
+                n_sweeps, stamp, keep_p, keep_q, scratch, buf):
     """One sweep: updates the codes (a hit adds hit_step, a miss miss_step) in place from the original
     to the augmented labels."""
     inv_res = 1.0 / res
