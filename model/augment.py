@@ -79,10 +79,6 @@ class Pasted:
     keep_points: list[np.ndarray]  # per sweep: which original points survive
     keep_pasted: list[np.ndarray]  # per sweep: which pasted points survive
 
-    @property
-    def counts(self) -> raycast.TemporalCounts:
-        return decode_counts(self.codes)
-
 
 def sample_objects(db: ObjectDatabase, boxes: np.ndarray, labels: np.ndarray, cfg: AugmentConfig,
                    rng: np.random.Generator) -> np.ndarray:
@@ -175,9 +171,8 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
     """Pastes the chosen objects into every sweep and applies Alg. 1 to every sweep, each cast
     from its own origin: with ``cached`` (which reads the scene's own counts, unclamped, as the
     store codes them, into an array the pass may overwrite; called only when the online pass is
-    taken) and when
-    :func:`online_pays` for the chosen boxes, by the online pass; otherwise by the full
-    recompute, one pass over all sweeps. The two agree exactly; both work in the caller's
+    taken) and when :func:`online_pays` for the chosen boxes, by the online pass; otherwise by
+    the full recompute, one pass over all sweeps. The two agree exactly; both work in the caller's
     ``scratch``. The pasted boxes get the loss ``weight``. ``path`` "full" or "online" forces one
     of the two (benchmarks)."""
     if mode == Augment.NONE.value:

@@ -349,9 +349,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             cy = ((first // nx) % ny + lo[1] + 0.5) * res - np.float64(origin[1])
             cz = (first // (nx * ny) + lo[2] + 0.5) * res - np.float64(origin[2])
             h = 0.8660254037844386 * res
-            dx = np.float64(points[i, 0]) - np.float64(origin[0])
-            dy = np.float64(points[i, 1]) - np.float64(origin[1])
-            dz = np.float64(points[i, 2]) - np.float64(origin[2])
+            dx, dy, dz = _ray_direction(points, i, origin)
             _cover_bins(_ray_disc_bins(dx, dy, dz, math.sqrt(cx * cx + cy * cy + cz * cz) - 2 * h, h), cover,
                         cover_rows)
         stopped[i] = not alive and not removed[i]

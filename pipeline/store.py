@@ -110,9 +110,9 @@ def encode_clamped(logodds: np.ndarray, known: np.ndarray, cfg: LogOddsConfig) -
 def decode_logodds(temporal: np.ndarray, logodds: LogOddsConfig) -> np.ndarray:
     """float32 log-odds from a stored temporal volume (0 where unknown)."""
     if not logodds.clamp:
-        hits = (temporal >> COUNT_BITS).astype(np.float32)
-        misses = (temporal & ((1 << COUNT_BITS) - 1)).astype(np.float32)
-        return hits * np.float32(logodds.hit) + misses * np.float32(logodds.miss)
+        counts = decode_counts(temporal)
+        return counts.hits.astype(np.float32) * np.float32(logodds.hit) \
+            + counts.misses.astype(np.float32) * np.float32(logodds.miss)
     lo, hi = np.float32(logodds.clamp_min), np.float32(logodds.clamp_max)
     values = lo + (temporal.astype(np.float32) - 1) * (hi - lo) / 254
     return np.where(temporal > 0, values, 0).astype(np.float32)

@@ -28,8 +28,8 @@ from wysiwyg.pipeline.config import Grid
 
 warnings.filterwarnings("ignore", category=nb.core.errors.NumbaIRAssumptionWarning)
 
-# The kernels inlining this module's functions, by module name.
-INLINED_INTO = ("raycast", "online", "traversal")
+# The modules whose kernels inline this module's functions.
+INLINED_INTO = ("raycast", "online")
 
 
 def drop_stale_kernel_caches(source: Path = Path(__file__), dependents: tuple[str, ...] = INLINED_INTO) -> bool:
@@ -43,32 +43,31 @@ def drop_stale_kernel_caches(source: Path = Path(__file__), dependents: tuple[st
         # name and the SHA-1 of its absolute path
         folder = os.path.dirname(os.path.abspath(source))
         hashed = hashlib.sha1(folder.encode()).hexdigest()
-        cache_dirs = [Path(nb.config.CACHE_DIR) / f"{os.path.basename(folder)}_{hashed}"]
+        cache = Path(nb.config.CACHE_DIR) / f"{os.path.basename(folder)}_{hashed}"
     else:
-        cache_dirs = [source.parent / "__pycache__"]
+        cache = source.parent / "__pycache__"
     digest = hashlib.sha256(source.read_bytes()).hexdigest()
+    stamp = cache / f"{source.stem}.source-sha256"
+    try:
+        if stamp.read_text() == digest:
+            return False
+    except OSError:
+        pass
     dropped = False
-    for cache in cache_dirs:
-        stamp = cache / f"{source.stem}.source-sha256"
-        try:
-            if stamp.read_text() == digest:
-                continue
-        except OSError:
-            pass
-        for name in dependents:
-            for f in list(cache.glob(f"{name}.*.nbi")) + list(cache.glob(f"{name}.*.nbc")):
-                try:
-                    f.unlink()
-                    dropped = True
-                except OSError:
-                    pass
-        try:
-            cache.mkdir(parents=True, exist_ok=True)
-            tmp = cache / f"{stamp.name}.{os.getpid()}"
-            tmp.write_text(digest)
-            tmp.replace(stamp)
-        except OSError:
-            pass  # a read-only install: numba does not write there either
+    for name in dependents:
+        for f in list(cache.glob(f"{name}.*.nbi")) + list(cache.glob(f"{name}.*.nbc")):
+            try:
+                f.unlink()
+                dropped = True
+            except OSError:
+                pass
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        tmp = cache / f"{stamp.name}.{os.getpid()}"
+        tmp.write_text(digest)
+        tmp.replace(stamp)
+    except OSError:
+        pass  # a read-only install: numba does not write there either
     return dropped
 
 
