@@ -33,10 +33,15 @@ from wysiwyg.pipeline.config import Grid
 from wysiwyg.pipeline.raycast import TemporalCounts
 from wysiwyg.pipeline.store import COUNT_BITS, HIT_STEP, MISS_STEP, decode_counts, encode_counts
 from wysiwyg.pipeline.traversal import (
+    BIN,
+    N_AZ,
+    N_EL,
     NO_VOXEL,
     Mode,
     as_origin,
     as_points,
+    atan2_approx,
+    azimuth_bin,
     end_voxel,
     grid_args,
     ngjit,
@@ -44,28 +49,7 @@ from wysiwyg.pipeline.traversal import (
     trace,
 )
 
-BIN = math.radians(0.5)
-N_AZ = int(round(2 * math.pi / BIN))
-N_EL = int(round(math.pi / BIN))
 _CULLING, _DRILLING = int(Mode.CULLING), int(Mode.DRILLING)
-
-
-@ngjit
-def atan2_approx(y, x):
-    """atan2 within 2e-5 rad (a polynomial on the octant), at half of libm's cost. Rays are binned
-    by it and voxels' ranges of bins computed with it; every marked range keeps a bin's margin on
-    each side (0.5 degree, over 200 times the two errors together), so a ray still falls in every
-    range that its true direction does."""
-    # selects, not branches: the signs and octants of a sweep's successive rays are unpredictable
-    ax, ay = abs(x), abs(y)
-    big, small = max(ax, ay), min(ax, ay)
-    a = small / (big if big > 0.0 else 1.0)  # 0 for the zero vector, whose azimuth is arbitrary
-    s = a * a
-    # Abramowitz & Stegun 4.4.49 on [0, 1], |error| <= 1e-5
-    r = a * (0.9998660 + s * (-0.3302995 + s * (0.1801410 + s * (-0.0851330 + s * 0.0208351))))
-    r = 0.5 * math.pi - r if ay > ax else r
-    r = math.pi - r if x < 0.0 else r
-    return -r if y < 0.0 else r
 
 
 @ngjit
@@ -95,7 +79,7 @@ def _ray_azimuths(points, origin):
         dy[i] = np.float64(points[i, 1]) - np.float64(origin[1])
     az = np.empty(n, np.int32)
     for i in range(n):
-        az[i] = min(int((atan2_approx(dy[i], dx[i]) + math.pi) / BIN), N_AZ - 1)
+        az[i] = azimuth_bin(dx[i], dy[i])
     return az
 
 

@@ -33,6 +33,7 @@ their inputs.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -40,16 +41,20 @@ import numba as nb
 import numpy as np
 from wysiwyg.pipeline.config import Grid, LogOddsConfig
 from wysiwyg.pipeline.traversal import (
+    BIN,
     FREE,
     MODES,
+    N_AZ,
     NO_VOXEL,
     OCCUPIED,
     UNKNOWN,
     Mode,
     as_origin,
     as_points,
+    azimuth_bin,
     end_voxel,
     grid_args,
+    key,
     ngjit,
     ngjit_parallel,
     ray_buffer,
@@ -103,7 +108,7 @@ def _instantaneous_kernel(points, origin, res, lo, dims, bounds, out):
     for c in nb.prange(bounds.shape[0] - 1):
         for i in range(bounds[c], bounds[c + 1]):
             walk(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
-                  res, inv_res, lo, dims, out, np.int8(1), np.int8(-1), None, None)
+                  res, inv_res, lo, dims, out, np.int8(1), np.int8(-1), None, None, None)
 
 
 @ngjit
@@ -118,7 +123,7 @@ def _sweep_counts(points, origin, res, lo, dims, stamp, occ_mark, free_mark, hit
             hits[v] += 1
     for i in range(n):
         walk(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
-              res, inv_res, lo, dims, stamp, occ_mark, free_mark, misses, None)
+              res, inv_res, lo, dims, stamp, occ_mark, free_mark, misses, None, None)
 
 
 @ngjit_parallel
@@ -178,14 +183,100 @@ _CULLING, _DRILLING = int(Mode.CULLING), int(Mode.DRILLING)
 
 
 @ngjit
-def _touch(v, mark, f_stamp, flags, touched, n_touched):
-    """Voxel v's flags, fresh for this sweep on its first touch (listed); the new list length."""
-    if f_stamp[v] != mark:
-        f_stamp[v] = mark
+def _touch(v, counted, f_stamp, flags, touched, n_touched):
+    """Voxel v's flags, fresh for this sweep on its first touch (stamped pending and listed); the
+    new list length. Stamps of sweep s: counted = 3 (base + s + 1) (a miss counted at once),
+    counted + 1 (the label pending), counted + 2 (pending, and marked free by a plain ray)."""
+    if f_stamp[v] < counted:
+        f_stamp[v] = counted + 1
         flags[v] = 0
         touched[n_touched] = v
         return n_touched + 1
     return n_touched
+
+
+@ngjit
+def _object_boxes(pasted, pasted_object, start, stop, res, inv_res, margin, boxes):
+    """Per object, the box (x0, y0, z0, x1, y1, z1) of the voxels of its pasted points in rows
+    [start, stop), grown by margin; x1 < x0 for an object with no points there."""
+    boxes[:, :3] = np.inf
+    boxes[:, 3:] = -np.inf
+    for i in range(start, stop):
+        k = pasted_object[i]
+        for a in range(3):
+            c = key(pasted[i, a], inv_res)
+            boxes[k, a] = min(boxes[k, a], c * res - margin)
+            boxes[k, 3 + a] = max(boxes[k, 3 + a], (c + 1) * res + margin)
+
+
+@ngjit
+def _box_columns(boxes, origin, columns):
+    """Marks the azimuth bins (columns (N_AZ,)) in which a ray from the origin can meet one of the
+    boxes, a bin's margin on each side; returns whether any is marked."""
+    columns[:] = 0
+    ox, oy = np.float64(origin[0]), np.float64(origin[1])
+    marked = False
+    for k in range(boxes.shape[0]):
+        x0, y0, x1, y1 = boxes[k, 0] - ox, boxes[k, 1] - oy, boxes[k, 3] - ox, boxes[k, 4] - oy
+        if x1 < x0:
+            continue
+        marked = True
+        if x0 <= 0.0 <= x1 and y0 <= 0.0 <= y1:
+            columns[:] = 1
+            return True
+        centre = math.atan2(0.5 * (y0 + y1), 0.5 * (x0 + x1))
+        lo_rel, hi_rel = 0.0, 0.0
+        for cx in (x0, x1):
+            for cy in (y0, y1):
+                rel = (math.atan2(cy, cx) - centre + math.pi) % (2 * math.pi) - math.pi
+                lo_rel = min(lo_rel, rel)
+                hi_rel = max(hi_rel, rel)
+        a0 = int(math.floor((centre + lo_rel + math.pi) / BIN)) - 1
+        a1 = int(math.floor((centre + hi_rel + math.pi) / BIN)) + 1
+        for a in range(a0, a1 + 1):
+            columns[a % N_AZ] = 1
+    return marked
+
+
+@ngjit
+def _segment_meets_box(ox, oy, oz, px, py, pz, boxes, k):
+    """Whether the segment o -> p meets box k (slabs, in float64)."""
+    t0, t1 = 0.0, 1.0
+    for a in range(3):
+        o = ox if a == 0 else (oy if a == 1 else oz)
+        d = (px if a == 0 else (py if a == 1 else pz)) - o
+        lo, hi = boxes[k, a], boxes[k, 3 + a]
+        if d == 0.0:
+            if o < lo or o > hi:
+                return False
+            continue
+        ta, tb = (lo - o) / d, (hi - o) / d
+        if ta > tb:
+            ta, tb = tb, ta
+        t0, t1 = max(t0, ta), min(t1, tb)
+        if t0 > t1:
+            return False
+    return True
+
+
+@ngjit
+def _meets_pasted(points, i, origin, columns, boxes):
+    """Whether ray i can cross a pasted voxel or end in one: its azimuth bin is marked and its
+    segment meets a box of :func:`_object_boxes`."""
+    ox, oy, oz = np.float64(origin[0]), np.float64(origin[1]), np.float64(origin[2])
+    px, py, pz = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+    if not columns[azimuth_bin(px - ox, py - oy)]:
+        return False
+    for k in range(boxes.shape[0]):
+        if boxes[k, 3] >= boxes[k, 0] and _segment_meets_box(ox, oy, oz, px, py, pz, boxes, k):
+            return True
+    return False
+
+
+# The boxes of the pasted voxels are grown by far more than the walk's rounding (the walked line
+# leaves the segment by under 1e-5 m at the grid's corners), so a ray that misses them crosses
+# no pasted voxel.
+_BOX_MARGIN = 0.01
 
 
 @ngjit
@@ -197,12 +288,23 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
     endpoints' voxels are marked (p_stamp); rays of P stop at a pasted voxel; rays of Q stop at
     another object's voxel and, per mode, at (culling) or through (drilling) P's voxels; a voxel
     is occupied if a reached pasted endpoint, or a real endpoint not drilled, lies in it, else free
-    if a ray touched it. Stamps (base + s + 1 marks sweep s) stand in for arrays zeroed per sweep;
-    the labels are decided only on the voxels a ray touched."""
+    if a ray touched it. Stamps (base + s + 1 marks sweep s; three f-stamps a sweep, see
+    :func:`_touch`) stand in for arrays zeroed per sweep; the labels are decided only on the
+    voxels left pending.
+
+    A ray of P that cannot meet a pasted voxel (its segment misses the boxes of every object's
+    pasted voxels) is walked as a plain raycast's: a voxel it reaches first in the sweep can only
+    end free, as every voxel whose label depends on more (the real endpoints' voxels) is stamped
+    pending before any ray is walked, so its miss is counted at once."""
     inv_res = 1.0 / res
     buf = ray_buffer(dims)
+    n_obj = pasted_object.max() + 1 if pasted_object.shape[0] else 0
+    boxes = np.empty((n_obj, 6), np.float64)
+    columns = np.zeros(N_AZ, np.uint8)
+    end_p = np.empty(points.shape[0], np.int64)
     for s in range(p_off.shape[0] - 1):
         mark = base + s + 1
+        counted = 3 * mark
         o = origins[s]
         n_touched = 0
         for i in range(q_off[s], q_off[s + 1]):  # pasted endpoints block other objects' rays
@@ -214,14 +316,25 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                     blocker_q[v] = k
                 elif blocker_q[v] != k:
                     blocker_q[v] = -1
-        for i in range(p_off[s], p_off[s + 1]):
-            if not skip[i]:
-                v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
-                if v != NO_VOXEL:
-                    p_stamp[v] = mark
+        _object_boxes(pasted, pasted_object, q_off[s], q_off[s + 1], res, inv_res, _BOX_MARGIN, boxes)
+        any_box = _box_columns(boxes, o, columns)
+        for i in range(p_off[s], p_off[s + 1]):  # real endpoints: their labels are decided at the end
+            v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
+            end_p[i] = v
+            if not skip[i] and v != NO_VOXEL:
+                p_stamp[v] = mark
+                n_touched = _touch(v, counted, f_stamp, flags, touched, n_touched)
         for i in range(p_off[s], p_off[s + 1]):  # rays of P, stopped by pasted points
             if skip[i]:
                 keep_p[i] = False
+                continue
+            v = end_p[i]
+            if not (any_box and _meets_pasted(points, i, o, columns, boxes)):
+                walk(o[0], o[1], o[2], points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims,
+                     f_stamp, np.uint16(counted), 0, misses, True, None)
+                if v != NO_VOXEL:
+                    flags[v] |= _OCC_P
+                keep_p[i] = True
                 continue
             m = trace(o[0], o[1], o[2], points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims, buf)
             stopped = False
@@ -230,14 +343,13 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                 if q_stamp[v] == mark and blocker_q[v] != 0:
                     stopped = True
                     break
-                n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
+                n_touched = _touch(v, counted, f_stamp, flags, touched, n_touched)
                 flags[v] |= _FREE
-            v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
+            v = end_p[i]
             if not stopped and v != NO_VOXEL:
                 if q_stamp[v] == mark and blocker_q[v] != 0:
                     stopped = True
                 else:
-                    n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
                     flags[v] |= _OCC_P
             keep_p[i] = not stopped
         for i in range(q_off[s], q_off[s + 1]):  # rays of Q: stopped by other objects; P's voxels per mode
@@ -254,13 +366,13 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                 if real and mode == _CULLING:
                     stopped = True  # the voxel it stops at keeps what the other rays made it
                     break
-                n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
+                n_touched = _touch(v, counted, f_stamp, flags, touched, n_touched)
                 if real and mode == _DRILLING:
                     flags[v] |= _DRILLED
                 flags[v] |= _FREE
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
             if not stopped and v != NO_VOXEL:
-                n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
+                n_touched = _touch(v, counted, f_stamp, flags, touched, n_touched)
                 flags[v] |= _OCC_Q
             keep_q[i] = not stopped
         for t in range(n_touched):  # the sweep's labels, summed; flags keep only the occupied bit
@@ -270,24 +382,26 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                 hits[v] += 1
                 flags[v] = _OCC_P
             else:
-                if f & (_FREE | _DRILLED):
+                if (f & (_FREE | _DRILLED)) or f_stamp[v] == counted + 2:
                     misses[v] += 1
                 flags[v] = 0
         for i in range(p_off[s], p_off[s + 1]):
             if not skip[i]:
-                v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
+                v = end_p[i]
                 if v != NO_VOXEL:
-                    keep_p[i] = f_stamp[v] == mark and flags[v] == _OCC_P
+                    keep_p[i] = f_stamp[v] > counted and flags[v] == _OCC_P
         for i in range(q_off[s], q_off[s + 1]):
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
             if v != NO_VOXEL:
-                keep_q[i] = f_stamp[v] == mark and flags[v] == _OCC_P
+                keep_q[i] = f_stamp[v] > counted and flags[v] == _OCC_P
 
 
 class AugmentScratch:
     """The per-voxel stamps and flags of :func:`augmented_counts`, kept between calls (one per
     loader process): stamps grow by the sweeps of each call, so nothing is zeroed per call.
     Small dtypes, as the walks touch them at random (65 MB at the paper grid)."""
+
+    MAX_MARK = np.iinfo(np.uint16).max // 3 - 1  # f_stamp holds 3 (base + s + 1) + 2
 
     def __init__(self, grid: Grid) -> None:
         n_vox = int(np.prod(grid.shape))
@@ -302,7 +416,7 @@ class AugmentScratch:
 
     def marks(self, n_sweeps: int) -> int:
         """The base of this call's stamps; every stamp array is cleared when they would overflow."""
-        if self.base + n_sweeps > np.iinfo(np.uint16).max:
+        if self.base + n_sweeps > self.MAX_MARK:
             for a in (self.q_stamp, self.p_stamp, self.f_stamp):
                 a[:] = 0
             self.base = 0

@@ -104,6 +104,36 @@ ngjit = nb.njit(**JIT)
 ngjit_parallel = nb.njit(**JIT, parallel=True)
 
 
+# rays binned by direction from their origin (the online pass, Alg. 1's fused kernel)
+BIN = math.radians(0.5)
+N_AZ = int(round(2 * math.pi / BIN))
+N_EL = int(round(math.pi / BIN))
+
+
+@nb.njit(**JIT)
+def atan2_approx(y, x):
+    """atan2 within 2e-5 rad (a polynomial on the octant), at half of libm's cost, for binning rays
+    by direction: every range of bins marked from it keeps a bin's margin on each side (0.5
+    degree, over 200 times the errors together), so a ray still falls in every range that its
+    true direction does."""
+    # selects, not branches: the signs and octants of a sweep's successive rays are unpredictable
+    ax, ay = abs(x), abs(y)
+    big, small = max(ax, ay), min(ax, ay)
+    a = small / (big if big > 0.0 else 1.0)  # 0 for the zero vector, whose azimuth is arbitrary
+    s = a * a
+    # Abramowitz & Stegun 4.4.49 on [0, 1], |error| <= 1e-5
+    r = a * (0.9998660 + s * (-0.3302995 + s * (0.1801410 + s * (-0.0851330 + s * 0.0208351))))
+    r = 0.5 * math.pi - r if ay > ax else r
+    r = math.pi - r if x < 0.0 else r
+    return -r if y < 0.0 else r
+
+
+@nb.njit(**JIT, inline="always")
+def azimuth_bin(dx, dy):
+    """The azimuth bin (0 .. N_AZ - 1) of the direction (dx, dy)."""
+    return min(int((atan2_approx(dy, dx) + math.pi) / BIN), N_AZ - 1)
+
+
 @nb.njit(**JIT, inline="always")
 def key(coord, inv_res):
     """OctoMap's coordToKey without the tree offset: floor(coordinate / resolution)."""
@@ -121,28 +151,41 @@ def end_voxel(px, py, pz, inv_res, lo, dims):
     return (gz * dims[1] + gy) * dims[0] + gx
 
 
-def _visit(idx, n, marks, occ_mark, free_mark, misses, buf):
-    """One voxel a ray marks free: into buf, or onto marks (and misses) unless already marked.
+def _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
+    """One voxel a ray marks free: into buf; onto marks (and misses) unless already marked; or,
+    with pending, as Alg. 1's fused kernel stamps its voxels.
 
-    Specialised at compile time on which of marks / misses / buf are None (see the overload).
+    Specialised at compile time on which of marks / misses / pending / buf are None (see the
+    overload).
     """
 
 
 @overload(_visit, inline="always", jit_options={"error_model": "numpy"})
-def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, buf):
+def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
     if isinstance(marks, types.NoneType):
-        def into_buffer(idx, n, marks, occ_mark, free_mark, misses, buf):
+        def into_buffer(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
             buf[n] = idx
         return into_buffer
+    if not isinstance(pending, types.NoneType):
+        def count_first_visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
+            # marks: three stamps a sweep, occ_mark (counted free), occ_mark + 1 (label pending),
+            # occ_mark + 2 (pending, marked free); older sweeps' stamps are smaller. A voxel not yet
+            # stamped in the sweep can only end free, as the caller stamps pending every voxel
+            # whose label depends on more, so its miss is counted now. Branch-free (unpredictable).
+            s = marks[idx]
+            new = s < occ_mark
+            marks[idx] = s + new * (occ_mark - s) + (s == occ_mark + 1)
+            misses[idx] += new
+        return count_first_visit
     if isinstance(misses, types.NoneType):
-        def mark(idx, n, marks, occ_mark, free_mark, misses, buf):
+        def mark(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
             s = marks[idx]
             # branch-free: whether a voxel is new is unpredictable
             new = (s != occ_mark) & (s != free_mark)
             marks[idx] = s + new * (free_mark - s)
         return mark
 
-    def mark_and_count(idx, n, marks, occ_mark, free_mark, misses, buf):
+    def mark_and_count(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
         s = marks[idx]
         new = (s != occ_mark) & (s != free_mark)
         marks[idx] = s + new * (free_mark - s)
@@ -151,13 +194,13 @@ def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, buf):
 
 
 @nb.njit(**JIT, inline="always")
-def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses, buf):
+def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses, pending, buf):
     """Walks one ray from the origin o to the point p over the voxels it marks free.
 
     All six coordinates are float32. The voxels are the in-grid ones among the origin's voxel and
     every voxel crossed before the end voxel (OctoMap's ``computeRayKeys``); none when o and p
-    share a voxel. Each is passed to :func:`_visit` (buf, or marks and misses; the unused ones
-    are None, which numba prunes at compile time). Returns the number of voxels visited.
+    share a voxel. Each is passed to :func:`_visit` (buf; or marks and misses, and pending; the
+    unused ones are None, which numba prunes at compile time). Returns the number of voxels visited.
     """
     sx, sy, sz = key(ox, inv_res), key(oy, inv_res), key(oz, inv_res)
     ex, ey, ez = key(px, inv_res), key(py, inv_res), key(pz, inv_res)
@@ -221,7 +264,7 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
     n = 0
     remaining = abs(ex - sx) + abs(ey - sy) + abs(ez - sz)
     if n_out == 0:
-        _visit(idx, n, marks, occ_mark, free_mark, misses, buf)
+        _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
         n = 1
         # The fast phase. From inside the grid, until the last steps before the end voxel, only
         # leaving the grid can stop the walk (the stopping rules fire only within a voxel or two
@@ -253,7 +296,7 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
                 if by == 0:
                     return n
             remaining -= 1
-            _visit(idx, n, marks, occ_mark, free_mark, misses, buf)
+            _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
             n += 1
         if stx != 0:
             gx = nx - bx if stx > 0 else bx - 1
@@ -296,7 +339,7 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
             if min(tx, min(ty, tz)) > flen:
                 break  # passed the endpoint without entering its voxel (rounding)
         if n_out == 0:
-            _visit(idx, n, marks, occ_mark, free_mark, misses, buf)
+            _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
             n += 1
     return n
 
@@ -304,7 +347,7 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
 @nb.njit(**JIT, inline="always")
 def trace(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, buf):
     """The voxels a ray marks free, in order from the sensor, written to buf; returns their count."""
-    return walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, None, 0, 0, None, buf)
+    return walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, None, 0, 0, None, None, buf)
 
 
 

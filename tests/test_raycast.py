@@ -339,6 +339,61 @@ def test_fused_alg1_over_sweeps_equals_the_per_sweep_reference(scene) -> None:
             np.testing.assert_array_equal(ours, ref)
 
 
+# compact pasted objects (points within a metre of a centre), so that most rays pass them by and
+# the fused kernel walks them as plain rays
+compact_objects = st.lists(st.tuples(point3, st.lists(st.tuples(st.floats(-1, 1, width=32), st.floats(-1, 1, width=32),
+                                                                 st.floats(-1, 1, width=32)), min_size=1, max_size=8)),
+                           min_size=1, max_size=3)
+
+
+def _compact(objects) -> tuple[np.ndarray, np.ndarray]:
+    q = [np.float32(c) + np.asarray(d, np.float32) for c, ds in objects for d in ds]
+    obj = [k for k, (_, ds) in enumerate(objects) for _ in ds]
+    return np.asarray(q, np.float32).reshape(-1, 3), np.asarray(obj, np.int64)
+
+
+@PROPERTY
+@given(compact_objects, clouds, origin3)
+def test_a_ray_that_meets_a_pasted_voxel_is_never_walked_as_a_plain_one(objects, cloud, origin) -> None:
+    """The fused kernel's test of which rays can meet a pasted voxel (the boxes of each object's
+    voxels, their azimuth bins) keeps every ray that crosses one or ends in one."""
+    q, obj = _compact(objects)
+    res = float(GRID.voxel)
+    o = np.asarray(origin, np.float32)
+    boxes = np.empty((obj.max() + 1, 6))
+    raycast._object_boxes(q, obj, 0, len(q), res, 1.0 / res, raycast._BOX_MARGIN, boxes)
+    columns = np.zeros(raycast.N_AZ, np.uint8)
+    raycast._box_columns(boxes, o, columns)
+    pasted_voxels = set(_linear([key_of(x, GRID.voxel) for x in q]))
+    # rays to the pasted points themselves, to the random cloud and just past the objects
+    rays = np.concatenate([q, np.asarray(cloud, np.float32).reshape(-1, 3), o + 1.5 * (q - o)]).astype(np.float32)
+    for i, p in enumerate(rays):
+        reached = set(kernel_ray(o, p)) | set(_linear([key_of(p, GRID.voxel)]))
+        if reached & pasted_voxels:
+            assert raycast._meets_pasted(rays, i, o, columns, boxes)
+
+
+@PROPERTY
+@given(st.lists(st.tuples(clouds, compact_objects, origin3), min_size=1, max_size=3), st.sampled_from(raycast.MODES))
+def test_fused_alg1_with_compact_objects_equals_the_per_sweep_reference(sweeps, mode) -> None:
+    """As above, with objects that most rays pass by (walked as a plain raycast's rays)."""
+    p = [np.asarray(c, np.float32).reshape(-1, 3) for c, _, _ in sweeps]
+    qs = [_compact(objects) for _, objects, _ in sweeps]
+    origins = np.array([o for _, _, o in sweeps], dtype=np.float64)
+    removed = [np.zeros(len(x), bool) for x in p]
+    out = raycast.augmented_counts(p, removed, [q for q, _ in qs], [k for _, k in qs], origins, GRID, mode)
+    hits = np.zeros(GRID.shape, np.uint8)
+    misses = np.zeros(GRID.shape, np.uint8)
+    for s, (pts, (q, k), origin) in enumerate(zip(p, qs, origins, strict=True)):
+        labels, kp, kq = alg1_reference(pts, q, k, origin, GRID, mode)
+        hits += labels == 1
+        misses += labels == -1
+        np.testing.assert_array_equal(out.keep_points[s], kp)
+        np.testing.assert_array_equal(out.keep_pasted[s], kq)
+    np.testing.assert_array_equal(out.counts.hits, hits)
+    np.testing.assert_array_equal(out.counts.misses, misses)
+
+
 def test_fused_alg1_clears_its_stamps_before_they_overflow() -> None:
     rng = np.random.default_rng(0)
     p = [rng.uniform(-3, 3, (30, 3)).astype(np.float32) for _ in range(3)]
@@ -349,7 +404,7 @@ def test_fused_alg1_clears_its_stamps_before_they_overflow() -> None:
     fresh = raycast.augmented_counts(p, removed, q, obj, origins, GRID, "drilling")
     scratch = raycast.AugmentScratch(GRID)
     raycast.augmented_counts(p, removed, q, obj, origins, GRID, "drilling", scratch)
-    scratch.base = np.iinfo(np.uint16).max - 2  # the next call would overflow
+    scratch.base = scratch.MAX_MARK - 2  # the next call would overflow
     again = raycast.augmented_counts(p, removed, q, obj, origins, GRID, "drilling", scratch)
     assert scratch.base == 3
     np.testing.assert_array_equal(again.counts.hits, fresh.counts.hits)
