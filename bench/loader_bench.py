@@ -2,14 +2,16 @@
 and a plain temporal raycast of the same sweeps.
 
     .venv/bin/python bench/loader_bench.py --store cache/v1.0-mini-mini_train-paper.zarr \\
-        [--config paper] [--samples 20] [--mode drilling] [--json PATH]
+        [--config paper] [--samples 20] [--mode drilling] [--repeat 3] [--json PATH]
 
 For the same samples and the same pasted objects (the config's sampling, seed 0): ms per item with
 augmentation none, the loader's choice of path, the full recompute and the online pass; the
 objects pasted; the raycast of the sample's own sweeps (what the store saves); the overhead ratio
 (item with pasting minus item without, over the raycast). Every timed item of the loader's choice
 and of the online pass is checked against the full recompute (points and volume); a difference
-exits non-zero. One thread.
+exits non-zero. One thread. Each time is the best of --repeat runs of the same item (the VM's
+neighbours add tens of percent to single runs); the object database's opened arrays are
+forgotten before every run, so every run opens its objects' arrays as a cold item does.
 """
 
 from __future__ import annotations
@@ -32,10 +34,16 @@ from wysiwyg.pipeline.config import load_config
 from wysiwyg.pipeline.sweeps import read_sample
 
 
-def timed(ds: StoreDataset, k: int):
-    start = time.perf_counter()
-    item = ds[k]
-    return item, 1e3 * (time.perf_counter() - start)
+def timed(ds: StoreDataset, k: int, repeat: int):
+    """The item and the best of repeat runs (ms)."""
+    best = float("inf")
+    for _ in range(repeat):
+        if ds.db is not None:
+            ds.db.forget_open_arrays()
+        start = time.perf_counter()
+        item = ds[k]
+        best = min(best, 1e3 * (time.perf_counter() - start))
+    return item, best
 
 
 def main() -> None:
@@ -44,6 +52,7 @@ def main() -> None:
     parser.add_argument("--config", default="paper")
     parser.add_argument("--samples", type=int, default=20)
     parser.add_argument("--mode", default="drilling", choices=["naive", "culling", "drilling"])
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each item and raycast; the best is kept")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     numba.set_num_threads(1)
@@ -65,14 +74,16 @@ def main() -> None:
     for k in range(1, n + 1):
         k %= len(plain)
         i = int(plain.samples[k])
-        _, t_none = timed(plain, k)
+        _, t_none = timed(plain, k, args.repeat)
         items, times = {}, {}
         for name, ds in paths.items():
-            items[name], times[name] = timed(ds, k)
+            items[name], times[name] = timed(ds, k, args.repeat)
         sample = read_sample(plain.index, i, spec.dataroot, spec.sweeps.near_radius)
-        start = time.perf_counter()
-        raycast.temporal_counts(sample.points[::-1], sample.origins[::-1], cfg.grid, 1)
-        t_ray = 1e3 * (time.perf_counter() - start)
+        t_ray = float("inf")
+        for _ in range(args.repeat):
+            start = time.perf_counter()
+            raycast.temporal_counts(sample.points[::-1], sample.origins[::-1], cfg.grid, 1)
+            t_ray = min(t_ray, 1e3 * (time.perf_counter() - start))
         objects = len(items["full"].boxes) - len(plain[k].boxes)
         same = {name: bool(np.array_equal(items[name].points, items["full"].points)
                            and np.array_equal(items[name].visibility, items["full"].visibility))
@@ -88,7 +99,7 @@ def main() -> None:
     mean = {key: float(np.mean([s[key] for s in per_sample])) for key in
             ("none_ms", "drilling_ms", "full_ms", "online_ms", "raycast_ms", "objects")}
     overhead = (mean["drilling_ms"] - mean["none_ms"]) / mean["raycast_ms"]
-    print(f"machine: {machine()}; one thread")
+    print(f"machine: {machine()}; one thread; best of {args.repeat} runs per item")
     print(f"store: {args.store}, config {args.config} (grid {cfg.grid.shape}), {args.mode}, {n} samples, "
           f"objects per sample {mean['objects']:.2f} (min {min(s['objects'] for s in per_sample)}, "
           f"max {max(s['objects'] for s in per_sample)}); loader's path: "

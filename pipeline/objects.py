@@ -22,11 +22,13 @@ points of the objects chosen for pasting on demand.
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numba as nb
+import numcodecs
 import numpy as np
 import zarr
 from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex
@@ -38,6 +40,15 @@ COUNTS_ARRAY = "object_points"
 POINTS_GROUP = "objects"
 ROWS_PER_CHUNK = 4096  # points per chunk of a sample's object points (80 KB)
 OPEN_ARRAYS = 1024  # sample arrays the database keeps open
+# The layout write_sample gives a sample's array, in the Zarr v3 format's own terms: the chunk files
+# of such an array are read directly (see ObjectDatabase.points_of)
+DIRECT_LAYOUT = {
+    "data_type": "float32",
+    "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": [ROWS_PER_CHUNK, 5]}},
+    "chunk_key_encoding": {"name": "default", "configuration": {"separator": "/"}},
+    "fill_value": 0.0,
+    "storage_transformers": [],
+}
 
 
 class ObjectDatabaseError(ValueError):
@@ -180,6 +191,10 @@ class ObjectDatabase:
         self.label = self._boxes.label[self.row]
         self._group = root[POINTS_GROUP]
         self._open: dict = {}  # opened sample arrays (zarr AsyncArray)
+        store = root.store
+        self._folder = (Path(store.root) / self._group.path) if isinstance(store, zarr.storage.LocalStore) else None
+        self._direct: dict[int, bool] = {}  # per sample: whether its chunk files are read directly
+        self._zstd = numcodecs.Zstd()
         self._classes: dict[tuple[int, int], np.ndarray] = {}
 
     def of_class(self, label: int, min_points: int = 0) -> np.ndarray:
@@ -211,22 +226,80 @@ class ObjectDatabase:
             if len(self._open) >= OPEN_ARRAYS:
                 self._open.clear()
             path = f"{self._group.path}/{i}" if self._group.path else str(i)
-            self._open[i] = await zarr.api.asynchronous.open_array(store=self._group.store, path=path, mode="r")
+            # the format given: zarr otherwise probes for version 2 metadata first (1.2 -> 0.9 ms)
+            self._open[i] = await zarr.api.asynchronous.open_array(store=self._group.store, path=path, mode="r",
+                                                                   zarr_format=3)
         return self._open[i]
 
+    def forget_open_arrays(self) -> None:
+        """Closes the sample arrays kept open and forgets their layouts, so that the next reads
+        open them again (benchmarks of a cold read)."""
+        self._open.clear()
+        self._direct.clear()
+
+    def _reads_directly(self, i: int) -> bool:
+        """Whether sample i's array has the layout of DIRECT_LAYOUT, read from its metadata file
+        (a plain JSON read, a tenth of zarr's open); anything else is read through zarr."""
+        if i not in self._direct:
+            if len(self._direct) >= OPEN_ARRAYS:
+                self._direct.clear()
+            ok = False
+            if self._folder is not None:
+                try:
+                    meta = json.loads((self._folder / str(i) / "zarr.json").read_text())
+                    codecs = meta.get("codecs", [])
+                    ok = (meta.get("zarr_format") == 3 and meta.get("node_type") == "array"
+                          and len(meta.get("shape", ())) == 2 and meta["shape"][1] == 5
+                          and all(meta.get(name) == value for name, value in DIRECT_LAYOUT.items())
+                          and len(codecs) == 2 and codecs[0] == {"name": "bytes", "configuration": {"endian": "little"}}
+                          and codecs[1].get("name") == "zstd")
+                except (OSError, ValueError, KeyError, TypeError):
+                    ok = False
+            self._direct[i] = ok
+        return self._direct[i]
+
+    def _chunk(self, i: int, c: int) -> np.ndarray:
+        """Chunk c of sample i's array (ROWS_PER_CHUNK, 5), decoded as the Zarr v3 codecs bytes
+        (little endian) and zstd say; a chunk that was never written holds the fill value."""
+        try:
+            raw = (self._folder / str(i) / "c" / str(c) / "0").read_bytes()
+        except FileNotFoundError:
+            return np.zeros((ROWS_PER_CHUNK, 5), np.float32)
+        return np.frombuffer(self._zstd.decode(raw), dtype="<f4").reshape(ROWS_PER_CHUNK, 5)
+
     def points_of(self, ks) -> list[np.ndarray]:
-        """(n, 5) float32 points of each object in ks, reading only the chunks that hold them. The
-        opens and reads go out together (zarr works asynchronously, and a read's fixed cost is most
-        of an object's: 40 bus objects, 3.8 -> 0.9 ms an object)."""
+        """(n, 5) float32 points of each object in ks, reading only the chunks that hold them.
+        Through zarr a read costs about 1.5 ms an object, most of it zarr's own asynchronous
+        machinery (a sync round trip, a thread per file read and per decode); so a sample's array
+        of the layout write_sample gives it (checked on its metadata) has its chunk files read and
+        decoded here as the Zarr v3 format defines them (0.3 ms a chunk), and any other through
+        zarr, the opens and reads going out together (40 bus objects, 3.8 -> 0.9 ms an object)."""
         parts = [(int(self.sample[k]), int(self.start[k]), int(self.num_points[k])) for k in ks]
+        out: list[np.ndarray | None] = [None] * len(parts)
+        chunks: dict[tuple[int, int], np.ndarray] = {}
+        through_zarr = []
+        for j, (i, start, n) in enumerate(parts):
+            if not self._reads_directly(i):
+                through_zarr.append(j)
+                continue
+            first, last = start // ROWS_PER_CHUNK, (start + n - 1) // ROWS_PER_CHUNK
+            for c in range(first, last + 1):
+                if (i, c) not in chunks:
+                    chunks[i, c] = self._chunk(i, c)
+            rows = np.concatenate([chunks[i, c] for c in range(first, last + 1)]) if last > first else chunks[i, first]
+            offset = start - first * ROWS_PER_CHUNK
+            out[j] = rows[offset:offset + n].copy()
 
         async def read(i: int, start: int, n: int) -> np.ndarray:
             return await (await self._array(i)).getitem(slice(start, start + n))
 
         async def read_all():
-            return await asyncio.gather(*(read(*p) for p in parts))
+            return await asyncio.gather(*(read(*parts[j]) for j in through_zarr))
 
-        return list(sync(read_all())) if parts else []
+        if through_zarr:
+            for j, points in zip(through_zarr, sync(read_all()), strict=True):
+                out[j] = points
+        return out
 
     def object_points(self, k: int) -> np.ndarray:
         """(n, 5) float32 points of object k."""

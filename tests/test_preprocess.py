@@ -18,7 +18,7 @@ from wysiwyg.cli.main import cli
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import LogOddsConfig, load_config
 from wysiwyg.pipeline.nuscenes_index import as_text
-from wysiwyg.pipeline.objects import ObjectDatabaseError, open_objects, points_in_box
+from wysiwyg.pipeline.objects import ROWS_PER_CHUNK, ObjectDatabaseError, open_objects, points_in_box
 from wysiwyg.pipeline.preprocess import compute_volumes, preprocess
 from wysiwyg.pipeline.simulate.writer import simulate_dataset
 from wysiwyg.pipeline.store import BAD, COMPLETE, StoreError, VisibilityStore
@@ -283,6 +283,31 @@ def test_object_database(train_store: Path) -> None:
             np.testing.assert_array_equal(pts, merged[points_in_box(merged, db.box(k))].astype(np.float32))
         multi_sweep += len(np.unique(pts[:, 4])) > 1
     assert multi_sweep > 0
+
+
+def test_object_points_read_from_the_chunk_files_equal_zarrs_reads(train_store: Path, tmp_path: Path) -> None:
+    """The database reads the chunk files of the arrays in write_sample's layout itself: every
+    object equals zarr's read of its rows, across chunk boundaries too; an array in another
+    layout (here one sample's, rewritten with other chunks and no compressor) is read through zarr."""
+    copy = tmp_path / "copy.zarr"
+    shutil.copytree(train_store, copy)
+    group = zarr.open_group(str(copy), mode="r+")
+    other = int(np.flatnonzero(group["object_points"][...].sum(axis=1) > 0)[3])
+    points = group["objects"][str(other)][...]
+    group["objects"].create_array(str(other), shape=points.shape, dtype="float32", chunks=(1000, 5),
+                                  compressors=None, overwrite=True)[...] = points
+    store = VisibilityStore.open(copy)
+    db = open_objects(store.group, store.index, np.arange(len(store)), copy, "x")
+    ks = np.flatnonzero(db.sample <= other)
+    crossing = 0
+    arrays = {}
+    for k, got in zip(ks, db.points_of(ks), strict=True):
+        i, start, n = int(db.sample[k]), int(db.start[k]), int(db.num_points[k])
+        arrays.setdefault(i, zarr.open_array(str(copy / "objects" / str(i)), mode="r"))
+        np.testing.assert_array_equal(got, arrays[i][start:start + n])
+        crossing += start // ROWS_PER_CHUNK != (start + n - 1) // ROWS_PER_CHUNK
+    assert crossing > 0
+    assert db._direct[other] is False and sum(db._direct.values()) == len(arrays) - 1
 
 
 def test_inspect_writes_pictures_and_refuses_bad_tokens(train_store: Path, tmp_path: Path) -> None:
