@@ -221,13 +221,16 @@ def _resolve_cover(cover, rows, bin_mark, columns, mark):
     rows[0], rows[1] = N_EL + 1, -1
 
 
-# per-voxel flags of a sweep's pass: flags_old for the original labels, flags_new for Alg. 1's
-_MARKED_FREE = 1  # a traced ray marks it free
-_PASTED_END = 2  # a pasted ray that is not stopped ends here
-_DRILLED = 4  # a pasted ray drilled through its original points
-_FREED_OUTSIDE_W = 8  # a ray outside the window marks it free (the same before and after)
-_LOST_REMAINDER = 16  # on the part of a window ray that Alg. 1 cuts off
-_SEEN_EVERY_SWEEP = 32  # observed in every sweep without an endpoint here: free in this one
+# per-voxel flags of a sweep's pass, one byte: U's membership, the original labels' (OLD_) and
+# Alg. 1's (the others); one array, so that marking a voxel is one read and one write
+_IN_U = 1  # the voxel is in U (listed in touched)
+_OLD_FREE = 2  # a traced ray marks it free in the original sweep
+_FREED_OUTSIDE_W = 4  # a ray outside the window marks it free (the same before and after)
+_SEEN_EVERY_SWEEP = 8  # observed in every sweep without an endpoint here: free in this one
+_NEW_FREE = 16  # a traced ray marks it free after pasting
+_PASTED_END = 32  # a pasted ray that is not stopped ends here
+_DRILLED = 64  # a pasted ray drilled through its original points
+_LOST_REMAINDER = 128  # on the part of a window ray that Alg. 1 cuts off
 
 
 @ngjit
@@ -240,11 +243,9 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     holds_p = scratch.holds_p
     ends_old = scratch.ends_old
     ends_lost = scratch.ends_lost  # endpoints of rays that Alg. 1 stops or drops: ends_old - ends_lost remain
-    flags_old = scratch.flags_old
-    flags_new = scratch.flags_new
+    flags = scratch.flags
     touched = scratch.touched
     n_touched = 0
-    in_u = scratch.in_u
     bin_mark = scratch.bin_mark
     prefix = scratch.prefix  # == stamp: marked free by a W ray before any pasted voxel (old and new alike)
     stats = scratch.stats
@@ -264,8 +265,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                 blocker_q[v] = k
             elif blocker_q[v] != k:
                 blocker_q[v] = -1
-            if not in_u[v]:
-                in_u[v] = True
+            if not flags[v] & _IN_U:
+                flags[v] = _IN_U
                 touched[n_touched] = v
                 n_touched += 1
     for i in range(n_p):
@@ -306,25 +307,23 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             if alive:
                 prefix[v] = np.uint16(stamp)  # the same mark before and after: no need to look at v for this ray
                 continue
-            if prefix[v] == stamp and not in_u[v]:
+            f = flags[v]
+            if prefix[v] == stamp and not f & _IN_U:
                 continue  # another ray marks it free before any pasted voxel, before and after alike
-            if not in_u[v]:
-                in_u[v] = True
+            if not f & _IN_U:
                 touched[n_touched] = v
                 n_touched += 1
-            flags_old[v] |= _MARKED_FREE
-            if stop_at != v:
-                flags_new[v] |= _LOST_REMAINDER
+            flags[v] = f | _IN_U | _OLD_FREE | (_LOST_REMAINDER if stop_at != v else 0)
         v = end_p[i]
         if v != NO_VOXEL:
-            if not in_u[v]:
-                in_u[v] = True
+            if not flags[v] & _IN_U:
+                flags[v] |= _IN_U
                 touched[n_touched] = v
                 n_touched += 1
             if alive and blocker_q[v] != 0:
                 alive = False
             elif not alive and stop_at != v:
-                flags_new[v] |= _LOST_REMAINDER
+                flags[v] |= _LOST_REMAINDER
         if stop_at != -1 or (removed[i] and m > 0):
             # the voxels this ray no longer marks may be marked by rays near it, outside W
             first = stop_at if stop_at != -1 else buf[0]
@@ -360,17 +359,16 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                     alive = False
                     break
                 if mode == _DRILLING:
-                    flags_new[v] |= _DRILLED
-            elif prefix[v] == stamp and not in_u[v]:
+                    flags[v] |= _DRILLED
+            elif prefix[v] == stamp and not flags[v] & _IN_U:
                 continue  # free before and after through a ray of W, and no endpoint changes here
-            if not in_u[v]:
-                in_u[v] = True
+            if not flags[v] & _IN_U:
                 touched[n_touched] = v
                 n_touched += 1
-            flags_new[v] |= _MARKED_FREE
+            flags[v] |= _IN_U | _NEW_FREE
         v = end_q[i]
         if alive and v != NO_VOXEL:
-            flags_new[v] |= _PASTED_END
+            flags[v] |= _PASTED_END
         keep_q[i] = alive
     # 3. voxels the traced rays leave undecided: rays outside W may still mark them free
     n_u = n_touched
@@ -379,15 +377,15 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     for j in range(n_u):
         v = touched[j]
         # seen: in how many sweeps the original scene observed v; all of them or none decides it
+        f = flags[v]
         if prefix[v] == stamp:
-            flags_old[v] |= _MARKED_FREE
-            flags_new[v] |= _MARKED_FREE
-        undecided_old = ends_old[v] == 0 and not (flags_old[v] & _MARKED_FREE) and 0 < seen[v] < n_sweeps
-        if ends_old[v] == 0 and not (flags_old[v] & _MARKED_FREE) and seen[v] == n_sweeps:
-            flags_old[v] |= _SEEN_EVERY_SWEEP
-        undecided_new = (not (flags_new[v] & _PASTED_END)) and ends_old[v] == ends_lost[v] \
-            and not (flags_new[v] & (_MARKED_FREE | _DRILLED))
-        if undecided_new and (flags_new[v] & _LOST_REMAINDER) and not undecided_old:
+            f |= _OLD_FREE | _NEW_FREE
+        undecided_old = ends_old[v] == 0 and not (f & _OLD_FREE) and 0 < seen[v] < n_sweeps
+        if ends_old[v] == 0 and not (f & _OLD_FREE) and seen[v] == n_sweeps:
+            f |= _SEEN_EVERY_SWEEP
+        flags[v] = f
+        undecided_new = (not (f & _PASTED_END)) and ends_old[v] == ends_lost[v] and not (f & (_NEW_FREE | _DRILLED))
+        if undecided_new and (f & _LOST_REMAINDER) and not undecided_old:
             need = True  # covered by its ray's disc
         elif undecided_old or undecided_new:
             _cover_bins(_voxel_bins(v, origin, res, lo, dims), cover, cover_rows)
@@ -408,22 +406,23 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             stats[6] += m
             for j in range(m):
                 v = buf[j]
-                if in_u[v]:
-                    flags_old[v] |= _FREED_OUTSIDE_W
+                if flags[v] & _IN_U:
+                    flags[v] |= _FREED_OUTSIDE_W
     # 4. old and new labels of U -> counts
     for j in range(n_u):
         v = touched[j]
-        outside = (flags_old[v] & _FREED_OUTSIDE_W) != 0
+        f = flags[v]
+        outside = (f & _FREED_OUTSIDE_W) != 0
         if ends_old[v] > 0:
             old = 1
-        elif (flags_old[v] & _MARKED_FREE) or outside or (flags_old[v] & _SEEN_EVERY_SWEEP):
+        elif f & (_OLD_FREE | _FREED_OUTSIDE_W | _SEEN_EVERY_SWEEP):
             old = -1
         else:
             old = 0
-        drilled = (flags_new[v] & _DRILLED) != 0
-        if (flags_new[v] & _PASTED_END) or (ends_old[v] > ends_lost[v] and not drilled):
+        drilled = (f & _DRILLED) != 0
+        if (f & _PASTED_END) or (ends_old[v] > ends_lost[v] and not drilled):
             new = 1
-        elif (flags_new[v] & _MARKED_FREE) or drilled or outside:
+        elif (f & _NEW_FREE) or drilled or outside:
             new = -1
         else:
             new = 0
@@ -441,7 +440,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         if removed[i]:
             keep_p[i] = False
         elif v != NO_VOXEL:
-            keep_p[i] = scratch.label[v] == 1 if in_u[v] else True
+            keep_p[i] = scratch.label[v] == 1 if flags[v] & _IN_U else True
         else:
             keep_p[i] = not stopped[i]
     for i in range(n_q):
@@ -455,9 +454,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         holds_p[v] = False
         ends_old[v] = 0
         ends_lost[v] = 0
-        flags_old[v] = 0
-        flags_new[v] = 0
-        in_u[v] = False
+        flags[v] = 0
         scratch.label[v] = 0
     for i in range(n_p):
         v = end_p[i]
@@ -468,7 +465,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     columns[:] = 0
 
 
-_Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_lost flags_old flags_new in_u touched label "
+_Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_lost flags touched label "
                                   "bin_mark prefix stats cover cover_rows columns")
 # what the passes made of a scratch traced, summed over its calls (benchmarks read it)
 STATS = ("rays", "window rays", "window steps", "pasted rays", "pasted steps", "outside rays", "outside steps",
@@ -486,8 +483,8 @@ class OnlineScratch:
         n = self.n_vox
         # small dtypes: the walks touch these arrays at random, so cache lines matter
         self.arrays = _Scratch(np.zeros(n, np.int16), np.zeros(n, np.bool_), np.zeros(n, np.uint16),
-                               np.zeros(n, np.uint16), np.zeros(n, np.uint8), np.zeros(n, np.uint8),
-                               np.zeros(n, np.bool_), np.zeros(n, np.int32), np.zeros(n, np.int8),
+                               np.zeros(n, np.uint16), np.zeros(n, np.uint8), np.zeros(n, np.int32),
+                               np.zeros(n, np.int8),
                                np.zeros(N_EL * N_AZ, np.uint8), np.zeros(n, np.uint16),
                                np.zeros(len(STATS), np.int64), np.zeros((N_EL + 1) * _COVER_W, np.int32),
                                np.array([N_EL + 1, -1], np.int64), np.zeros(N_AZ, np.uint8))
