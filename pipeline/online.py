@@ -234,6 +234,13 @@ _LOST_REMAINDER = 128  # on the part of a window ray that Alg. 1 cuts off
 
 
 @ngjit
+def _occupied_after(f, ends_old, ends_lost):
+    """A voxel of U's label after pasting is occupied: a pasted ray ends there, or a real point
+    that Alg. 1 keeps and no pasted ray drilled (f: its flags)."""
+    return (f & _PASTED_END) != 0 or (ends_old > ends_lost and not f & _DRILLED)
+
+
+@ngjit
 def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, mode, codes, hit_step, miss_step, seen,
                 n_sweeps, stamp, keep_p, keep_q, scratch, buf):
     """One sweep: updates the codes (a hit adds hit_step, a miss miss_step) in place from the original
@@ -412,41 +419,27 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     for j in range(n_u):
         v = touched[j]
         f = flags[v]
-        outside = (f & _FREED_OUTSIDE_W) != 0
         if ends_old[v] > 0:
-            old = 1
-        elif f & (_OLD_FREE | _FREED_OUTSIDE_W | _SEEN_EVERY_SWEEP):
-            old = -1
+            old = hit_step
         else:
-            old = 0
-        drilled = (f & _DRILLED) != 0
-        if (f & _PASTED_END) or (ends_old[v] > ends_lost[v] and not drilled):
-            new = 1
-        elif (f & _NEW_FREE) or drilled or outside:
-            new = -1
+            old = miss_step if f & (_OLD_FREE | _FREED_OUTSIDE_W | _SEEN_EVERY_SWEEP) else 0
+        if _occupied_after(f, ends_old[v], ends_lost[v]):
+            new = hit_step
         else:
-            new = 0
-        if old == 1:
-            codes[v] -= hit_step
-        elif old == -1:
-            codes[v] -= miss_step
-        if new == 1:
-            codes[v] += hit_step
-        elif new == -1:
-            codes[v] += miss_step
-        scratch.label[v] = new
+            new = miss_step if f & (_NEW_FREE | _DRILLED | _FREED_OUTSIDE_W) else 0
+        codes[v] += new - old  # (modulo 256, and the result is in range)
     for i in range(n_p):
         v = end_p[i]
         if removed[i]:
             keep_p[i] = False
         elif v != NO_VOXEL:
-            keep_p[i] = scratch.label[v] == 1 if flags[v] & _IN_U else True
+            keep_p[i] = _occupied_after(flags[v], ends_old[v], ends_lost[v]) if flags[v] & _IN_U else True
         else:
             keep_p[i] = not stopped[i]
     for i in range(n_q):
         v = end_q[i]
         if v != NO_VOXEL:
-            keep_q[i] = scratch.label[v] == 1
+            keep_q[i] = _occupied_after(flags[v], ends_old[v], ends_lost[v])
     # clear the scratch for the next sweep
     for j in range(n_u):
         v = touched[j]
@@ -455,7 +448,6 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         ends_old[v] = 0
         ends_lost[v] = 0
         flags[v] = 0
-        scratch.label[v] = 0
     for i in range(n_p):
         v = end_p[i]
         if v != NO_VOXEL:
@@ -465,7 +457,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     columns[:] = 0
 
 
-_Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_lost flags touched label "
+_Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_lost flags touched "
                                   "bin_mark prefix stats cover cover_rows columns")
 # what the passes made of a scratch traced, summed over its calls (benchmarks read it)
 STATS = ("rays", "window rays", "window steps", "pasted rays", "pasted steps", "outside rays", "outside steps",
@@ -484,7 +476,6 @@ class OnlineScratch:
         # small dtypes: the walks touch these arrays at random, so cache lines matter
         self.arrays = _Scratch(np.zeros(n, np.int16), np.zeros(n, np.bool_), np.zeros(n, np.uint16),
                                np.zeros(n, np.uint16), np.zeros(n, np.uint8), np.zeros(n, np.int32),
-                               np.zeros(n, np.int8),
                                np.zeros(N_EL * N_AZ, np.uint8), np.zeros(n, np.uint16),
                                np.zeros(len(STATS), np.int64), np.zeros((N_EL + 1) * _COVER_W, np.int32),
                                np.array([N_EL + 1, -1], np.int64), np.zeros(N_AZ, np.uint8))
