@@ -306,21 +306,24 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         stats[2] += m
         alive = not removed[i]
         stop_at = -1
-        for j in range(m):
-            v = buf[j]
-            if alive and blocker_q[v] != 0:
+        cut = 0
+        if alive:  # up to the first pasted voxel: the same mark before and after
+            while cut < m and blocker_q[buf[cut]] == 0:
+                prefix[buf[cut]] = np.uint16(stamp)
+                cut += 1
+            if cut < m:
                 alive = False
-                stop_at = v
-            if alive:
-                prefix[v] = np.uint16(stamp)  # the same mark before and after: no need to look at v for this ray
-                continue
+                stop_at = buf[cut]
+        for j in range(cut, m):
+            # the part Alg. 1 cuts off (all of a removed point's ray) loses this ray's mark, unless
+            # another ray marks it free before any pasted voxel, before and after alike; branch-free
+            v = buf[j]
             f = flags[v]
-            if prefix[v] == stamp and not f & _IN_U:
-                continue  # another ray marks it free before any pasted voxel, before and after alike
-            if not f & _IN_U:
-                touched[n_touched] = v
-                n_touched += 1
-            flags[v] = f | _IN_U | _OLD_FREE | (_LOST_REMAINDER if stop_at != v else 0)
+            listed = (f & _IN_U) != 0
+            changes = (prefix[v] != stamp) | listed
+            touched[n_touched] = v  # (the list has a spare slot)
+            n_touched += changes & (not listed)
+            flags[v] = f | changes * (_IN_U | _OLD_FREE | (_LOST_REMAINDER if stop_at != v else 0))
         v = end_p[i]
         if v != NO_VOXEL:
             if not flags[v] & _IN_U:
@@ -475,7 +478,7 @@ class OnlineScratch:
         n = self.n_vox
         # small dtypes: the walks touch these arrays at random, so cache lines matter
         self.arrays = _Scratch(np.zeros(n, np.int16), np.zeros(n, np.bool_), np.zeros(n, np.uint16),
-                               np.zeros(n, np.uint16), np.zeros(n, np.uint8), np.zeros(n, np.int32),
+                               np.zeros(n, np.uint16), np.zeros(n, np.uint8), np.zeros(n + 1, np.int32),
                                np.zeros(N_EL * N_AZ, np.uint8), np.zeros(n, np.uint16),
                                np.zeros(len(STATS), np.int64), np.zeros((N_EL + 1) * _COVER_W, np.int32),
                                np.array([N_EL + 1, -1], np.int64), np.zeros(N_AZ, np.uint8))
