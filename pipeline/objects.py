@@ -261,11 +261,16 @@ class ObjectDatabase:
     def _chunk(self, i: int, c: int) -> np.ndarray:
         """Chunk c of sample i's array (ROWS_PER_CHUNK, 5), decoded as the Zarr v3 codecs bytes
         (little endian) and zstd say; a chunk that was never written holds the fill value."""
+        path = self._folder / str(i) / "c" / str(c) / "0"
         try:
-            raw = (self._folder / str(i) / "c" / str(c) / "0").read_bytes()
+            raw = path.read_bytes()
         except FileNotFoundError:
             return np.zeros((ROWS_PER_CHUNK, 5), np.float32)
-        return np.frombuffer(self._zstd.decode(raw), dtype="<f4").reshape(ROWS_PER_CHUNK, 5)
+        data = self._zstd.decode(raw)
+        if len(data) != ROWS_PER_CHUNK * 5 * 4:
+            raise ObjectDatabaseError(f"{path}: a chunk of {len(data)} bytes where the array's metadata says "
+                                      f"{ROWS_PER_CHUNK * 5 * 4}; the store is damaged, rebuild its object database")
+        return np.frombuffer(data, dtype="<f4").reshape(ROWS_PER_CHUNK, 5)
 
     def points_of(self, ks) -> list[np.ndarray]:
         """(n, 5) float32 points of each object in ks, reading only the chunks that hold them.
