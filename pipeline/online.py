@@ -442,19 +442,20 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         v = end_q[i]
         if v != NO_VOXEL:
             keep_q[i] = _occupied_after(flags[v], ends_old[v], ends_lost[v])
-    # clear the scratch for the next sweep
+    # clear the scratch for the next sweep: the flags where U is, the endpoint tables where they
+    # were written (the endpoints' voxels only)
     for j in range(n_u):
-        v = touched[j]
-        blocker_q[v] = 0
-        holds_p[v] = False
-        ends_old[v] = 0
-        ends_lost[v] = 0
-        flags[v] = 0
+        flags[touched[j]] = 0
     for i in range(n_p):
         v = end_p[i]
         if v != NO_VOXEL:
             ends_old[v] = 0
+            ends_lost[v] = 0
             holds_p[v] = False
+    for i in range(n_q):
+        v = end_q[i]
+        if v != NO_VOXEL:
+            blocker_q[v] = 0
     bin_mark[:] = 0
     columns[:] = 0
 

@@ -174,17 +174,22 @@ def test_online_equals_full_recompute_on_the_real_sweep_at_the_paper_grid(real_s
 
 
 def test_the_scratch_is_the_callers_and_reusable() -> None:
-    """Two calls on one scratch equal two calls on fresh ones; a scratch of another grid is refused."""
+    """Two calls on one scratch equal two calls on fresh ones, and a call leaves its per-sweep
+    tables cleared (each is cleared only where it was written); a scratch of another grid is
+    refused."""
     sweeps, pasted, objects, origins = _wall_scene(np.random.default_rng(4))
     grid = Grid(x_min=-8, x_max=8, y_min=-8, y_max=8, z_min=-2, z_max=2, voxel=0.25)
-    removed = [np.zeros(len(p), bool) for p in sweeps]
     cached = raycast.temporal_counts(sweeps, origins, grid)
     scratch = OnlineScratch(grid)
-    for mode in ("drilling", "culling"):
+    for mode in ("drilling", "culling", "naive"):
+        removed = [np.random.default_rng(5).random(len(p)) < (0.2 if mode == "naive" else 0.0) for p in sweeps]
         reused = online_pass(cached, sweeps, removed, pasted, objects, origins, grid, mode, scratch)
         fresh = online_pass(cached, sweeps, removed, pasted, objects, origins, grid, mode)
         np.testing.assert_array_equal(reused.counts.hits, fresh.counts.hits)
         np.testing.assert_array_equal(reused.counts.misses, fresh.counts.misses)
+        arrays = scratch.arrays
+        for name in ("blocker_q", "holds_p", "ends_old", "ends_lost", "flags", "bin_mark", "cover", "columns"):
+            assert not getattr(arrays, name).any(), name
     with pytest.raises(ValueError, match="scratch"):
         online_pass(cached, sweeps, removed, pasted, objects, origins, GRID, "drilling", scratch)
 
