@@ -42,6 +42,7 @@ from wysiwyg.pipeline.traversal import (
     as_points,
     atan2_approx,
     azimuth_bin,
+    azimuth_range,
     end_voxel,
     grid_args,
     ngjit,
@@ -105,17 +106,7 @@ def _voxel_bins(v, origin, res, lo, dims):
         a_lo, a_hi = 0, N_AZ - 1  # above or below the origin: every azimuth
         d_min = 0.0
     else:
-        cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
-        centre = atan2_approx(cy, cx)
-        lo_rel, hi_rel = 0.0, 0.0
-        for px in (x0, x1):
-            for py in (y0, y1):
-                rel = atan2_approx(py, px) - centre
-                rel = (rel + math.pi) % (2 * math.pi) - math.pi
-                lo_rel = min(lo_rel, rel)
-                hi_rel = max(hi_rel, rel)
-        a_lo = int(math.floor((centre + lo_rel + math.pi) / BIN)) - 1
-        a_hi = int(math.floor((centre + hi_rel + math.pi) / BIN)) + 1
+        a_lo, a_hi = azimuth_range(x0, y0, x1, y1)
         nxp = min(max(0.0, x0), x1) if not (x0 <= 0.0 <= x1) else 0.0
         nyp = min(max(0.0, y0), y1) if not (y0 <= 0.0 <= y1) else 0.0
         d_min = math.sqrt(nxp * nxp + nyp * nyp)

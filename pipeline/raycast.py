@@ -33,7 +33,6 @@ their inputs.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -41,7 +40,6 @@ import numba as nb
 import numpy as np
 from wysiwyg.pipeline.config import Grid, LogOddsConfig
 from wysiwyg.pipeline.traversal import (
-    BIN,
     FREE,
     MODES,
     N_AZ,
@@ -52,6 +50,7 @@ from wysiwyg.pipeline.traversal import (
     as_origin,
     as_points,
     azimuth_bin,
+    azimuth_range,
     end_voxel,
     grid_args,
     key,
@@ -224,15 +223,7 @@ def _box_columns(boxes, origin, columns):
         if x0 <= 0.0 <= x1 and y0 <= 0.0 <= y1:
             columns[:] = 1
             return True
-        centre = math.atan2(0.5 * (y0 + y1), 0.5 * (x0 + x1))
-        lo_rel, hi_rel = 0.0, 0.0
-        for cx in (x0, x1):
-            for cy in (y0, y1):
-                rel = (math.atan2(cy, cx) - centre + math.pi) % (2 * math.pi) - math.pi
-                lo_rel = min(lo_rel, rel)
-                hi_rel = max(hi_rel, rel)
-        a0 = int(math.floor((centre + lo_rel + math.pi) / BIN)) - 1
-        a1 = int(math.floor((centre + hi_rel + math.pi) / BIN)) + 1
+        a0, a1 = azimuth_range(x0, y0, x1, y1)
         for a in range(a0, a1 + 1):
             columns[a % N_AZ] = 1
     return marked

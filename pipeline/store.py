@@ -286,10 +286,6 @@ class VisibilityStore:
                              "unclamped rule (use the full recompute)")
         return self.temporal_raw(i)
 
-    def counts(self, i: int) -> TemporalCounts:
-        """The hit and miss counts of a sample (the unclamped ``counts`` encoding only)."""
-        return decode_counts(self.codes(i))
-
     def known(self, i: int) -> np.ndarray:
         return self.temporal_raw(i) > 0
 

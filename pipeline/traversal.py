@@ -134,6 +134,22 @@ def azimuth_bin(dx, dy):
     return min(int((atan2_approx(dy, dx) + math.pi) / BIN), N_AZ - 1)
 
 
+@nb.njit(**JIT)
+def azimuth_range(x0, y0, x1, y1):
+    """The azimuth bins (a0, a1; a1 may run past N_AZ and wraps) of the directions from the origin
+    into the rectangle [x0, x1] x [y0, y1] (relative to the origin, which lies outside it), a bin's
+    margin on each side."""
+    centre = atan2_approx(0.5 * (y0 + y1), 0.5 * (x0 + x1))
+    lo_rel, hi_rel = 0.0, 0.0
+    for px in (x0, x1):
+        for py in (y0, y1):
+            rel = (atan2_approx(py, px) - centre + math.pi) % (2 * math.pi) - math.pi
+            lo_rel = min(lo_rel, rel)
+            hi_rel = max(hi_rel, rel)
+    return (int(math.floor((centre + lo_rel + math.pi) / BIN)) - 1,
+            int(math.floor((centre + hi_rel + math.pi) / BIN)) + 1)
+
+
 @nb.njit(**JIT, inline="always")
 def key(coord, inv_res):
     """OctoMap's coordToKey without the tree offset: floor(coordinate / resolution)."""
