@@ -6,12 +6,14 @@ the same the raycasting kernels use, so a point's pillar lies over the voxel its
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 from torch import Tensor
 from wysiwyg.pipeline.config import Grid
+from wysiwyg.pipeline.traversal import key, ngjit
 
 POINT_FEATURES = 8  # r, z, dt, offsets to the pillar's point mean x y z, offsets to the pillar centre x y
 
@@ -35,47 +37,92 @@ def pillarize(points: np.ndarray, grid: Grid, max_points: int, max_pillars: int)
     Filled in point order, as the release's voxel generator: a pillar keeps its first max_points
     points, and a sample its first max_pillars pillars (in the order of their first points), so
     with points ordered keyframe first, then older sweeps, then pasted points, the keyframe is
-    kept whole. Points whose voxel lies outside the grid are dropped. The pillars come out in the
-    order of their first points.
+    kept whole. Points whose voxel lies outside the grid are dropped. The pillars come out by
+    sample, then in the order of their first points.
     """
-    nz, ny, nx = grid.shape
-    voxel = grid.voxel_index(points[:, 1:4])
-    inside = np.all((voxel >= 0) & (voxel < grid.dims_xyz), axis=1)
-    pts = points[inside]
-    ix, iy = voxel[inside, 0], voxel[inside, 1]
-    batch = pts[:, 0].astype(np.int64)
-    key = (batch * ny + iy) * nx + ix
-    order = np.argsort(key, kind="stable")  # grouped by pillar, in point order within each
-    key, pts = key[order], pts[order]
-    uniq, start, inverse = np.unique(key, return_index=True, return_inverse=True)
-    # each sample keeps the first max_pillars of its pillars, ranked by their first point
-    by_first = np.lexsort((order[start], uniq // (ny * nx)))  # by sample, then by first point
-    sample_of = uniq[by_first] // (ny * nx)
-    rank = np.arange(len(uniq)) - np.searchsorted(sample_of, sample_of, side="left")
-    kept_in_order = by_first[rank < max_pillars]
-    keep = np.zeros(len(uniq), bool)
-    keep[kept_in_order] = True
-    row_of = np.full(len(uniq), -1, np.int64)  # pillar -> output row
-    row_of[kept_in_order] = np.arange(len(kept_in_order))
-    slot = np.arange(len(key)) - start[inverse]  # position of each point within its pillar
-    use = keep[inverse] & (slot < max_points)
-    p = len(kept_in_order)
-    rows, slots, chunk = row_of[inverse[use]], slot[use], pts[use]
-    counts = np.bincount(rows, minlength=p).astype(np.float64)
-    sums = np.stack([np.bincount(rows, chunk[:, c], minlength=p) for c in (1, 2, 3)], 1)
-    mean = sums / np.maximum(counts, 1)[:, None]
-    k = uniq[kept_in_order]
-    cy, cx = (k // nx) % ny, k % nx
-    centre_x = grid.x_min + (cx + 0.5) * grid.voxel
-    centre_y = grid.y_min + (cy + 0.5) * grid.voxel
-    feats = np.zeros((p, max_points, POINT_FEATURES), np.float32)
-    mask = np.zeros((p, max_points), bool)
-    feats[rows, slots, 0] = np.hypot(chunk[:, 1], chunk[:, 2])
-    feats[rows, slots, 1] = chunk[:, 3]
-    feats[rows, slots, 2] = chunk[:, 4]
-    feats[rows, slots, 3:6] = chunk[:, 1:4] - mean[rows]
-    feats[rows, slots, 6] = chunk[:, 1] - centre_x[rows]
-    feats[rows, slots, 7] = chunk[:, 2] - centre_y[rows]
-    mask[rows, slots] = True
-    coords = np.stack([k // (ny * nx), cy, cx], 1).astype(np.int64)
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 5:
+        raise ValueError(f"pillarize takes (N, 5) points (batch, x, y, z, dt), got shape {pts.shape}")
+    pts = np.ascontiguousarray(pts, np.float32)
+    n_samples = int(pts[:, 0].max()) + 1 if len(pts) else 0
+    feats, mask, coords = _pillars_kernel(pts, 1.0 / grid.voxel, grid.lower_key, grid.dims_xyz, float(grid.x_min),
+                                          float(grid.y_min), float(grid.voxel), n_samples, max_points, max_pillars)
     return Pillars(torch.from_numpy(feats), torch.from_numpy(mask), torch.from_numpy(coords))
+
+
+@ngjit
+def _pillars_kernel(points, inv_res, lo, dims, x_min, y_min, voxel, n_samples, max_points, max_pillars):
+    """:func:`pillarize` in three passes over the points: pillars numbered by first point, the
+    kept points' sums (float64, in point order), the features."""
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    n = points.shape[0]
+    cells = ny * nx
+    pillar_of = np.full(n_samples * cells, -1, np.int64)  # cell key -> pillar, numbered by first point
+    cell_of = np.empty(n, np.int64)  # each point's cell key, -1 outside the grid
+    key_of = np.empty(n, np.int64)  # each pillar's cell key
+    n_pillars = 0
+    for i in range(n):
+        gx = key(points[i, 1], inv_res) - lo[0]
+        gy = key(points[i, 2], inv_res) - lo[1]
+        gz = key(points[i, 3], inv_res) - lo[2]
+        if gx < 0 or gy < 0 or gz < 0 or gx >= nx or gy >= ny or gz >= nz:
+            cell_of[i] = -1
+            continue
+        k = (int(points[i, 0]) * ny + gy) * nx + gx
+        cell_of[i] = k
+        if pillar_of[k] < 0:
+            pillar_of[k] = n_pillars
+            key_of[n_pillars] = k
+            n_pillars += 1
+    # output rows by sample, then by first point: each sample keeps its first max_pillars
+    first_row = np.zeros(n_samples + 1, np.int64)
+    for p in range(n_pillars):
+        first_row[key_of[p] // cells + 1] += 1
+    for s in range(n_samples):
+        first_row[s + 1] = first_row[s] + min(first_row[s + 1], max_pillars)
+    filled = np.zeros(n_samples, np.int64)
+    row_of = np.full(n_pillars, -1, np.int64)
+    coords = np.empty((first_row[n_samples], 3), np.int64)
+    for p in range(n_pillars):
+        k = key_of[p]
+        s = k // cells
+        if filled[s] < max_pillars:
+            r = first_row[s] + filled[s]
+            filled[s] += 1
+            row_of[p] = r
+            coords[r, 0] = s
+            coords[r, 1] = (k // nx) % ny
+            coords[r, 2] = k % nx
+    n_rows = coords.shape[0]
+    count = np.zeros(n_rows, np.int64)
+    sums = np.zeros((n_rows, 3), np.float64)
+    slot_of = np.full(n, -1, np.int64)  # a kept point's place in its pillar
+    for i in range(n):
+        if cell_of[i] < 0:
+            continue
+        r = row_of[pillar_of[cell_of[i]]]
+        if r < 0 or count[r] >= max_points:
+            continue
+        slot_of[i] = count[r]
+        count[r] += 1
+        for c in range(3):
+            sums[r, c] += np.float64(points[i, 1 + c])
+    feats = np.zeros((n_rows, max_points, POINT_FEATURES), np.float32)
+    mask = np.zeros((n_rows, max_points), np.bool_)
+    for i in range(n):
+        j = slot_of[i]
+        if j < 0:
+            continue
+        r = row_of[pillar_of[cell_of[i]]]
+        m = np.float64(count[r])
+        x, y, z = np.float64(points[i, 1]), np.float64(points[i, 2]), np.float64(points[i, 3])
+        feats[r, j, 0] = math.sqrt(x * x + y * y)  # hypotf's own rule: in double, rounded once
+        feats[r, j, 1] = points[i, 3]
+        feats[r, j, 2] = points[i, 4]
+        feats[r, j, 3] = x - sums[r, 0] / m
+        feats[r, j, 4] = y - sums[r, 1] / m
+        feats[r, j, 5] = z - sums[r, 2] / m
+        feats[r, j, 6] = x - (x_min + (coords[r, 2] + 0.5) * voxel)
+        feats[r, j, 7] = y - (y_min + (coords[r, 1] + 0.5) * voxel)
+        mask[r, j] = True
+    return feats, mask, coords

@@ -28,24 +28,27 @@ from wysiwyg.pipeline.config import Grid
 
 warnings.filterwarnings("ignore", category=nb.core.errors.NumbaIRAssumptionWarning)
 
-# The modules whose kernels inline this module's functions.
-INLINED_INTO = ("raycast", "online")
+# The modules whose kernels inline this module's functions, relative to this module's folder.
+INLINED_INTO = ("raycast", "online", "../model/pillars")
+
+
+def _numba_cache_folder(folder: str) -> Path:
+    """Where numba caches the kernels of the modules in a source folder."""
+    if nb.config.CACHE_DIR:
+        # numba's layout there (numba.core.caching.UserProvidedCacheLocator): the source folder's
+        # name and the SHA-1 of its absolute path
+        hashed = hashlib.sha1(folder.encode()).hexdigest()
+        return Path(nb.config.CACHE_DIR) / f"{os.path.basename(folder)}_{hashed}"
+    return Path(folder) / "__pycache__"
 
 
 def drop_stale_kernel_caches(source: Path = Path(__file__), dependents: tuple[str, ...] = INLINED_INTO) -> bool:
     """Numba's on-disk cache of a kernel is keyed on the kernel's own file only, so a kernel that
     inlines this module's walk keeps running the old walk after this file changes (numba issue
-    #1833). The cache files of the dependent modules are removed when this file's hash differs
-    from the one recorded beside them; returns whether they were. Races between processes are
-    harmless: a missing cache file only means a compile."""
-    if nb.config.CACHE_DIR:
-        # numba's layout there (numba.core.caching.UserProvidedCacheLocator): the source folder's
-        # name and the SHA-1 of its absolute path
-        folder = os.path.dirname(os.path.abspath(source))
-        hashed = hashlib.sha1(folder.encode()).hexdigest()
-        cache = Path(nb.config.CACHE_DIR) / f"{os.path.basename(folder)}_{hashed}"
-    else:
-        cache = source.parent / "__pycache__"
+    #1833). The cache files of the dependent modules (paths relative to the source's folder) are
+    removed when this file's hash differs from the one recorded beside them; returns whether they
+    were. Races between processes are harmless: a missing cache file only means a compile."""
+    cache = _numba_cache_folder(os.path.dirname(os.path.abspath(source)))
     digest = hashlib.sha256(source.read_bytes()).hexdigest()
     stamp = cache / f"{source.stem}.source-sha256"
     try:
@@ -54,8 +57,10 @@ def drop_stale_kernel_caches(source: Path = Path(__file__), dependents: tuple[st
     except OSError:
         pass
     dropped = False
-    for name in dependents:
-        for f in list(cache.glob(f"{name}.*.nbi")) + list(cache.glob(f"{name}.*.nbc")):
+    for dependent in dependents:
+        module = Path(os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(source)), dependent)))
+        folder = _numba_cache_folder(str(module.parent))
+        for f in list(folder.glob(f"{module.name}.*.nbi")) + list(folder.glob(f"{module.name}.*.nbc")):
             try:
                 f.unlink()
                 dropped = True

@@ -5,6 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from reference_batch import pillarize_reference
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchor_grid, head_anchors
 from wysiwyg.model.network import TwoStreamPointPillars, scatter
 from wysiwyg.model.pillars import pillarize
@@ -115,3 +118,42 @@ def test_a_vanilla_as_wide_as_the_two_stream_network() -> None:
         two_stream = count(cfg.grid, cfg.detector)
         assert abs(count(cfg.grid, replace(cfg.detector, fusion="none", vanilla_width=1.0)) / two_stream - 1) < 0.1
         assert count(cfg.grid, replace(cfg.detector, fusion="none")) < 0.6 * two_stream
+
+
+def _random_points(rng: np.random.Generator, n: int, samples: int, spread: float) -> np.ndarray:
+    """Points in few cells (so that pillars overflow) and some outside the grid; batch column sorted."""
+    batch = np.sort(rng.integers(0, samples, n))
+    xy = rng.normal(0.0, spread, (n, 2))
+    xy[rng.random(n) < 0.05] = 200.0  # outside the grid
+    z = rng.uniform(-6.0, 4.0, n)  # some above or below it
+    return np.concatenate([batch[:, None], xy, z[:, None], rng.uniform(0, 0.5, (n, 1))], 1).astype(np.float32)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(0, 400), samples=st.integers(1, 3),
+       spread=st.sampled_from([0.3, 2.0, 20.0]), max_points=st.integers(1, 6), max_pillars=st.integers(1, 40))
+def test_pillarize_equals_the_reference(seed: int, n: int, samples: int, spread: float, max_points: int,
+                                        max_pillars: int) -> None:
+    pts = _random_points(np.random.default_rng(seed), n, samples, spread)
+    if n == 0:
+        pts = np.zeros((0, 5), np.float32)
+    got = pillarize(pts, TINY.grid, max_points, max_pillars)
+    want = pillarize_reference(pts, TINY.grid, max_points, max_pillars)
+    for field in ("features", "mask", "coords"):
+        assert torch.equal(getattr(got, field), getattr(want, field)), field
+
+
+def test_pillarize_equals_the_reference_on_the_real_sweep(real_sweep_path) -> None:
+    from wysiwyg.pipeline.sweeps import load_sweep
+
+    cfg = load_config("paper")
+    sweep = load_sweep(real_sweep_path)
+    # two samples: the sweep, and the sweep shifted by 0.1 m, each with a time column
+    pts = np.concatenate([np.concatenate([np.full((len(sweep), 1), b, np.float32), sweep[:, :3] + 0.1 * b,
+                                          np.full((len(sweep), 1), 0.05 * b, np.float32)], 1) for b in (0, 1)])
+    det = cfg.detector
+    got = pillarize(pts, cfg.grid, det.max_points_per_pillar, det.max_pillars_train)
+    want = pillarize_reference(pts, cfg.grid, det.max_points_per_pillar, det.max_pillars_train)
+    assert got.features.shape[0] > 1000
+    for field in ("features", "mask", "coords"):
+        assert torch.equal(getattr(got, field), getattr(want, field)), field

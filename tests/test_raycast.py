@@ -475,3 +475,17 @@ def test_kernel_caches_under_numba_cache_dir_are_dropped_too(tmp_path, monkeypat
     assert drop_stale_kernel_caches(source, ("raycast",))
     assert not list(cache.glob("*.nbi")) and (cache / "walk.source-sha256").exists()
     assert not (source.parent / "__pycache__").exists()
+
+
+def test_kernel_caches_of_a_module_in_another_folder_are_dropped_too(tmp_path) -> None:
+    from wysiwyg.pipeline.traversal import drop_stale_kernel_caches
+
+    source = tmp_path / "pipeline" / "walk.py"
+    other = tmp_path / "model" / "__pycache__"
+    source.parent.mkdir()
+    other.mkdir(parents=True)
+    source.write_text("def walk(): return 1\n")
+    (other / "pillars._kernel-10.py311.nbi").touch()
+    (other / "boxes._kernel-10.py311.nbi").touch()
+    assert drop_stale_kernel_caches(source, ("../model/pillars",))
+    assert [p.name for p in other.glob("*.nbi")] == ["boxes._kernel-10.py311.nbi"]
