@@ -11,10 +11,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
-from wysiwyg.model.boxes import BoxCoder, nearest_bev_iou
+from wysiwyg.model.boxes import BoxCoder, nearest_bev
 from wysiwyg.pipeline.config import DetectorConfig, Grid
+from wysiwyg.pipeline.traversal import ngjit
 
 IGNORE, NEGATIVE = -1, 0  # label sentinels; positives are 1 + class index within the head
 
@@ -91,46 +93,132 @@ class Targets:
     weight: Tensor  # (A,) float: the matched box's loss weight for positives, 1 elsewhere
 
 
+@dataclass(frozen=True)
+class ClassAnchors:
+    """The anchors of one class of a head, as :func:`assign` matches them."""
+
+    index: Tensor  # (a,) their positions among the head's anchors
+    matched_by: np.ndarray  # (a, 4) float32 nearest-BEV boxes, or (a, 2) float64 centres by distance
+
+
+def class_anchors(anchors: Tensor, anchor_class: Tensor, classes: tuple[str, ...]) -> list[ClassAnchors]:
+    """Per class of a head, its anchors' positions and what they are matched by (the same for
+    every sample: build it once per head)."""
+    out = []
+    for c, name in enumerate(classes):
+        ai = torch.nonzero(anchor_class == c).squeeze(1)
+        if ANCHORS[name].by_distance:
+            out.append(ClassAnchors(ai, np.ascontiguousarray(anchors[ai, :2].numpy(), np.float64)))
+        else:
+            out.append(ClassAnchors(ai, np.ascontiguousarray(nearest_bev(anchors[ai]).numpy())))
+    return out
+
+
 def assign(anchors: Tensor, anchor_class: Tensor, classes: tuple[str, ...], gt_boxes: Tensor, gt_class: Tensor,
-           gt_weight: Tensor | None = None, coder: BoxCoder | None = None) -> Targets:
+           gt_weight: Tensor | None = None, coder: BoxCoder | None = None,
+           by_class: list[ClassAnchors] | None = None) -> Targets:
     """Matches anchors (A, 7) of a head to its ground truth: gt_boxes (G, 9), gt_class (G,) in-head
-    indices, gt_weight (G,) each box's loss weight (default 1)."""
+    indices, gt_weight (G,) each box's loss weight (default 1); by_class is
+    :func:`class_anchors` of the head, when the caller keeps it."""
     coder = coder or BoxCoder()
+    by_class = by_class or class_anchors(anchors, anchor_class, classes)
     n = anchors.shape[0]
     labels = torch.full((n,), NEGATIVE, dtype=torch.long)
     matched = torch.full((n,), -1, dtype=torch.long)
     for c, name in enumerate(classes):
         spec = ANCHORS[name]
-        ai = torch.nonzero(anchor_class == c).squeeze(1)
+        ai = by_class[c].index
         gi = torch.nonzero(gt_class == c).squeeze(1)
         if gi.numel() == 0 or ai.numel() == 0:
             continue
         if spec.by_distance:
-            similarity = 1.0 - torch.cdist(anchors[ai, :2], gt_boxes[gi, :2]) ** 2  # (a, g)
+            g = np.ascontiguousarray(gt_boxes[gi, :2].numpy(), np.float64)
+            best, arg, col_best, col_arg = _best_by_distance(by_class[c].matched_by, g)
         else:
-            similarity = nearest_bev_iou(anchors[ai], gt_boxes[gi])  # (a, g)
-        best, arg = similarity.max(dim=1)
+            best, arg, col_best, col_arg = _best_by_iou(by_class[c].matched_by,
+                                                        np.ascontiguousarray(nearest_bev(gt_boxes[gi]).numpy()))
+        best, arg, col_best, col_arg = (torch.from_numpy(x) for x in (best, arg, col_best, col_arg))
         pos, neg = best >= spec.match, best < spec.unmatch
-        reachable = similarity.max(dim=0).values > 0
+        reachable = col_best > 0
         # every box keeps its best anchor, whatever the thresholds say (if it overlaps any)
-        forced = similarity.argmax(dim=0)[reachable]
+        forced = col_arg[reachable]
         arg[forced] = torch.nonzero(reachable).squeeze(1)
         pos[forced] = True
         cls_labels = torch.where(pos, c + 1, torch.where(neg, NEGATIVE, IGNORE))
         # an anchor owned by this class: its label comes from this class only
         labels[ai] = cls_labels
         matched[ai] = torch.where(pos, gi[arg], -1)
-    positive = labels > 0
+    positive = torch.nonzero(labels > 0).squeeze(1)  # indices: one search of the mask, not one per use
     codes = torch.zeros((n, 9))
     direction = torch.zeros(n, dtype=torch.long)
     weight = torch.ones(n)
-    if positive.any():
+    if positive.numel():
         boxes = gt_boxes[matched[positive]]
-        codes[positive] = coder.encode(boxes, anchors[positive])
-        direction[positive] = direction_bin(boxes[:, 6] - anchors[positive, 6])
+        matched_anchors = anchors[positive]
+        codes[positive] = coder.encode(boxes, matched_anchors)
+        direction[positive] = direction_bin(boxes[:, 6] - matched_anchors[:, 6])
         if gt_weight is not None:
             weight[positive] = gt_weight[matched[positive]].float()
     return Targets(labels, codes, direction, weight)
+
+
+# The similarity of every anchor to every box of its class, reduced as torch's max and argmax
+# reduce the (anchors, boxes) matrix (the first index among equals), without the matrix.
+
+@ngjit
+def _best_by_iou(anchor_bev, gt_bev):
+    """Per anchor the best nearest-BEV IoU (float32, :func:`~wysiwyg.model.boxes.aligned_iou`'s
+    operations in its order) over the boxes and the first box reaching it; per box the same over
+    the anchors. anchor_bev (A, 4), gt_bev (G, 4) float32 x1, y1, x2, y2."""
+    n_a, n_g = anchor_bev.shape[0], gt_bev.shape[0]
+    best = np.full(n_a, -np.inf, np.float32)
+    arg = np.zeros(n_a, np.int64)
+    col_best = np.full(n_g, -np.inf, np.float32)
+    col_arg = np.zeros(n_g, np.int64)
+    tiny = np.float32(1e-9)
+    zero = np.float32(0.0)
+    area_g = np.empty(n_g, np.float32)
+    for j in range(n_g):
+        area_g[j] = (gt_bev[j, 2] - gt_bev[j, 0]) * (gt_bev[j, 3] - gt_bev[j, 1])
+    for i in range(n_a):
+        ax1, ay1, ax2, ay2 = anchor_bev[i, 0], anchor_bev[i, 1], anchor_bev[i, 2], anchor_bev[i, 3]
+        area_a = (ax2 - ax1) * (ay2 - ay1)
+        for j in range(n_g):
+            w = min(ax2, gt_bev[j, 2]) - max(ax1, gt_bev[j, 0])
+            h = min(ay2, gt_bev[j, 3]) - max(ay1, gt_bev[j, 1])
+            if w > zero and h > zero:
+                inter = w * h
+                iou = inter / max(area_a + area_g[j] - inter, tiny)
+            else:
+                iou = zero  # no overlap: an IoU of exactly 0
+            if iou > best[i]:
+                best[i] = iou
+                arg[i] = j
+            if iou > col_best[j]:
+                col_best[j] = iou
+                col_arg[j] = i
+    return best, arg, col_best, col_arg
+
+
+@ngjit
+def _best_by_distance(anchor_xy, gt_xy):
+    """As :func:`_best_by_iou` for the similarity 1 - d^2 of the centres' distance d (float64)."""
+    n_a, n_g = anchor_xy.shape[0], gt_xy.shape[0]
+    best = np.full(n_a, -np.inf, np.float64)
+    arg = np.zeros(n_a, np.int64)
+    col_best = np.full(n_g, -np.inf, np.float64)
+    col_arg = np.zeros(n_g, np.int64)
+    for i in range(n_a):
+        for j in range(n_g):
+            dx, dy = anchor_xy[i, 0] - gt_xy[j, 0], anchor_xy[i, 1] - gt_xy[j, 1]
+            s = 1.0 - (dx * dx + dy * dy)
+            if s > best[i]:
+                best[i] = s
+                arg[i] = j
+            if s > col_best[j]:
+                col_best[j] = s
+                col_arg[j] = i
+    return best, arg, col_best, col_arg
 
 
 def direction_bin(yaw_difference: Tensor) -> Tensor:

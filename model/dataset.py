@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.data import Dataset
-from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, HeadAnchors, assign
+from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, HeadAnchors, assign, class_anchors
 from wysiwyg.model.augment import PasteScratch, Scene, flip, paste, sample_objects
 from wysiwyg.model.pillars import Pillars, pillarize
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
@@ -69,8 +69,15 @@ def collate_inputs(items: list[Item], cfg: Config, train: bool) -> Inputs:
     points = np.concatenate([np.concatenate([np.full((len(it.points), 1), b, np.float32), it.points], 1)
                              for b, it in enumerate(items)])
     pillars = pillarize(points, cfg.grid, det.max_points_per_pillar, max_pillars)
-    visibility = torch.from_numpy(np.stack([it.visibility for it in items]))
+    visibility = torch.from_numpy(_stacked([it.visibility for it in items]))
     return Inputs([it.token for it in items], pillars, visibility)
+
+
+def _stacked(arrays: list) -> np.ndarray | torch.Tensor:
+    """np.stack / torch.stack, without the copy for a batch of one (a view with a batch axis)."""
+    if len(arrays) == 1:
+        return arrays[0][None] if isinstance(arrays[0], torch.Tensor) else np.ascontiguousarray(arrays[0][None])
+    return torch.stack(arrays) if isinstance(arrays[0], torch.Tensor) else np.stack(arrays)
 
 
 @dataclass(frozen=True)
@@ -210,6 +217,11 @@ class Collate:
         self.cfg, self.anchors, self.train = cfg, anchors, train
         self._large = torch.tensor([DETECTION_CLASSES.index(n) for n in LARGE_HEAD])
         self._small = torch.tensor([DETECTION_CLASSES.index(n) for n in SMALL_HEAD])
+        # the same for every batch: built once (and, in a DataLoader worker, moved to shared memory once)
+        self._by_class = {LARGE_HEAD: class_anchors(anchors.large, anchors.large_class, LARGE_HEAD),
+                          SMALL_HEAD: class_anchors(anchors.small, anchors.small_class, SMALL_HEAD)}
+        self._anchor_class = {LARGE_HEAD: self._large[anchors.large_class],
+                              SMALL_HEAD: self._small[anchors.small_class]}
 
     def _head(self, items: list[Item], anchors: torch.Tensor, anchor_class: torch.Tensor, classes: tuple[str, ...],
               global_ids: torch.Tensor) -> HeadTargets:
@@ -220,10 +232,10 @@ class Collate:
             in_head = (gl[:, None] == global_ids[None, :])
             keep = in_head.any(dim=1)
             targets.append(assign(anchors, anchor_class, classes, gt[keep], in_head[keep].float().argmax(dim=1),
-                                  torch.as_tensor(item.weights)[keep]))
-        return HeadTargets(*(torch.stack([getattr(t, f) for t in targets]) for f in ("labels", "codes", "direction",
-                                                                                      "weight")),
-                           global_ids[anchor_class])
+                                  torch.as_tensor(item.weights)[keep], by_class=self._by_class[classes]))
+        return HeadTargets(*(_stacked([getattr(t, f) for t in targets]) for f in ("labels", "codes", "direction",
+                                                                                    "weight")),
+                           self._anchor_class[classes])
 
     def __call__(self, items: list[Item]) -> Batch:
         inputs = collate_inputs(items, self.cfg, self.train)

@@ -1,12 +1,16 @@
 """Slow, obviously-correct references for the collate's kernels (numpy and torch, whole arrays).
 
 - :func:`pillarize_reference`: pillars by a stable sort of the points' cell keys and bincounts.
+- :func:`assign_reference`: anchor targets from the dense (anchors, boxes) similarity matrices.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
+from torch import Tensor
+from wysiwyg.model.anchors import ANCHORS, IGNORE, NEGATIVE, Targets, direction_bin
+from wysiwyg.model.boxes import BoxCoder, nearest_bev_iou
 from wysiwyg.model.pillars import POINT_FEATURES, Pillars
 from wysiwyg.pipeline.config import Grid
 
@@ -62,3 +66,46 @@ def pillarize_reference(points: np.ndarray, grid: Grid, max_points: int, max_pil
     mask[rows, slots] = True
     coords = np.stack([k // (ny * nx), cy, cx], 1).astype(np.int64)
     return Pillars(torch.from_numpy(feats), torch.from_numpy(mask), torch.from_numpy(coords))
+
+
+def assign_reference(anchors: Tensor, anchor_class: Tensor, classes: tuple[str, ...], gt_boxes: Tensor,
+                     gt_class: Tensor, gt_weight: Tensor | None = None, coder: BoxCoder | None = None) -> Targets:
+    """:func:`wysiwyg.model.anchors.assign` on the dense (anchors, boxes) similarity matrix of
+    each class, reduced by torch's max and argmax."""
+    coder = coder or BoxCoder()
+    n = anchors.shape[0]
+    labels = torch.full((n,), NEGATIVE, dtype=torch.long)
+    matched = torch.full((n,), -1, dtype=torch.long)
+    for c, name in enumerate(classes):
+        spec = ANCHORS[name]
+        ai = torch.nonzero(anchor_class == c).squeeze(1)
+        gi = torch.nonzero(gt_class == c).squeeze(1)
+        if gi.numel() == 0 or ai.numel() == 0:
+            continue
+        if spec.by_distance:
+            d = anchors[ai, None, :2].double() - gt_boxes[None, gi, :2].double()
+            similarity = 1.0 - (d**2).sum(-1)  # (a, g)
+        else:
+            similarity = nearest_bev_iou(anchors[ai], gt_boxes[gi])  # (a, g)
+        best, arg = similarity.max(dim=1)
+        pos, neg = best >= spec.match, best < spec.unmatch
+        reachable = similarity.max(dim=0).values > 0
+        # every box keeps its best anchor, whatever the thresholds say (if it overlaps any)
+        forced = similarity.argmax(dim=0)[reachable]
+        arg[forced] = torch.nonzero(reachable).squeeze(1)
+        pos[forced] = True
+        cls_labels = torch.where(pos, c + 1, torch.where(neg, NEGATIVE, IGNORE))
+        # an anchor owned by this class: its label comes from this class only
+        labels[ai] = cls_labels
+        matched[ai] = torch.where(pos, gi[arg], -1)
+    positive = labels > 0
+    codes = torch.zeros((n, 9))
+    direction = torch.zeros(n, dtype=torch.long)
+    weight = torch.ones(n)
+    if positive.any():
+        boxes = gt_boxes[matched[positive]]
+        codes[positive] = coder.encode(boxes, anchors[positive])
+        direction[positive] = direction_bin(boxes[:, 6] - anchors[positive, 6])
+        if gt_weight is not None:
+            weight[positive] = gt_weight[matched[positive]].float()
+    return Targets(labels, codes, direction, weight)

@@ -101,3 +101,35 @@ def test_assignment_by_hand() -> None:
 def test_direction_bin() -> None:
     assert direction_bin(torch.tensor([0.0, 0.4, math.pi, -math.pi + 0.1, math.pi / 2 - 0.01])).tolist() == \
         [0, 0, 1, 1, 0]
+
+
+def _random_boxes(rng: np.random.Generator, n: int, classes: int, spread: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Boxes (n, 9) around the origin and their classes; the last repeats the first, so that ties occur."""
+    size = rng.uniform(0.3, 12.0, (n, 3))
+    boxes = np.concatenate([rng.uniform(-spread, spread, (n, 2)), rng.uniform(-2, 1, (n, 1)), size,
+                            rng.choice([0.0, np.pi / 2, np.pi, 1.0], n)[:, None], rng.normal(0, 1, (n, 2))], 1)
+    cls = rng.integers(0, classes, n)
+    if n > 1:
+        boxes[-1], cls[-1] = boxes[0], cls[0]
+    return torch.as_tensor(boxes, dtype=torch.float32), torch.as_tensor(cls)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(0, 25), spread=st.sampled_from([3.0, 20.0, 60.0]),
+       head=st.sampled_from(["large", "small"]))
+def test_assignment_equals_the_dense_reference(seed: int, n: int, spread: float, head: str) -> None:
+    from reference_batch import assign_reference
+    from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, head_anchors
+    from wysiwyg.pipeline.config import load_config
+
+    cfg = load_config("tiny")
+    anchors = head_anchors(cfg.grid, cfg.detector)
+    a, owner, classes = ((anchors.large, anchors.large_class, LARGE_HEAD) if head == "large"
+                         else (anchors.small, anchors.small_class, SMALL_HEAD))
+    rng = np.random.default_rng(seed)
+    boxes, cls = _random_boxes(rng, n, len(classes), spread)
+    weight = torch.as_tensor(rng.uniform(0.1, 1.0, n), dtype=torch.float32)
+    got = assign(a, owner, classes, boxes, cls, weight)
+    want = assign_reference(a, owner, classes, boxes, cls, weight)
+    for field in ("labels", "codes", "direction", "weight"):
+        assert torch.equal(getattr(got, field), getattr(want, field)), field
