@@ -8,9 +8,9 @@ Resident memory of this process at start (imports done), with the train dataset 
 arrays the dataset holds (the store's index and the object database's index: what grows with
 the dataset), projected to nuScenes train (28,130 samples) by the store's samples; then items/s
 over the same --items x --workers items, batches of one through the training's collate, in this
-process and with --workers DataLoader worker processes (forked from the warm process), and the
-peak resident memory of a worker. Each process
-runs one thread.
+process and with --workers DataLoader worker processes (forked from the warm process), the best
+of --repeat alternating runs of each, and the peak resident memory of a worker (VmHWM). Each
+process runs one thread.
 """
 
 from __future__ import annotations
@@ -37,6 +37,14 @@ NUSCENES_TRAIN_SAMPLES = 28_130
 
 def rss_mb(process: psutil.Process) -> float:
     return process.memory_info().rss / 2**20
+
+
+def peak_resident_mb(process: psutil.Process) -> float:
+    """The process's peak resident memory (VmHWM), read from /proc."""
+    for line in Path(f"/proc/{process.pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return rss_mb(process)
 
 
 def held_array_bytes(obj: object, depth: int = 0, seen: set | None = None) -> int:
@@ -71,6 +79,7 @@ def main() -> None:
     parser.add_argument("--items", type=int, default=20, help="items timed in this process and per worker")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--mode", default="drilling", choices=["naive", "culling", "drilling"])
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each measurement, the best kept")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     one_thread()
@@ -89,24 +98,31 @@ def main() -> None:
     # batches of one through the training's collate (targets of both heads, tensors), as training
     # takes them: what a worker hands over is tensors in shared memory
     collate = Collate(cfg, head_anchors(cfg.grid, cfg.detector), train=True)
-    begin = time.perf_counter()
-    pasted = [collate([ds[k]]).pasted[0] for k in timed]
-    single = len(timed) / (time.perf_counter() - begin)
-    loader = DataLoader(torch.utils.data.Subset(ds, timed), batch_size=1, shuffle=False, num_workers=args.workers,
-                        worker_init_fn=one_thread, collate_fn=collate)
-    peak_worker = 0.0
-    items = 0
-    begin = time.perf_counter()
-    for _ in loader:
-        items += 1
-        if items == 1:  # the workers' start-up is not throughput
-            begin = time.perf_counter()
-        for child in me.children():
-            try:
-                peak_worker = max(peak_worker, rss_mb(child))
-            except psutil.NoSuchProcess:
-                pass
-    parallel = (items - 1) / (time.perf_counter() - begin)
+    pasted = []
+
+    def in_process() -> float:
+        begin = time.perf_counter()
+        pasted[:] = [collate([ds[k]]).pasted[0] for k in timed]
+        return len(timed) / (time.perf_counter() - begin)
+
+    def with_workers() -> tuple[float, float]:
+        loader = DataLoader(torch.utils.data.Subset(ds, timed), batch_size=1, shuffle=False,
+                            num_workers=args.workers, worker_init_fn=one_thread, collate_fn=collate)
+        batches = iter(loader)
+        next(batches)  # the workers' start-up is not throughput
+        begin = time.perf_counter()
+        for _ in range(len(timed) - 1):
+            next(batches)
+        rate = (len(timed) - 1) / (time.perf_counter() - begin)
+        peak = max(peak_resident_mb(child) for child in me.children())  # the workers are still up
+        del batches
+        return rate, peak
+
+    # best of --repeat runs each, alternating, so that a slow spell of the machine hits both alike
+    runs = [(in_process(), *with_workers()) for _ in range(args.repeat)]
+    single = max(r[0] for r in runs)
+    parallel = max(r[1] for r in runs)
+    peak_worker = max(r[2] for r in runs)
     n_store = len(ds.status)
     projected = held * NUSCENES_TRAIN_SAMPLES / n_store
     rows = [
@@ -118,6 +134,7 @@ def main() -> None:
         ("peak resident of a DataLoader worker", f"{peak_worker:.0f} MB"),
         ("items/s, this process", f"{single:.2f}"),
         (f"items/s, {args.workers} workers", f"{parallel:.2f} ({parallel / single:.2f}x)"),
+        ("runs (this process / workers, items/s)", " ".join(f"{a:.1f}/{b:.1f}" for a, b, _ in runs)),
         ("objects pasted per item", f"{np.mean(pasted):.2f}"),
     ]
     print(f"machine: {machine()}")

@@ -18,6 +18,7 @@ import torch
 from torch.utils.data import Dataset
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, HeadAnchors, assign, class_anchors
 from wysiwyg.model.augment import PasteScratch, Scene, flip, paste, sample_objects
+from wysiwyg.model.batch_memory import stacked
 from wysiwyg.model.pillars import Pillars, pillarize
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Config
@@ -69,15 +70,8 @@ def collate_inputs(items: list[Item], cfg: Config, train: bool) -> Inputs:
     points = np.concatenate([np.concatenate([np.full((len(it.points), 1), b, np.float32), it.points], 1)
                              for b, it in enumerate(items)])
     pillars = pillarize(points, cfg.grid, det.max_points_per_pillar, max_pillars)
-    visibility = torch.from_numpy(_stacked([it.visibility for it in items]))
+    visibility = stacked([torch.from_numpy(it.visibility) for it in items])
     return Inputs([it.token for it in items], pillars, visibility)
-
-
-def _stacked(arrays: list) -> np.ndarray | torch.Tensor:
-    """np.stack / torch.stack, without the copy for a batch of one (a view with a batch axis)."""
-    if len(arrays) == 1:
-        return arrays[0][None] if isinstance(arrays[0], torch.Tensor) else np.ascontiguousarray(arrays[0][None])
-    return torch.stack(arrays) if isinstance(arrays[0], torch.Tensor) else np.stack(arrays)
 
 
 @dataclass(frozen=True)
@@ -233,8 +227,8 @@ class Collate:
             keep = in_head.any(dim=1)
             targets.append(assign(anchors, anchor_class, classes, gt[keep], in_head[keep].float().argmax(dim=1),
                                   torch.as_tensor(item.weights)[keep], by_class=self._by_class[classes]))
-        return HeadTargets(*(_stacked([getattr(t, f) for t in targets]) for f in ("labels", "codes", "direction",
-                                                                                    "weight")),
+        return HeadTargets(*(stacked([getattr(t, f) for t in targets]) for f in ("labels", "codes", "direction",
+                                                                                   "weight")),
                            self._anchor_class[classes])
 
     def __call__(self, items: list[Item]) -> Batch:

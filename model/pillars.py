@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 from torch import Tensor
+from wysiwyg.model.batch_memory import batch_zeros
 from wysiwyg.pipeline.config import Grid
 from wysiwyg.pipeline.traversal import key, ngjit
 
@@ -45,15 +46,19 @@ def pillarize(points: np.ndarray, grid: Grid, max_points: int, max_pillars: int)
         raise ValueError(f"pillarize takes (N, 5) points (batch, x, y, z, dt), got shape {pts.shape}")
     pts = np.ascontiguousarray(pts, np.float32)
     n_samples = int(pts[:, 0].max()) + 1 if len(pts) else 0
-    feats, mask, coords = _pillars_kernel(pts, 1.0 / grid.voxel, grid.lower_key, grid.dims_xyz, float(grid.x_min),
-                                          float(grid.y_min), float(grid.voxel), n_samples, max_points, max_pillars)
-    return Pillars(torch.from_numpy(feats), torch.from_numpy(mask), torch.from_numpy(coords))
+    inv_res, lo, dims = 1.0 / grid.voxel, grid.lower_key, grid.dims_xyz
+    cell_of, pillar_of, row_of, coords = _number_pillars(pts, inv_res, lo, dims, n_samples, max_pillars)
+    feats = batch_zeros((len(coords), max_points, POINT_FEATURES), torch.float32)
+    mask = batch_zeros((len(coords), max_points), torch.bool)
+    _fill_pillars(pts, cell_of, pillar_of, row_of, coords, float(grid.x_min), float(grid.y_min), float(grid.voxel),
+                  feats.numpy(), mask.numpy())
+    return Pillars(feats, mask, torch.from_numpy(coords))
 
 
 @ngjit
-def _pillars_kernel(points, inv_res, lo, dims, x_min, y_min, voxel, n_samples, max_points, max_pillars):
-    """:func:`pillarize` in three passes over the points: pillars numbered by first point, the
-    kept points' sums (float64, in point order), the features."""
+def _number_pillars(points, inv_res, lo, dims, n_samples, max_pillars):
+    """Each point's cell key (-1 outside the grid), each cell's pillar (numbered by first point),
+    each pillar's output row (-1 when its sample has max_pillars before it), each row's coords."""
     nx, ny, nz = dims[0], dims[1], dims[2]
     n = points.shape[0]
     cells = ny * nx
@@ -93,6 +98,15 @@ def _pillars_kernel(points, inv_res, lo, dims, x_min, y_min, voxel, n_samples, m
             coords[r, 0] = s
             coords[r, 1] = (k // nx) % ny
             coords[r, 2] = k % nx
+    return cell_of, pillar_of, row_of, coords
+
+
+@ngjit
+def _fill_pillars(points, cell_of, pillar_of, row_of, coords, x_min, y_min, voxel, feats, mask):
+    """Each kept pillar's first max_points points, in point order: the mean of x y z over them
+    (float64 sums in point order), then their features into feats and mask (zeroed)."""
+    n = points.shape[0]
+    max_points = feats.shape[1]
     n_rows = coords.shape[0]
     count = np.zeros(n_rows, np.int64)
     sums = np.zeros((n_rows, 3), np.float64)
@@ -107,8 +121,6 @@ def _pillars_kernel(points, inv_res, lo, dims, x_min, y_min, voxel, n_samples, m
         count[r] += 1
         for c in range(3):
             sums[r, c] += np.float64(points[i, 1 + c])
-    feats = np.zeros((n_rows, max_points, POINT_FEATURES), np.float32)
-    mask = np.zeros((n_rows, max_points), np.bool_)
     for i in range(n):
         j = slot_of[i]
         if j < 0:
@@ -125,4 +137,3 @@ def _pillars_kernel(points, inv_res, lo, dims, x_min, y_min, voxel, n_samples, m
         feats[r, j, 6] = x - (x_min + (coords[r, 2] + 0.5) * voxel)
         feats[r, j, 7] = y - (y_min + (coords[r, 1] + 0.5) * voxel)
         mask[r, j] = True
-    return feats, mask, coords

@@ -157,3 +157,27 @@ def test_pillarize_equals_the_reference_on_the_real_sweep(real_sweep_path) -> No
     assert got.features.shape[0] > 1000
     for field in ("features", "mask", "coords"):
         assert torch.equal(getattr(got, field), getattr(want, field)), field
+
+
+class _PillarsOf(torch.utils.data.Dataset):
+    """Pillars of fixed random points, and their zeroed padding's footprint, made where it runs."""
+
+    def __init__(self, points: list[np.ndarray]) -> None:
+        self.points = points
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def __getitem__(self, i: int):
+        p = pillarize(self.points[i], TINY.grid, max_points=6, max_pillars=50)
+        return p.features, p.mask, p.coords, p.features.is_shared()
+
+
+def test_pillars_made_in_a_dataloader_worker_are_shared_and_equal_those_made_here() -> None:
+    rng = np.random.default_rng(3)
+    points = [_random_points(rng, 300, 2, 2.0) for _ in range(6)]
+    here = [_PillarsOf(points)[i] for i in range(len(points))]
+    loader = torch.utils.data.DataLoader(_PillarsOf(points), batch_size=None, num_workers=1)
+    for (feats, mask, coords, shared), (f0, m0, c0, shared0) in zip(loader, here, strict=True):
+        assert shared and not shared0  # made in shared memory by the worker: sent without a copy
+        assert torch.equal(feats, f0) and torch.equal(mask, m0) and torch.equal(coords, c0)
