@@ -100,10 +100,18 @@ def main() -> None:
     collate = Collate(cfg, head_anchors(cfg.grid, cfg.detector), train=True)
     pasted = []
 
-    def in_process() -> float:
-        begin = time.perf_counter()
-        pasted[:] = [collate([ds[k]]).pasted[0] for k in timed]
-        return len(timed) / (time.perf_counter() - begin)
+    def in_process() -> tuple[float, float, float]:
+        """items/s, and the ms an item and a collate take."""
+        item_s = collate_s = 0.0
+        pasted.clear()
+        for k in timed:
+            t0 = time.perf_counter()
+            it = ds[k]
+            t1 = time.perf_counter()
+            pasted.append(collate([it]).pasted[0])
+            t2 = time.perf_counter()
+            item_s, collate_s = item_s + t1 - t0, collate_s + t2 - t1
+        return len(timed) / (item_s + collate_s), 1e3 * item_s / len(timed), 1e3 * collate_s / len(timed)
 
     def with_workers() -> tuple[float, float]:
         loader = DataLoader(torch.utils.data.Subset(ds, timed), batch_size=1, shuffle=False,
@@ -119,10 +127,12 @@ def main() -> None:
         return rate, peak
 
     # best of --repeat runs each, alternating, so that a slow spell of the machine hits both alike
-    runs = [(in_process(), *with_workers()) for _ in range(args.repeat)]
-    single = max(r[0] for r in runs)
-    parallel = max(r[1] for r in runs)
-    peak_worker = max(r[2] for r in runs)
+    runs = [(*in_process(), *with_workers()) for _ in range(args.repeat)]
+    best = max(range(len(runs)), key=lambda r: runs[r][0])
+    single, item_ms, collate_ms = runs[best][:3]
+    parallel = max(r[3] for r in runs)
+    peak_worker = max(r[4] for r in runs)
+    pair_ratios = [r[3] / r[0] for r in runs]
     n_store = len(ds.status)
     projected = held * NUSCENES_TRAIN_SAMPLES / n_store
     rows = [
@@ -132,9 +142,11 @@ def main() -> None:
         ("those, projected to nuScenes train", f"{projected:.0f} MB ({NUSCENES_TRAIN_SAMPLES:,} samples)"),
         (f"after {n} items in this process", f"{after:.0f} MB"),
         ("peak resident of a DataLoader worker", f"{peak_worker:.0f} MB"),
-        ("items/s, this process", f"{single:.2f}"),
+        ("items/s, this process", f"{single:.2f} (an item {item_ms:.0f} ms, its collate {collate_ms:.0f} ms)"),
         (f"items/s, {args.workers} workers", f"{parallel:.2f} ({parallel / single:.2f}x)"),
-        ("runs (this process / workers, items/s)", " ".join(f"{a:.1f}/{b:.1f}" for a, b, _ in runs)),
+        ("runs (this process / workers, items/s)", " ".join(f"{r[0]:.1f}/{r[3]:.1f}" for r in runs)),
+        ("workers / this process, run by run", " ".join(f"{x:.2f}x" for x in pair_ratios)
+         + f" (median {np.median(pair_ratios):.2f}x)"),
         ("objects pasted per item", f"{np.mean(pasted):.2f}"),
     ]
     print(f"machine: {machine()}")
@@ -146,6 +158,7 @@ def main() -> None:
             "start_mb": start, "opened_mb": opened, "after_items_mb": after, "worker_peak_mb": peak_worker,
             "held_mb": held, "projected_held_mb": projected, "items_per_s": single, "items_per_s_workers": parallel,
             "workers": args.workers, "speedup": parallel / single, "samples": n_store,
+            "item_ms": item_ms, "collate_ms": collate_ms, "speedup_per_run": pair_ratios,
         }, indent=2))
 
 

@@ -24,6 +24,9 @@ def batch_zeros(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
 
 
 def stacked(tensors: list[torch.Tensor]) -> torch.Tensor:
-    """torch.stack into a :func:`batch_zeros` tensor."""
+    """torch.stack into a :func:`batch_zeros` tensor; outside a worker, one tensor is not copied
+    (a view with a batch axis)."""
+    if len(tensors) == 1 and get_worker_info() is None:
+        return tensors[0].unsqueeze(0)
     out = batch_zeros((len(tensors), *tensors[0].shape), tensors[0].dtype)
     return torch.stack(tensors, out=out)
