@@ -9,7 +9,8 @@ arrays the dataset holds (the store's index and the object database's index: wha
 the dataset), projected to nuScenes train (28,130 samples) by the store's samples; then items/s
 over the same --items x --workers items, batches of one through the training's collate, in this
 process and with --workers DataLoader worker processes (forked from the warm process), the best
-of --repeat alternating runs of each, and the peak resident memory of a worker (VmHWM). Each
+of --repeat alternating runs of each, the CPU time an item costs in either (the workers' user
+and system time, this process's), and the peak resident memory of a worker (VmHWM). Each
 process runs one thread.
 """
 
@@ -100,10 +101,11 @@ def main() -> None:
     collate = Collate(cfg, head_anchors(cfg.grid, cfg.detector), train=True)
     pasted = []
 
-    def in_process() -> tuple[float, float, float]:
-        """items/s, and the ms an item and a collate take."""
+    def in_process() -> tuple[float, float, float, float]:
+        """items/s, the ms an item and a collate take, and the system CPU ms of an item."""
         item_s = collate_s = 0.0
         pasted.clear()
+        system = me.cpu_times().system
         for k in timed:
             t0 = time.perf_counter()
             it = ds[k]
@@ -111,28 +113,40 @@ def main() -> None:
             pasted.append(collate([it]).pasted[0])
             t2 = time.perf_counter()
             item_s, collate_s = item_s + t1 - t0, collate_s + t2 - t1
-        return len(timed) / (item_s + collate_s), 1e3 * item_s / len(timed), 1e3 * collate_s / len(timed)
+        system = 1e3 * (me.cpu_times().system - system) / len(timed)
+        return len(timed) / (item_s + collate_s), 1e3 * item_s / len(timed), 1e3 * collate_s / len(timed), system
 
-    def with_workers() -> tuple[float, float]:
+    def with_workers() -> tuple[float, float, tuple[float, float, float]]:
+        """items/s, a worker's peak memory, and the CPU ms an item costs: the workers' user and
+        system time, this process's."""
         loader = DataLoader(torch.utils.data.Subset(ds, timed), batch_size=1, shuffle=False,
                             num_workers=args.workers, worker_init_fn=one_thread, collate_fn=collate)
         batches = iter(loader)
         next(batches)  # the workers' start-up is not throughput
+        workers = me.children()
+        before = [w.cpu_times() for w in workers]
+        mine = time.process_time()
         begin = time.perf_counter()
         for _ in range(len(timed) - 1):
             next(batches)
         rate = (len(timed) - 1) / (time.perf_counter() - begin)
-        peak = max(peak_resident_mb(child) for child in me.children())  # the workers are still up
+        mine = time.process_time() - mine
+        after = [w.cpu_times() for w in workers]  # the workers are still up
+        peak = max(peak_resident_mb(w) for w in workers)
         del batches
-        return rate, peak
+        per_item = 1e3 / (len(timed) - 1)
+        cpu = (per_item * sum(a.user - b.user for a, b in zip(after, before, strict=True)),
+               per_item * sum(a.system - b.system for a, b in zip(after, before, strict=True)), per_item * mine)
+        return rate, peak, cpu
 
     # best of --repeat runs each, alternating, so that a slow spell of the machine hits both alike
     runs = [(*in_process(), *with_workers()) for _ in range(args.repeat)]
     best = max(range(len(runs)), key=lambda r: runs[r][0])
-    single, item_ms, collate_ms = runs[best][:3]
-    parallel = max(r[3] for r in runs)
-    peak_worker = max(r[4] for r in runs)
-    pair_ratios = [r[3] / r[0] for r in runs]
+    single, item_ms, collate_ms, single_system = runs[best][:4]
+    best_workers = max(range(len(runs)), key=lambda r: runs[r][4])
+    parallel, _, (worker_user, worker_system, main_cpu) = runs[best_workers][4:]
+    peak_worker = max(r[5] for r in runs)
+    pair_ratios = [r[4] / r[0] for r in runs]
     n_store = len(ds.status)
     projected = held * NUSCENES_TRAIN_SAMPLES / n_store
     rows = [
@@ -142,9 +156,12 @@ def main() -> None:
         ("those, projected to nuScenes train", f"{projected:.0f} MB ({NUSCENES_TRAIN_SAMPLES:,} samples)"),
         (f"after {n} items in this process", f"{after:.0f} MB"),
         ("peak resident of a DataLoader worker", f"{peak_worker:.0f} MB"),
-        ("items/s, this process", f"{single:.2f} (an item {item_ms:.0f} ms, its collate {collate_ms:.0f} ms)"),
+        ("items/s, this process", f"{single:.2f} (an item {item_ms:.0f} ms, its collate {collate_ms:.0f} ms; "
+                                  f"{single_system:.0f} ms of it system time)"),
         (f"items/s, {args.workers} workers", f"{parallel:.2f} ({parallel / single:.2f}x)"),
-        ("runs (this process / workers, items/s)", " ".join(f"{r[0]:.1f}/{r[3]:.1f}" for r in runs)),
+        ("CPU ms an item costs with workers", f"workers {worker_user:.0f} user + {worker_system:.0f} system, "
+                                              f"this process {main_cpu:.0f}"),
+        ("runs (this process / workers, items/s)", " ".join(f"{r[0]:.1f}/{r[4]:.1f}" for r in runs)),
         ("workers / this process, run by run", " ".join(f"{x:.2f}x" for x in pair_ratios)
          + f" (median {np.median(pair_ratios):.2f}x)"),
         ("objects pasted per item", f"{np.mean(pasted):.2f}"),
@@ -159,6 +176,8 @@ def main() -> None:
             "held_mb": held, "projected_held_mb": projected, "items_per_s": single, "items_per_s_workers": parallel,
             "workers": args.workers, "speedup": parallel / single, "samples": n_store,
             "item_ms": item_ms, "collate_ms": collate_ms, "speedup_per_run": pair_ratios,
+            "system_ms": single_system, "worker_user_ms": worker_user, "worker_system_ms": worker_system,
+            "main_cpu_ms": main_cpu,
         }, indent=2))
 
 
