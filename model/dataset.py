@@ -9,6 +9,7 @@ are the same whatever the number of DataLoader workers.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +19,7 @@ import torch
 from torch.utils.data import Dataset
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, HeadAnchors, assign, class_anchors
 from wysiwyg.model.augment import PasteScratch, Scene, flip, paste, sample_objects
-from wysiwyg.model.batch_memory import stacked
+from wysiwyg.model.batch_memory import recycling, release, stacked
 from wysiwyg.model.pillars import Pillars, pillarize
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Config
@@ -90,6 +91,12 @@ class Batch:
     @property
     def size(self) -> int:
         return len(self.tokens)
+
+    def release(self) -> None:
+        """Lets the DataLoader worker that made this batch make later ones in its memory; call it
+        when the step is done with the batch (nothing may read its tensors afterwards)."""
+        targets = (getattr(h, f) for h in (self.large, self.small) for f in ("labels", "codes", "direction", "weight"))
+        release([self.pillars.features, self.pillars.mask, self.visibility, *targets])
 
 
 def check_grid(store: VisibilityStore, cfg: Config) -> None:
@@ -207,8 +214,10 @@ class StoreDataset(Dataset):
 class Collate:
     """Items -> a training Batch: the inputs and the targets of both heads."""
 
-    def __init__(self, cfg: Config, anchors: HeadAnchors, train: bool) -> None:
-        self.cfg, self.anchors, self.train = cfg, anchors, train
+    def __init__(self, cfg: Config, anchors: HeadAnchors, train: bool, recycle: bool = False) -> None:
+        """recycle: in a DataLoader worker, make the batches in memory the worker reuses once the
+        consumer calls :meth:`Batch.release` (the training loop does, after each step)."""
+        self.cfg, self.anchors, self.train, self.recycle = cfg, anchors, train, recycle
         self._large = torch.tensor([DETECTION_CLASSES.index(n) for n in LARGE_HEAD])
         self._small = torch.tensor([DETECTION_CLASSES.index(n) for n in SMALL_HEAD])
         # the same for every batch: built once (and, in a DataLoader worker, moved to shared memory once)
@@ -232,10 +241,11 @@ class Collate:
                            self._anchor_class[classes])
 
     def __call__(self, items: list[Item]) -> Batch:
-        inputs = collate_inputs(items, self.cfg, self.train)
-        a = self.anchors
-        return Batch(inputs.tokens, inputs.pillars, inputs.visibility,
-                     self._head(items, a.large, a.large_class, LARGE_HEAD, self._large),
-                     self._head(items, a.small, a.small_class, SMALL_HEAD, self._small),
-                     [it.boxes for it in items], [it.labels for it in items], [it.pasted for it in items])
+        with recycling() if self.recycle else contextlib.nullcontext():
+            inputs = collate_inputs(items, self.cfg, self.train)
+            a = self.anchors
+            return Batch(inputs.tokens, inputs.pillars, inputs.visibility,
+                         self._head(items, a.large, a.large_class, LARGE_HEAD, self._large),
+                         self._head(items, a.small, a.small_class, SMALL_HEAD, self._small),
+                         [it.boxes for it in items], [it.labels for it in items], [it.pasted for it in items])
 

@@ -122,7 +122,7 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
     elif rank == 0:
         write_settings(out, settings)
     anchors = head_anchors(cfg.grid, cfg.detector)
-    collate = Collate(cfg, anchors, train=True)
+    collate = Collate(cfg, anchors, train=True, recycle=True)  # each batch released after its step
     model = build_model(cfg).to(device)
     net = model
     if world > 1:
@@ -192,6 +192,7 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
                     global_step += 1
                     entry = StepLog(epoch, global_step, lr, losses.total.item(), losses.cls.item(),
                                     losses.loc.item(), losses.dir.item(), float(np.mean(batch.pasted)))
+                    batch.release()  # the step is done with it: its memory goes back to the worker that made it
                     log.write(json.dumps({**dataclasses.asdict(entry), "time": time.time()}) + "\n")
                     log.flush()
                     logs.append(entry)

@@ -182,20 +182,3 @@ def test_pillars_made_in_a_dataloader_worker_are_shared_and_equal_those_made_her
         assert shared and not shared0  # made in shared memory by the worker: sent without a copy
         assert torch.equal(feats, f0) and torch.equal(mask, m0) and torch.equal(coords, c0)
 
-
-def test_stacked_batches_equal_torch_stack_in_this_process_and_in_a_worker() -> None:
-    from wysiwyg.model.batch_memory import stacked
-
-    class Stacks(torch.utils.data.Dataset):
-        def __len__(self) -> int:
-            return 3
-
-        def __getitem__(self, i: int):
-            parts = [torch.arange(6, dtype=torch.float32).reshape(2, 3) * (i + k) for k in range(i + 1)]
-            return stacked(parts), torch.stack(parts)
-
-    here = [Stacks()[i] for i in range(3)]
-    for (got, want), (got0, want0) in zip(torch.utils.data.DataLoader(Stacks(), batch_size=None, num_workers=1),
-                                          here, strict=True):
-        assert torch.equal(got, want) and torch.equal(got0, want0) and got.shape == (len(want), 2, 3)
-        assert got.is_shared()

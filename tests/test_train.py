@@ -77,6 +77,17 @@ def test_resume_continues_where_it_stopped(small_store: Path, tmp_path: Path) ->
     assert (tmp_path / "b" / "checkpoint_epoch2.pt").exists()
 
 
+def test_training_with_a_dataloader_worker_equals_training_without(small_store: Path, tmp_path: Path) -> None:
+    """The worker makes its batches in shared segments recycled after each step (model/batch_memory):
+    every step's losses are those of batches made in the training process."""
+    # one epoch of eight batches: the worker's prefetch keeps three or four in flight, the later
+    # batches are made in the segments of the earlier ones
+    here = train(SMALL, TrainOptions(small_store, tmp_path / "a", epochs=1, batch_size=1, limit=8))
+    worker = train(SMALL, TrainOptions(small_store, tmp_path / "b", epochs=1, batch_size=1, limit=8, workers=1))
+    assert len(here) == len(worker) == 8
+    for a, b in zip(here, worker, strict=True):
+        assert (a.loss, a.cls, a.loc, a.dir) == pytest.approx((b.loss, b.cls, b.loc, b.dir), rel=1e-6)
+
 def test_a_store_of_another_grid_is_refused(small_store: Path, tmp_path: Path) -> None:
     with pytest.raises(StoreError, match="grid"):
         train(TINY, TrainOptions(small_store, tmp_path / "x", epochs=1, batch_size=1))
