@@ -32,7 +32,7 @@ _RELEASED = len(_MAGIC)
 MAX_IN_FLIGHT = 48  # segments a worker watches for release: a training batch has 11, a worker 3-4 in flight
 _ROUND = 1 << 20  # segment sizes rounded up to whole MiB, so that batches of varying size share them
 _LARGEST_WASTE = 1.5  # a segment serves a request of at least 1 / this of its size
-_IDLE_TAKES = 24  # about two training batches' tensors
+_IDLE_TAKES = 12  # about one training batch's tensors
 
 
 class _Pool:
