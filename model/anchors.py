@@ -11,12 +11,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 import torch
 from torch import Tensor
 from wysiwyg.model.boxes import BoxCoder, nearest_bev
 from wysiwyg.pipeline.config import DetectorConfig, Grid
-from wysiwyg.pipeline.traversal import ngjit
+from wysiwyg.pipeline.traversal import JIT, ngjit
 
 IGNORE, NEGATIVE = -1, 0  # label sentinels; positives are 1 + class index within the head
 
@@ -165,6 +166,17 @@ def assign(anchors: Tensor, anchor_class: Tensor, classes: tuple[str, ...], gt_b
 # The similarity of every anchor to every box of its class, reduced as torch's max and argmax
 # reduce the (anchors, boxes) matrix (the first index among equals), without the matrix.
 
+@nb.njit(**JIT, inline="always")
+def _keep_best(similarity, i, j, best, arg, col_best, col_arg):
+    """Anchor i's and box j's best so far; strictly greater, so the first index among equals stays."""
+    if similarity > best[i]:
+        best[i] = similarity
+        arg[i] = j
+    if similarity > col_best[j]:
+        col_best[j] = similarity
+        col_arg[j] = i
+
+
 @ngjit
 def _best_by_iou(anchor_bev, gt_bev):
     """Per anchor the best nearest-BEV IoU (float32, :func:`~wysiwyg.model.boxes.aligned_iou`'s
@@ -191,12 +203,7 @@ def _best_by_iou(anchor_bev, gt_bev):
                 iou = inter / max(area_a + area_g[j] - inter, tiny)
             else:
                 iou = zero  # no overlap: an IoU of exactly 0
-            if iou > best[i]:
-                best[i] = iou
-                arg[i] = j
-            if iou > col_best[j]:
-                col_best[j] = iou
-                col_arg[j] = i
+            _keep_best(iou, i, j, best, arg, col_best, col_arg)
     return best, arg, col_best, col_arg
 
 
@@ -212,12 +219,7 @@ def _best_by_distance(anchor_xy, gt_xy):
         for j in range(n_g):
             dx, dy = anchor_xy[i, 0] - gt_xy[j, 0], anchor_xy[i, 1] - gt_xy[j, 1]
             s = 1.0 - (dx * dx + dy * dy)
-            if s > best[i]:
-                best[i] = s
-                arg[i] = j
-            if s > col_best[j]:
-                col_best[j] = s
-                col_arg[j] = i
+            _keep_best(s, i, j, best, arg, col_best, col_arg)
     return best, arg, col_best, col_arg
 
 
