@@ -49,7 +49,7 @@ class _Pool:
         for storage in [s for s in self.out if _header(s)[_RELEASED].item() == 1]:
             self.out.remove(storage)
             self.free.append((storage, self.takes))
-        # a free segment no request has fitted for two batches' worth of takes is let go
+        # a free segment that no request has fitted for a batch's worth of takes is let go
         self.free = [(s, t) for s, t in self.free if self.takes - t <= _IDLE_TAKES]
 
     def take(self, nbytes: int) -> tuple[torch.UntypedStorage, bool]:
