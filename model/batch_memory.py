@@ -111,10 +111,10 @@ def _pooled(shape: tuple[int, ...], dtype: torch.dtype, zero: bool) -> torch.Ten
     if pool is None:
         return torch.zeros(shape, dtype=dtype) if zero else torch.empty(shape, dtype=dtype)
     size = torch.empty((), dtype=dtype).element_size()
-    if _recycling:
-        storage, fresh = pool.take(math.prod(shape) * size)
-    else:  # nobody will release it: a fresh segment (its pages read as zeros), not kept
-        storage, fresh = torch.UntypedStorage._new_shared(max(HEADER + math.prod(shape) * size, 1)), True
+    nbytes = math.prod(shape) * size
+    if not _recycling:  # nobody will release it: a fresh segment (its pages read as zeros), not kept
+        return torch.empty(0, dtype=dtype).set_(torch.UntypedStorage._new_shared(max(nbytes, 1)), 0, shape)
+    storage, fresh = pool.take(nbytes)
     tensor = torch.empty(0, dtype=dtype).set_(storage, HEADER // size, shape)
     if zero and not fresh:
         tensor.zero_()

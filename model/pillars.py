@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 from wysiwyg.model.batch_memory import batch_zeros
 from wysiwyg.pipeline.config import Grid
-from wysiwyg.pipeline.traversal import key, ngjit
+from wysiwyg.pipeline.traversal import NO_VOXEL, end_voxel, ngjit
 
 POINT_FEATURES = 8  # r, z, dt, offsets to the pillar's point mean x y z, offsets to the pillar centre x y
 
@@ -59,7 +59,7 @@ def pillarize(points: np.ndarray, grid: Grid, max_points: int, max_pillars: int)
 def _number_pillars(points, inv_res, lo, dims, n_samples, max_pillars):
     """Each point's cell key (-1 outside the grid), each cell's pillar (numbered by first point),
     each pillar's output row (-1 when its sample has max_pillars before it), each row's coords."""
-    nx, ny, nz = dims[0], dims[1], dims[2]
+    nx, ny = dims[0], dims[1]
     n = points.shape[0]
     cells = ny * nx
     pillar_of = np.full(n_samples * cells, -1, np.int64)  # cell key -> pillar, numbered by first point
@@ -67,13 +67,11 @@ def _number_pillars(points, inv_res, lo, dims, n_samples, max_pillars):
     key_of = np.empty(n, np.int64)  # each pillar's cell key
     n_pillars = 0
     for i in range(n):
-        gx = key(points[i, 1], inv_res) - lo[0]
-        gy = key(points[i, 2], inv_res) - lo[1]
-        gz = key(points[i, 3], inv_res) - lo[2]
-        if gx < 0 or gy < 0 or gz < 0 or gx >= nx or gy >= ny or gz >= nz:
+        v = end_voxel(points[i, 1], points[i, 2], points[i, 3], inv_res, lo, dims)  # the rays' own voxel rule
+        if v == NO_VOXEL:
             cell_of[i] = -1
             continue
-        k = (int(points[i, 0]) * ny + gy) * nx + gx
+        k = int(points[i, 0]) * cells + v % cells  # the sample's cell (y, x) of the voxel
         cell_of[i] = k
         if pillar_of[k] < 0:
             pillar_of[k] = n_pillars
