@@ -185,7 +185,7 @@ def _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
 def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
     if isinstance(marks, types.NoneType):
         def into_buffer(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
-            buf[n] = idx
+            buf[np.uint64(n)] = idx
         return into_buffer
     if not isinstance(pending, types.NoneType):
         def count_first_visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
@@ -193,24 +193,27 @@ def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
             # occ_mark + 2 (pending, marked free); older sweeps' stamps are smaller. A voxel not yet
             # stamped in the sweep can only end free, as the caller stamps pending every voxel
             # whose label depends on more, so its miss is counted now. Branch-free (unpredictable).
-            s = marks[idx]
+            u = np.uint64(idx)  # a walk's indices are in the grid: no negative-index wrap
+            s = marks[u]
             new = s < occ_mark
-            marks[idx] = s + new * (occ_mark - s) + (s == occ_mark + 1)
-            misses[idx] += new
+            marks[u] = s + new * (occ_mark - s) + (s == occ_mark + 1)
+            misses[u] += new
         return count_first_visit
     if isinstance(misses, types.NoneType):
         def mark(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
-            s = marks[idx]
+            u = np.uint64(idx)
+            s = marks[u]
             # branch-free: whether a voxel is new is unpredictable
             new = (s != occ_mark) & (s != free_mark)
-            marks[idx] = s + new * (free_mark - s)
+            marks[u] = s + new * (free_mark - s)
         return mark
 
     def mark_and_count(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
-        s = marks[idx]
+        u = np.uint64(idx)
+        s = marks[u]
         new = (s != occ_mark) & (s != free_mark)
-        marks[idx] = s + new * (free_mark - s)
-        misses[idx] += new
+        marks[u] = s + new * (free_mark - s)
+        misses[u] += new
     return mark_and_count
 
 
