@@ -33,6 +33,7 @@ their inputs.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -56,6 +57,7 @@ from wysiwyg.pipeline.traversal import (
     key,
     ngjit,
     ngjit_parallel,
+    popcount,
     ray_buffer,
     trace,
     walk,
@@ -98,51 +100,66 @@ def _chunks(n: int, n_chunks: int) -> np.ndarray:
 @ngjit_parallel
 def _instantaneous_kernel(points, origin, res, lo, dims, bounds, out):
     inv_res = 1.0 / res
-    n = points.shape[0]
-    for i in nb.prange(n):
-        v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
-        if v != NO_VOXEL:
-            out[v] = 1
-    # free marks only ever turn UNKNOWN into FREE, so the threads' writes commute
+    free = np.int8(FREE)
+    # the rays first: a free mark is a plain write (FREE | anything is FREE), so the threads'
+    # writes commute; then the endpoints' voxels, which are occupied whatever crossed them
     for c in nb.prange(bounds.shape[0] - 1):
         for i in range(bounds[c], bounds[c + 1]):
             walk(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
-                  res, inv_res, lo, dims, out, np.int8(1), np.int8(-1), None, None, None)
+                 res, inv_res, lo, dims, out, None, free, None, None, None)
+    for i in nb.prange(points.shape[0]):
+        v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
+        if v != NO_VOXEL:
+            out[v] = OCCUPIED
+
+
+SWEEPS_PER_WORD = 16  # a chunk's sweeps are the bits of its uint16 words
 
 
 @ngjit
-def _sweep_counts(points, origin, res, lo, dims, stamp, occ_mark, free_mark, hits, misses):
-    """Adds one sweep's hits and misses; stamp (V,) int8 remembers what this sweep did per voxel."""
+def _sweep_bits(points, origin, res, lo, dims, bit, free, occ):
+    """Sets one sweep's bit in occ on the voxels holding its points and in free on the voxels its
+    rays cross (OctoMap's update of the sweep: occupied where occ has the bit, else free where free
+    has it)."""
     inv_res = 1.0 / res
-    n = points.shape[0]
-    for i in range(n):
+    for i in range(points.shape[0]):
         v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
-        if v != NO_VOXEL and stamp[v] != occ_mark:
-            stamp[v] = occ_mark
-            hits[v] += 1
-    for i in range(n):
+        if v != NO_VOXEL:
+            occ[v] |= bit
+    for i in range(points.shape[0]):
         walk(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
-              res, inv_res, lo, dims, stamp, occ_mark, free_mark, misses, None, None)
+             res, inv_res, lo, dims, free, None, bit, None, None, None)
+
+
+@ngjit
+def _add_counts(free, occ, hits, misses):
+    """hits += occ's bits, misses += the bits of free that occ lacks, element by element (1-d
+    slices of one length; a loop LLVM vectorises)."""
+    for v in range(free.shape[0]):
+        o = occ[v]
+        hits[v] += popcount(o)
+        misses[v] += popcount(free[v] & ~o)
 
 
 @ngjit_parallel
-def _temporal_counts_kernel(points, offsets, origins, res, lo, dims, hits, misses):
-    """Sweeps are split among the chunks (rows of hits/misses), each with its own stamp array."""
-    n_chunks = hits.shape[0]
+def _temporal_counts_kernel(points, offsets, origins, res, lo, dims, free, occ, hits, misses):
+    """Sweep s goes to chunk s % C, as bit s // C of that chunk's rows of free and occ (zero on
+    entry, and again on return; at most 16 sweeps a chunk); each voxel's hits and misses over the
+    sweeps are added to hits and misses."""
+    n_chunks = free.shape[0]
     n_sweeps = offsets.shape[0] - 1
-    n_vox = hits.shape[1]
+    n_vox = free.shape[1]
     for c in nb.prange(n_chunks):
-        stamp = np.zeros(n_vox, dtype=np.int8)  # 2s + 1: occupied in sweep s, 2s + 2: free
         for s in range(c, n_sweeps, n_chunks):
-            _sweep_counts(points[offsets[s]:offsets[s + 1]], origins[s], res, lo, dims, stamp,
-                          np.int8(2 * s + 1), np.int8(2 * s + 2), hits[c], misses[c])
-    if n_chunks > 1:  # fold the chunks into the first, in parallel over voxel ranges
-        step = 1 << 16
-        for b in nb.prange((n_vox + step - 1) // step):
-            for c in range(1, n_chunks):
-                for v in range(b * step, min(n_vox, (b + 1) * step)):
-                    hits[0, v] += hits[c, v]
-                    misses[0, v] += misses[c, v]
+            _sweep_bits(points[offsets[s]:offsets[s + 1]], origins[s], res, lo, dims,
+                        np.uint16(1 << (s // n_chunks)), free[c], occ[c])
+    step = 1 << 16  # counted in parallel over voxel ranges
+    for b in nb.prange((n_vox + step - 1) // step):
+        start, stop = b * step, min(n_vox, (b + 1) * step)
+        for c in range(n_chunks):
+            _add_counts(free[c, start:stop], occ[c, start:stop], hits[start:stop], misses[start:stop])
+            free[c, start:stop] = 0  # zero again for the next call
+            occ[c, start:stop] = 0
 
 
 @ngjit
@@ -528,10 +545,29 @@ def temporal_counts(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Gri
     res, lo, dims = grid_args(grid)
     n_chunks = max(1, min(threads or nb.get_num_threads(), len(sweeps)))
     n_vox = int(np.prod(grid.shape))
-    hits = np.zeros((n_chunks, n_vox), dtype=np.uint8)
-    misses = np.zeros((n_chunks, n_vox), dtype=np.uint8)
-    _temporal_counts_kernel(pts, offsets, orig, res, lo, dims, hits, misses)
-    return TemporalCounts(hits[0].reshape(grid.shape), misses[0].reshape(grid.shape))
+    hits = np.zeros(n_vox, dtype=np.uint8)
+    misses = np.zeros(n_vox, dtype=np.uint8)
+    free, occ = _bit_planes(n_chunks, n_vox)
+    per_pass = SWEEPS_PER_WORD * n_chunks
+    for first in range(0, len(sweeps), per_pass):
+        last = min(len(sweeps), first + per_pass)
+        _temporal_counts_kernel(pts[offsets[first]:offsets[last]], offsets[first:last + 1] - offsets[first],
+                                orig[first:last], res, lo, dims, free, occ, hits, misses)
+    return TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape))
+
+
+_planes = threading.local()
+
+
+def _bit_planes(n_chunks: int, n_vox: int) -> tuple[np.ndarray, np.ndarray]:
+    """The temporal kernel's zeroed bit planes, kept per calling thread: the kernel leaves them
+    zero, and fresh pages cost more here than the walk's work on them (about 3 ms a 5 MB volume
+    faulted in, measured on this project's 2-core VM)."""
+    planes = getattr(_planes, "arrays", None)
+    if planes is None or planes[0].shape != (n_chunks, n_vox):
+        planes = (np.zeros((n_chunks, n_vox), np.uint16), np.zeros((n_chunks, n_vox), np.uint16))
+        _planes.arrays = planes
+    return planes
 
 
 def temporal_logodds(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Grid,

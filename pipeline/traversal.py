@@ -22,8 +22,9 @@ from pathlib import Path
 
 import numba as nb
 import numpy as np
+from llvmlite import ir
 from numba import types
-from numba.extending import overload
+from numba.extending import intrinsic, overload
 from wysiwyg.pipeline.config import Grid
 
 warnings.filterwarnings("ignore", category=nb.core.errors.NumbaIRAssumptionWarning)
@@ -109,6 +110,39 @@ ngjit = nb.njit(**JIT)
 ngjit_parallel = nb.njit(**JIT, parallel=True)
 
 
+# Selects the walk's branch-free steps need. Written as LLVM IR, as numba's conditional
+# expressions on floats become branches, which is what they are there to avoid.
+def _add_if(predicate: str):
+    @intrinsic
+    def add_if(typingctx, t, ref, step):
+        """t + step if (t predicate ref) else t: a compare and a blend."""
+        def codegen(context, builder, signature, args):
+            t, ref, step = args
+            return builder.select(builder.fcmp_ordered(predicate, t, ref), builder.fadd(t, step), t)
+        return t(t, t, t), codegen
+    return add_if
+
+
+add_if_le = _add_if("<=")
+add_if_lt = _add_if("<")
+
+
+@intrinsic
+def popcount(typingctx, x):
+    """The number of set bits of an unsigned integer, as uint8 (LLVM's ctpop)."""
+    def codegen(context, builder, signature, args):
+        return builder.trunc(builder.ctpop(args[0]), ir.IntType(8))
+    return types.uint8(x), codegen
+
+
+@intrinsic
+def changed_mask(typingctx, new, old):
+    """-1 (int64) if new != old, else 0."""
+    def codegen(context, builder, signature, args):
+        return builder.sext(builder.fcmp_unordered("!=", args[0], args[1]), ir.IntType(64))
+    return types.int64(new, new), codegen
+
+
 # rays binned by direction from their origin (the online pass, Alg. 1's fused kernel)
 BIN = math.radians(0.5)
 N_AZ = int(round(2 * math.pi / BIN))
@@ -173,11 +207,11 @@ def end_voxel(px, py, pz, inv_res, lo, dims):
 
 
 def _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
-    """One voxel a ray marks free: into buf; onto marks (and misses) unless already marked; or,
-    with pending, as Alg. 1's fused kernel stamps its voxels.
+    """One voxel a ray marks free: into buf; as bits (free_mark) or'ed onto marks when occ_mark is
+    None; or, with pending, as Alg. 1's fused kernel stamps its voxels.
 
-    Specialised at compile time on which of marks / misses / pending / buf are None (see the
-    overload).
+    Specialised at compile time on which of marks / occ_mark / pending / buf are None (see the
+    overload). All but buf are idempotent: a voxel visited twice by one ray is marked once.
     """
 
 
@@ -199,22 +233,11 @@ def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
             marks[u] = s + new * (occ_mark - s) + (s == occ_mark + 1)
             misses[u] += new
         return count_first_visit
-    if isinstance(misses, types.NoneType):
-        def mark(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
-            u = np.uint64(idx)
-            s = marks[u]
-            # branch-free: whether a voxel is new is unpredictable
-            new = (s != occ_mark) & (s != free_mark)
-            marks[u] = s + new * (free_mark - s)
-        return mark
 
-    def mark_and_count(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
-        u = np.uint64(idx)
-        s = marks[u]
-        new = (s != occ_mark) & (s != free_mark)
-        marks[u] = s + new * (free_mark - s)
-        misses[u] += new
-    return mark_and_count
+    def set_bits(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
+        # one read-modify-write: whether the voxel holds a point is the caller's to apply after
+        marks[np.uint64(idx)] |= free_mark
+    return set_bits
 
 
 @nb.njit(**JIT, inline="always")
@@ -300,6 +323,64 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
         bx = (nx - gx if stx > 0 else gx + 1) if stx != 0 else far
         by = (ny - gy if sty > 0 else gy + 1) if sty != 0 else far
         bz = (nz - gz if stz > 0 else gz + 1) if stz != 0 else far
+        if buf is None:
+            # Visits are idempotent here, so the planar steps go branch-free (the x-or-y choice is
+            # what the CPU mispredicts). Per step of the major planar axis a (the larger of |dx|,
+            # |dy|), the minor axis b steps first or not (a blend on its tMax) and the voxel is
+            # visited either way (again, when b did not step); then a steps. With b's crossings
+            # farther apart than a's by a margin over rounding, b cannot cross twice or tie
+            # between two of a's, so OctoMap's choice is a's after b's step. z, rare, is tested by a
+            # predictable branch and taken by the full rule. a stops 2 voxels before the end key
+            # (the stopping rules cannot fire farther than a voxel from it) and one step before
+            # leaving the grid; b and z may leave it. Measured on the real sweep with set_bits:
+            # 6.2 -> 5.4 ms.
+            x_major = abs(dx) >= abs(dy)
+            if x_major:
+                ta, dda, sda, ba, tb, ddb, sdb, bb = tx, ddx, sdx, bx, ty, ddy, sdy, by
+                major_steps = min(bx - 1, abs(ex - sx) - 2)
+            else:
+                ta, dda, sda, ba, tb, ddb, sdb, bb = ty, ddy, sdy, by, tx, ddx, sdx, bx
+                major_steps = min(by - 1, abs(ey - sy) - 2)
+            if major_steps > 0 and ddb - dda > 1e-9 * (flen + ddb + 1.0):
+                steps = 0
+                k = 0
+                while k < major_steps:
+                    if tz <= ta:  # z comes before a: z or b, by OctoMap's rule
+                        if tz <= tb:
+                            tz += ddz
+                            idx += sdz
+                            bz -= 1
+                            if bz == 0:
+                                return n
+                        else:  # tb < tz <= ta
+                            tb += ddb
+                            idx += sdb
+                            bb -= 1
+                            if bb == 0:
+                                return n
+                        steps += 1
+                        _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
+                        continue
+                    # b first where its tMax is smaller; a tie goes to the later axis (y)
+                    tb_next = add_if_le(tb, ta, ddb) if x_major else add_if_lt(tb, ta, ddb)
+                    stepped = changed_mask(tb_next, tb)  # -1 or 0
+                    tb = tb_next
+                    bb += stepped
+                    if bb == 0:
+                        return n
+                    idx += sdb & stepped
+                    _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
+                    ta += dda
+                    idx += sda
+                    k += 1
+                    steps -= stepped
+                    _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
+                remaining -= steps + k
+                ba -= k
+                if x_major:
+                    tx, bx, ty, by = ta, ba, tb, bb
+                else:
+                    ty, by, tx, bx = ta, ba, tb, bb
         while remaining > 4:
             if tz <= min(tx, ty):
                 tz += ddz
