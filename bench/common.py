@@ -38,6 +38,26 @@ def median_ms(fn: Callable[[], object], repeat: int = 15, warmup: int = 2) -> fl
     return 1e3 * statistics.median(times)
 
 
+def paired_ms(one: Callable[[], object], two: Callable[[], object], repeat: int = 15,
+              warmup: int = 2) -> tuple[float, float, float]:
+    """Medians of one and two timed in alternation, and the median of their ratio call by call:
+    on this VM the speed drifts from minute to minute, so a ratio of two separate medians mixes
+    the drift in."""
+    for _ in range(warmup):
+        one()
+        two()
+    a, b = [], []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        one()
+        a.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        two()
+        b.append(time.perf_counter() - start)
+    ratios = [x / y for x, y in zip(a, b, strict=True)]
+    return 1e3 * statistics.median(a), 1e3 * statistics.median(b), statistics.median(ratios)
+
+
 def table(rows: list[tuple], header: tuple) -> str:
     cells = [tuple(str(c) for c in header)] + [tuple(str(c) for c in r) for r in rows]
     widths = [max(len(r[i]) for r in cells) for i in range(len(header))]

@@ -2,9 +2,10 @@
 
     .venv/bin/python bench/raycast_bench.py [--repeat 15]
 
-Prints ms per instantaneous sweep and per 11-sweep temporal occupancy with 1 and 2 threads,
-voxel steps per sweep and ns per step, and OctoMap's insertPointCloud (pyoctomap) for the same
-input, at the paper grid (400 x 400 x 32, 0.25 m).
+Prints ms per instantaneous sweep and per 11-sweep temporal occupancy with 1 and 2 threads (timed
+in alternation; the speed-up is the median of the call-by-call ratios), voxel steps per sweep and
+ns per step, and OctoMap's insertPointCloud (pyoctomap) for the same input, at the paper grid
+(400 x 400 x 32, 0.25 m). bench/cores_bench.py gives what two processes get in the same minutes.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import sys
 
 import numba
 import numpy as np
-from common import REAL_SWEEP, machine, median_ms, table
+from common import REAL_SWEEP, machine, median_ms, paired_ms, table
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import LogOddsConfig, load_config
 from wysiwyg.pipeline.sweeps import drop_near_sensor, load_sweep, moved_copies
@@ -52,19 +53,24 @@ def main() -> None:
     raycast.instantaneous_visibility(points, np.zeros(3), grid)  # compile (or load the cache)
     raycast.temporal_counts(sweeps, origins, grid)
 
-    rows, timed = [], {}
-    for threads in (1, 2):
-        numba.set_num_threads(threads)
-        inst = median_ms(lambda t=threads: raycast.instantaneous_visibility(points, np.zeros(3), grid, threads=t),
-                         args.repeat)
-        temp = median_ms(lambda t=threads: raycast.temporal_counts(sweeps, origins, grid, threads=t),
-                         max(3, args.repeat // 3))
-        timed[threads] = (inst, temp)
-        rows.append((f"wysiwyg, {threads} thread{'s' if threads > 1 else ''}", f"{inst:.1f}", f"{temp:.0f}",
-                     f"{1e6 * inst / steps:.2f}", f"{1e6 * temp / steps_seq:.2f}"))
+    def threads(n: int, fn):
+        def run() -> None:
+            numba.set_num_threads(n)
+            fn(n)
+        return run
+
+    inst = paired_ms(threads(1, lambda t: raycast.instantaneous_visibility(points, np.zeros(3), grid, threads=t)),
+                     threads(2, lambda t: raycast.instantaneous_visibility(points, np.zeros(3), grid, threads=t)),
+                     args.repeat)
+    temp = paired_ms(threads(1, lambda t: raycast.temporal_counts(sweeps, origins, grid, threads=t)),
+                     threads(2, lambda t: raycast.temporal_counts(sweeps, origins, grid, threads=t)),
+                     max(5, args.repeat // 2))
+    rows = []
+    for k, label in ((0, "wysiwyg, 1 thread"), (1, "wysiwyg, 2 threads")):
+        rows.append((label, f"{inst[k]:.1f}", f"{temp[k]:.0f}", f"{1e6 * inst[k] / steps:.2f}",
+                     f"{1e6 * temp[k] / steps_seq:.2f}"))
     numba.set_num_threads(1)
-    rows.append(("two threads / one (speed-up)", f"{timed[1][0] / timed[2][0]:.2f}x",
-                 f"{timed[1][1] / timed[2][1]:.2f}x", "", ""))
+    rows.append(("two threads / one (median, call by call)", f"{inst[2]:.2f}x", f"{temp[2]:.2f}x", "", ""))
     clamped = median_ms(lambda: raycast.temporal_logodds(sweeps, origins, grid, LogOddsConfig(clamp=True)),
                         max(3, args.repeat // 3))
     rows.append(("wysiwyg, clamped (serial)", "", f"{clamped:.0f}", "", f"{1e6 * clamped / steps_seq:.2f}"))

@@ -48,6 +48,7 @@ from wysiwyg.pipeline.traversal import (
     ngjit,
     ray_buffer,
     trace,
+    walk,
 )
 
 _CULLING, _DRILLING = int(Mode.CULLING), int(Mode.DRILLING)
@@ -400,14 +401,10 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                 bins[i] = _ray_bin(points, i, origin, az[i])
             if bin_mark[bins[i]] != 2:
                 continue
-            m = trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
-                       res, inv_res, lo, dims, buf)
             stats[5] += 1
-            stats[6] += m
-            for j in range(m):
-                v = buf[j]
-                if flags[v] & _IN_U:
-                    flags[v] |= _FREED_OUTSIDE_W
+            stats[6] += walk(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
+                             res, inv_res, lo, dims, flags, np.uint8(_IN_U), np.uint8(_FREED_OUTSIDE_W),
+                             None, None, None)
     # 4. old and new labels of U -> counts
     for j in range(n_u):
         v = touched[j]

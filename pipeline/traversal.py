@@ -208,7 +208,8 @@ def end_voxel(px, py, pz, inv_res, lo, dims):
 
 def _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
     """One voxel a ray marks free: into buf; as bits (free_mark) or'ed onto marks when occ_mark is
-    None; or, with pending, as Alg. 1's fused kernel stamps its voxels.
+    None, or onto the marks that have one of occ_mark's bits when misses and pending are None; or,
+    with pending, as Alg. 1's fused kernel stamps its voxels.
 
     Specialised at compile time on which of marks / occ_mark / pending / buf are None (see the
     overload). All but buf are idempotent: a voxel visited twice by one ray is marked once.
@@ -234,10 +235,18 @@ def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
             misses[u] += new
         return count_first_visit
 
-    def set_bits(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
-        # one read-modify-write: whether the voxel holds a point is the caller's to apply after
-        marks[np.uint64(idx)] |= free_mark
-    return set_bits
+    if isinstance(occ_mark, types.NoneType):
+        def set_bits(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
+            # one read-modify-write: whether the voxel holds a point is the caller's to apply after
+            marks[np.uint64(idx)] |= free_mark
+        return set_bits
+
+    def flag_flagged(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
+        # free_mark's bits onto the voxels that have one of occ_mark's (branch-free)
+        u = np.uint64(idx)
+        f = marks[u]
+        marks[u] = f | (free_mark * ((f & occ_mark) != 0))
+    return flag_flagged
 
 
 @nb.njit(**JIT, inline="always")
@@ -246,8 +255,10 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
 
     All six coordinates are float32. The voxels are the in-grid ones among the origin's voxel and
     every voxel crossed before the end voxel (OctoMap's ``computeRayKeys``); none when o and p
-    share a voxel. Each is passed to :func:`_visit` (buf; or marks and misses, and pending; the
-    unused ones are None, which numba prunes at compile time). Returns the number of voxels visited.
+    share a voxel. Each is passed to :func:`_visit` (buf; or marks and free_mark with occ_mark
+    None; or marks, occ_mark, misses and pending; the unused ones are None, which numba prunes at
+    compile time). Returns the number of voxels visited (written to buf; the bits' visit may see
+    a voxel twice).
     """
     sx, sy, sz = key(ox, inv_res), key(oy, inv_res), key(oz, inv_res)
     ex, ey, ez = key(px, inv_res), key(py, inv_res), key(pz, inv_res)
@@ -318,16 +329,18 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
         # of the end), so each axis gets a budget of steps to the grid's face and a step tests
         # only the budget of the axis it takes; z, the rare axis of a LiDAR's rays, is tested
         # first (tz <= min(tx, ty) is OctoMap's choice of z). Measured on the real sweep: 7.3 ->
-        # 6.5 ms. The last steps go through the full loop below.
+        # 6.5 ms. Idempotent visits first go through the branch-free loop below; the last steps
+        # go through the full loop at the end.
         far = remaining + 1
         bx = (nx - gx if stx > 0 else gx + 1) if stx != 0 else far
         by = (ny - gy if sty > 0 else gy + 1) if sty != 0 else far
         bz = (nz - gz if stz > 0 else gz + 1) if stz != 0 else far
-        if buf is None:
-            # Visits are idempotent here, so the planar steps go branch-free (the x-or-y choice is
+        if pending is None:
+            # Without Alg. 1's stamps, the planar steps go branch-free (the x-or-y choice is
             # what the CPU mispredicts). Per step of the major planar axis a (the larger of |dx|,
             # |dy|), the minor axis b steps first or not (a blend on its tMax) and the voxel is
-            # visited either way (again, when b did not step); then a steps. With b's crossings
+            # visited either way (again, when b did not step: the bits' visit is idempotent, and
+            # the buffer's count does not advance); then a steps. With b's crossings
             # farther apart than a's by a margin over rounding, b cannot cross twice or tie
             # between two of a's, so OctoMap's choice is a's after b's step. z, rare, is tested by a
             # predictable branch and taken by the full rule. a stops 2 voxels before the end key
@@ -360,6 +373,7 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
                                 return n
                         steps += 1
                         _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
+                        n += 1
                         continue
                     # b first where its tMax is smaller; a tie goes to the later axis (y)
                     tb_next = add_if_le(tb, ta, ddb) if x_major else add_if_lt(tb, ta, ddb)
@@ -370,11 +384,13 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
                         return n
                     idx += sdb & stepped
                     _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
+                    n -= stepped
                     ta += dda
                     idx += sda
                     k += 1
                     steps -= stepped
                     _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
+                    n += 1
                 remaining -= steps + k
                 ba -= k
                 if x_major:

@@ -126,6 +126,43 @@ def test_trace_by_hand() -> None:
 clouds = st.lists(point3, min_size=0, max_size=40)
 
 
+# directions near the planar diagonals and the axes (where the branch-free walk's x-or-y blends
+# meet ties, or the walk leaves its fast loop for the full rule), as float32 points
+def _near_special_point(origin, turn: int, eps: float, length: float, slope: float):
+    angle = (np.pi / 4) * turn + eps
+    p = (origin[0] + length * np.cos(angle), origin[1] + length * np.sin(angle), origin[2] + slope * length)
+    return tuple(float(np.float32(c)) for c in p)
+
+
+paper_origin = st.tuples(_coord(-49.75, 49.75), _coord(-49.75, 49.75), _coord(-4.75, 2.75))
+special_rays = st.lists(st.tuples(st.integers(0, 7), st.sampled_from([0.0, 1e-7, -1e-7, 1e-4, -3e-3, 0.2]),
+                                  st.floats(0.1, 140, allow_nan=False), st.floats(-0.4, 0.2, allow_nan=False)),
+                        min_size=1, max_size=12)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(paper_origin, special_rays, st.lists(point3.map(lambda p: (p[0] * 20, p[1] * 20, p[2])), max_size=8))
+def test_instantaneous_at_the_paper_grid_equals_octomap_port(origin, rays, others) -> None:
+    """Long rays from anywhere in the grid, near the diagonals and the axes or not, in and out of it."""
+    pts = np.asarray([_near_special_point(origin, *r) for r in rays] + others, np.float32).reshape(-1, 3)
+    ours = raycast.instantaneous_visibility(pts, origin, PAPER_GRID)
+    np.testing.assert_array_equal(ours, reference_labels(pts, origin, PAPER_GRID))
+
+
+@pytest.mark.parametrize("origin", [(0.0, 0.0, 0.25), (0.5, -1.0, -0.75), (-1.5, 1.0, 0.25)])
+def test_exact_diagonals_from_voxel_corners_equal_octomap_port(origin) -> None:
+    """From a corner, along a diagonal exact in float32, the first two crossings of one axis can tie
+    with the other's (OctoMap then steps one axis twice): the branch-free walk must not take these."""
+    d = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1], [2, 2], [1, 1.5]], np.float32)
+    lengths = np.array([3.0, 3.5, 6.0], np.float32)
+    pts = np.array([(origin[0] + a * s, origin[1] + b * s, origin[2] + z) for a, b in d for s in lengths
+                    for z in (0.0, 0.5)], np.float32)
+    ours = raycast.instantaneous_visibility(pts, origin, GRID)
+    np.testing.assert_array_equal(ours, reference_labels(pts, origin, GRID))
+    for p in pts:
+        assert kernel_ray(origin, p) == _linear(octomap_ray_keys(origin, p, GRID.voxel))
+
+
 @PROPERTY
 @given(clouds, origin3)
 def test_instantaneous_equals_octomap_port(points, origin) -> None:
@@ -176,6 +213,22 @@ def test_temporal_counts_on_two_threads_equal_one(n_sweeps) -> None:
     two = raycast.temporal_counts(sweeps, origins, GRID, threads=2)
     np.testing.assert_array_equal(one.hits, two.hits)
     np.testing.assert_array_equal(one.misses, two.misses)
+
+
+@pytest.mark.parametrize(("n_sweeps", "threads"), [(17, 1), (40, 2)])
+def test_temporal_counts_of_more_sweeps_than_a_word_holds(n_sweeps, threads) -> None:
+    """Over 16 sweeps a thread, the sweeps' bits take more than one pass: the counts are still the
+    sums of the sweeps' own labels."""
+    rng = np.random.default_rng(n_sweeps)
+    sweeps = [rng.uniform(-6, 6, size=(60, 3)).astype(np.float32) for _ in range(n_sweeps)]
+    origins = rng.uniform(-1, 1, size=(n_sweeps, 3))
+    counts = raycast.temporal_counts(sweeps, origins, GRID, threads=threads)
+    labels = [raycast.instantaneous_visibility(c, o, GRID) for c, o in zip(sweeps, origins, strict=True)]
+    np.testing.assert_array_equal(counts.hits, sum((lab == 1).astype(np.uint8) for lab in labels))
+    np.testing.assert_array_equal(counts.misses, sum((lab == -1).astype(np.uint8) for lab in labels))
+    again = raycast.temporal_counts(sweeps[:3], origins[:3], GRID, threads=threads)  # the planes came back zero
+    labels = labels[:3]
+    np.testing.assert_array_equal(again.misses, sum((lab == -1).astype(np.uint8) for lab in labels))
 
 
 sweep_sets = st.lists(st.tuples(clouds, origin3), min_size=1, max_size=5)
