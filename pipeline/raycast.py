@@ -113,7 +113,7 @@ def _instantaneous_kernel(points, origin, res, lo, dims, bounds, out):
             out[v] = OCCUPIED
 
 
-SWEEPS_PER_WORD = 16  # a chunk's sweeps are the bits of its uint16 words
+SWEEPS_PER_WORD = 16  # a chunk's sweeps are the bits of its words: uint16, or uint8 for at most 8
 
 
 @ngjit
@@ -144,15 +144,15 @@ def _add_counts(free, occ, hits, misses):
 @ngjit_parallel
 def _temporal_counts_kernel(points, offsets, origins, res, lo, dims, free, occ, hits, misses):
     """Sweep s goes to chunk s % C, as bit s // C of that chunk's rows of free and occ (zero on
-    entry, and again on return; at most 16 sweeps a chunk); each voxel's hits and misses over the
-    sweeps are added to hits and misses."""
+    entry, and again on return; at most as many sweeps a chunk as their words have bits); each
+    voxel's hits and misses over the sweeps are added to hits and misses."""
     n_chunks = free.shape[0]
     n_sweeps = offsets.shape[0] - 1
     n_vox = free.shape[1]
     for c in nb.prange(n_chunks):
         for s in range(c, n_sweeps, n_chunks):
             _sweep_bits(points[offsets[s]:offsets[s + 1]], origins[s], res, lo, dims,
-                        np.uint16(1 << (s // n_chunks)), free[c], occ[c])
+                        free.dtype.type(1 << (s // n_chunks)), free[c], occ[c])
     step = 1 << 16  # counted in parallel over voxel ranges
     for b in nb.prange((n_vox + step - 1) // step):
         start, stop = b * step, min(n_vox, (b + 1) * step)
@@ -547,8 +547,12 @@ def temporal_counts(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Gri
     n_vox = int(np.prod(grid.shape))
     hits = np.zeros(n_vox, dtype=np.uint8)
     misses = np.zeros(n_vox, dtype=np.uint8)
-    free, occ = _bit_planes(n_chunks, n_vox)
-    per_pass = SWEEPS_PER_WORD * n_chunks
+    # bytes where a chunk's sweeps fit (half the memory the walks touch at random; two threads on
+    # 11 sweeps: 1.67x -> 1.74-1.77x of one), else uint16 words, in passes of as many sweeps as
+    # they hold
+    small = -(-len(sweeps) // n_chunks) <= 8
+    free, occ = _bit_planes(n_chunks, n_vox, np.uint8 if small else np.uint16)
+    per_pass = (8 if small else SWEEPS_PER_WORD) * n_chunks
     for first in range(0, len(sweeps), per_pass):
         last = min(len(sweeps), first + per_pass)
         _temporal_counts_kernel(pts[offsets[first]:offsets[last]], offsets[first:last + 1] - offsets[first],
@@ -559,14 +563,15 @@ def temporal_counts(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Gri
 _planes = threading.local()
 
 
-def _bit_planes(n_chunks: int, n_vox: int) -> tuple[np.ndarray, np.ndarray]:
-    """The temporal kernel's zeroed bit planes, kept per calling thread: the kernel leaves them
-    zero, and fresh pages cost more here than the walk's work on them (about 3 ms a 5 MB volume
+def _bit_planes(n_chunks: int, n_vox: int, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """The temporal kernel's zeroed bit planes, kept per calling thread and shape: the kernel leaves
+    them zero, and fresh pages cost more here than the walk's work on them (about 3 ms a 5 MB volume
     faulted in, measured on this project's 2-core VM)."""
-    planes = getattr(_planes, "arrays", None)
-    if planes is None or planes[0].shape != (n_chunks, n_vox):
-        planes = (np.zeros((n_chunks, n_vox), np.uint16), np.zeros((n_chunks, n_vox), np.uint16))
-        _planes.arrays = planes
+    kept = _planes.__dict__.setdefault("by_shape", {})
+    planes = kept.get((n_chunks, n_vox, np.dtype(dtype)))
+    if planes is None:
+        planes = (np.zeros((n_chunks, n_vox), dtype), np.zeros((n_chunks, n_vox), dtype))
+        kept[(n_chunks, n_vox, np.dtype(dtype))] = planes
     return planes
 
 
