@@ -59,12 +59,14 @@ def main() -> None:
             fn(n)
         return run
 
-    inst = paired_ms(threads(1, lambda t: raycast.instantaneous_visibility(points, np.zeros(3), grid, threads=t)),
-                     threads(2, lambda t: raycast.instantaneous_visibility(points, np.zeros(3), grid, threads=t)),
-                     args.repeat)
-    temp = paired_ms(threads(1, lambda t: raycast.temporal_counts(sweeps, origins, grid, threads=t)),
-                     threads(2, lambda t: raycast.temporal_counts(sweeps, origins, grid, threads=t)),
-                     max(5, args.repeat // 2))
+    def one_sweep(t: int) -> None:
+        raycast.instantaneous_visibility(points, np.zeros(3), grid, threads=t)
+
+    def sequence(t: int) -> None:
+        raycast.temporal_counts(sweeps, origins, grid, threads=t)
+
+    inst = paired_ms(threads(1, one_sweep), threads(2, one_sweep), args.repeat)
+    temp = paired_ms(threads(1, sequence), threads(2, sequence), max(5, args.repeat // 2))
     rows = []
     for k, label in ((0, "wysiwyg, 1 thread"), (1, "wysiwyg, 2 threads")):
         rows.append((label, f"{inst[k]:.1f}", f"{temp[k]:.0f}", f"{1e6 * inst[k] / steps:.2f}",

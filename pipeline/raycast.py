@@ -113,9 +113,6 @@ def _instantaneous_kernel(points, origin, res, lo, dims, bounds, out):
             out[v] = OCCUPIED
 
 
-SWEEPS_PER_WORD = 16  # a chunk's sweeps are the bits of its words: uint16, or uint8 for at most 8
-
-
 @ngjit
 def _sweep_bits(points, origin, res, lo, dims, bit, free, occ):
     """Sets one sweep's bit in occ on the voxels holding its points and in free on the voxels its
@@ -547,12 +544,12 @@ def temporal_counts(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Gri
     n_vox = int(np.prod(grid.shape))
     hits = np.zeros(n_vox, dtype=np.uint8)
     misses = np.zeros(n_vox, dtype=np.uint8)
-    # bytes where a chunk's sweeps fit (half the memory the walks touch at random; two threads on
-    # 11 sweeps: 1.67x -> 1.74-1.77x of one), else uint16 words, in passes of as many sweeps as
-    # they hold
-    small = -(-len(sweeps) // n_chunks) <= 8
-    free, occ = _bit_planes(n_chunks, n_vox, np.uint8 if small else np.uint16)
-    per_pass = (8 if small else SWEEPS_PER_WORD) * n_chunks
+    # a sweep a bit: bytes where a chunk's sweeps fit (half the memory the walks touch at random;
+    # two threads on 11 sweeps: 1.67x -> 1.74-1.77x of one), else uint16 words, in passes of as
+    # many sweeps as the words hold
+    dtype = np.dtype(np.uint8 if -(-len(sweeps) // n_chunks) <= 8 else np.uint16)
+    free, occ = _bit_planes(n_chunks, n_vox, dtype)
+    per_pass = 8 * dtype.itemsize * n_chunks
     for first in range(0, len(sweeps), per_pass):
         last = min(len(sweeps), first + per_pass)
         _temporal_counts_kernel(pts[offsets[first]:offsets[last]], offsets[first:last + 1] - offsets[first],
@@ -563,16 +560,16 @@ def temporal_counts(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Gri
 _planes = threading.local()
 
 
-def _bit_planes(n_chunks: int, n_vox: int, dtype) -> tuple[np.ndarray, np.ndarray]:
+def _bit_planes(n_chunks: int, n_vox: int, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
     """The temporal kernel's zeroed bit planes, kept per calling thread and shape: the kernel leaves
     them zero, and fresh pages cost more here than the walk's work on them (about 3 ms a 5 MB volume
     faulted in, measured on this project's 2-core VM)."""
-    kept = _planes.__dict__.setdefault("by_shape", {})
-    planes = kept.get((n_chunks, n_vox, np.dtype(dtype)))
-    if planes is None:
-        planes = (np.zeros((n_chunks, n_vox), dtype), np.zeros((n_chunks, n_vox), dtype))
-        kept[(n_chunks, n_vox, np.dtype(dtype))] = planes
-    return planes
+    if not hasattr(_planes, "kept"):
+        _planes.kept = {}
+    shape = (n_chunks, n_vox, dtype)
+    if shape not in _planes.kept:
+        _planes.kept[shape] = (np.zeros(shape[:2], dtype), np.zeros(shape[:2], dtype))
+    return _planes.kept[shape]
 
 
 def temporal_logodds(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Grid,

@@ -255,10 +255,10 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
 
     All six coordinates are float32. The voxels are the in-grid ones among the origin's voxel and
     every voxel crossed before the end voxel (OctoMap's ``computeRayKeys``); none when o and p
-    share a voxel. Each is passed to :func:`_visit` (buf; or marks and free_mark with occ_mark
-    None; or marks, occ_mark, misses and pending; the unused ones are None, which numba prunes at
-    compile time). Returns the number of voxels visited (written to buf; the bits' visit may see
-    a voxel twice).
+    share a voxel. Each is passed to :func:`_visit` (buf; or marks and free_mark, with occ_mark
+    given or None; or marks, occ_mark, misses and pending; the unused ones are None, which numba
+    prunes at compile time). Returns the number of those voxels (the visits other than buf's may
+    see one of them twice).
     """
     sx, sy, sz = key(ox, inv_res), key(oy, inv_res), key(oz, inv_res)
     ex, ey, ez = key(px, inv_res), key(py, inv_res), key(pz, inv_res)
@@ -329,15 +329,16 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
         # of the end), so each axis gets a budget of steps to the grid's face and a step tests
         # only the budget of the axis it takes; z, the rare axis of a LiDAR's rays, is tested
         # first (tz <= min(tx, ty) is OctoMap's choice of z). Measured on the real sweep: 7.3 ->
-        # 6.5 ms. Idempotent visits first go through the branch-free loop below; the last steps
-        # go through the full loop at the end.
+        # 6.5 ms. Visits without Alg. 1's stamps first go through the branch-free loop below;
+        # the last steps go through the full loop at the end.
         far = remaining + 1
         bx = (nx - gx if stx > 0 else gx + 1) if stx != 0 else far
         by = (ny - gy if sty > 0 else gy + 1) if sty != 0 else far
         bz = (nz - gz if stz > 0 else gz + 1) if stz != 0 else far
         if pending is None:
-            # Without Alg. 1's stamps, the planar steps go branch-free (the x-or-y choice is
-            # what the CPU mispredicts). Per step of the major planar axis a (the larger of |dx|,
+            # Without Alg. 1's stamps (whose heavier visit the double visit below costs more than
+            # the branch saves), the planar steps go branch-free (the x-or-y choice is what the
+            # CPU mispredicts). Per step of the major planar axis a (the larger of |dx|,
             # |dy|), the minor axis b steps first or not (a blend on its tMax) and the voxel is
             # visited either way (again, when b did not step: the bits' visit is idempotent, and
             # the buffer's count does not advance); then a steps. With b's crossings
