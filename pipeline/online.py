@@ -10,7 +10,8 @@ overlaps. Per sweep:
    the rays of the removed points). Rays outside W cannot meet a pasted voxel: they are the
    same before and after.
 2. W's rays are traced twice (original semantics, Alg. 1 semantics) and the pasted rays once;
-   U is every voxel they touch.
+   U is every voxel they touch. A ray of W whose segment misses the boxes of every object's
+   pasted voxels is the same before and after: it only stamps its voxels free in both.
 3. A voxel of U whose label the traced rays leave undecided (no endpoint decides it and no traced
    ray marks it free) may still be marked free by a ray outside W: the rays of the bins its
    angular box overlaps are traced too (they are never stopped, being outside W).
@@ -34,6 +35,7 @@ from wysiwyg.pipeline.raycast import TemporalCounts
 from wysiwyg.pipeline.store import COUNT_BITS, HIT_STEP, MISS_STEP, decode_counts, encode_counts
 from wysiwyg.pipeline.traversal import (
     BIN,
+    BOX_MARGIN,
     N_AZ,
     N_EL,
     NO_VOXEL,
@@ -46,7 +48,9 @@ from wysiwyg.pipeline.traversal import (
     end_voxel,
     grid_args,
     ngjit,
+    object_boxes,
     ray_buffer,
+    segment_meets_boxes,
     trace,
     walk,
 )
@@ -225,11 +229,31 @@ _DRILLED = 64  # a pasted ray drilled through its original points
 _LOST_REMAINDER = 128  # on the part of a window ray that Alg. 1 cuts off
 
 
+# a voxel's endpoints in one word: of the sweep's points (the low half), and of the rays among them
+# that Alg. 1 stops or drops (the high half), as the passes read both together
+_LOST_END = 1 << 16
+_END_MASK = _LOST_END - 1
+
+
 @ngjit
-def _occupied_after(f, ends_old, ends_lost):
+def _occupied_after(f, ends):
     """A voxel of U's label after pasting is occupied: a pasted ray ends there, or a real point
-    that Alg. 1 keeps and no pasted ray drilled (f: its flags)."""
-    return (f & _PASTED_END) != 0 or (ends_old > ends_lost and not f & _DRILLED)
+    that Alg. 1 keeps and no pasted ray drilled (f: its flags, ends: its endpoints' word)."""
+    return (f & _PASTED_END) != 0 or ((ends & _END_MASK) > (ends >> 16) and not f & _DRILLED)
+
+
+@ngjit
+def _count_change(f, ends, hit_step, miss_step):
+    """The change of a voxel of U's code from its original label to its label after pasting."""
+    if ends & _END_MASK:
+        old = hit_step
+    else:
+        old = miss_step if f & (_OLD_FREE | _FREED_OUTSIDE_W | _SEEN_EVERY_SWEEP) else 0
+    if _occupied_after(f, ends):
+        new = hit_step
+    else:
+        new = miss_step if f & (_NEW_FREE | _DRILLED | _FREED_OUTSIDE_W) else 0
+    return new - old
 
 
 @ngjit
@@ -240,8 +264,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     inv_res = 1.0 / res
     blocker_q = scratch.blocker_q
     holds_p = scratch.holds_p
-    ends_old = scratch.ends_old
-    ends_lost = scratch.ends_lost  # endpoints of rays that Alg. 1 stops or drops: ends_old - ends_lost remain
+    ends = scratch.ends
     flags = scratch.flags
     touched = scratch.touched
     n_touched = 0
@@ -268,12 +291,15 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                 flags[v] = _IN_U
                 touched[n_touched] = v
                 n_touched += 1
+    # holds_p (a kept real point ends here) is written only where points are removed; otherwise
+    # it is ends' low half being nonzero, which the passes read anyway
+    any_removed = removed.any()
     for i in range(n_p):
         v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
         end_p[i] = v
         if v != NO_VOXEL:
-            ends_old[v] += 1
-            if not removed[i]:
+            ends[v] += 1
+            if any_removed and not removed[i]:
                 holds_p[v] = True
     # the window: rays in the bins of the pasted voxels, and the removed points' rays
     az = _ray_azimuths(points, origin)
@@ -289,8 +315,18 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             in_w[i] |= bin_mark[bins[i]] == 1
     stopped = np.zeros(n_p, np.bool_)
     # 2. W's rays: original marks, and Alg. 1 marks (stopped at pasted voxels)
+    n_objects = pasted_object.max() + 1 if n_q else 0
+    boxes = np.empty((n_objects, 6), np.float64)
+    object_boxes(pasted, pasted_object, 0, n_q, res, inv_res, BOX_MARGIN, boxes)
     for i in range(n_p):
         if not in_w[i]:
+            continue
+        if not removed[i] and not segment_meets_boxes(origin, points, i, boxes):
+            # it crosses no pasted voxel and ends in none: it marks its voxels free before and after
+            # pasting, and its endpoint stays (its voxel changes only where a pasted ray reaches it)
+            stats[1] += 1
+            stats[2] += walk(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
+                             res, inv_res, lo, dims, None, None, np.uint16(stamp), prefix, None, None)
             continue
         m = trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
                    res, inv_res, lo, dims, buf)
@@ -338,7 +374,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                         cover_rows)
         stopped[i] = not alive and not removed[i]
         if not alive and v != NO_VOXEL:
-            ends_lost[v] += 1  # (v is in U) rays outside W keep their endpoint: a pasted voxel is
+            ends[v] += _LOST_END  # (v is in U) rays outside W keep their endpoint: a pasted voxel is
             # never inside another bin's rays
     # the pasted rays
     for i in range(n_q):
@@ -354,7 +390,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             if b != 0 and b != k:
                 alive = False
                 break
-            real = holds_p[v] and b == 0
+            real = (holds_p[v] if any_removed else (ends[v] & _END_MASK) != 0) and b == 0
             if real:
                 if mode == _CULLING:
                     alive = False
@@ -374,24 +410,35 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     # 3. voxels the traced rays leave undecided: rays outside W may still mark them free
     n_u = n_touched
     stats[7] += n_u
-    need = False
+    # The decided voxels' counts change at once: a ray outside W can only flag a voxel whose label
+    # both before and after is decided without it (it observes the voxel in this sweep, so seen > 0,
+    # and marks it free in both). The others wait for those rays, in ``later``.
+    later = np.empty(n_u, np.int32)
+    n_later = 0
     for j in range(n_u):
         v = touched[j]
         # seen: in how many sweeps the original scene observed v; all of them or none decides it
         f = flags[v]
+        e = ends[v]
         if prefix[v] == stamp:
             f |= _OLD_FREE | _NEW_FREE
-        undecided_old = ends_old[v] == 0 and not (f & _OLD_FREE) and 0 < seen[v] < n_sweeps
-        if ends_old[v] == 0 and not (f & _OLD_FREE) and seen[v] == n_sweeps:
+        no_end = (e & _END_MASK) == 0
+        undecided_old = no_end and not (f & _OLD_FREE) and 0 < seen[v] < n_sweeps
+        if no_end and not (f & _OLD_FREE) and seen[v] == n_sweeps:
             f |= _SEEN_EVERY_SWEEP
         flags[v] = f
-        undecided_new = (not (f & _PASTED_END)) and ends_old[v] == ends_lost[v] and not (f & (_NEW_FREE | _DRILLED))
+        undecided_new = (not (f & _PASTED_END)) and (e & _END_MASK) == (e >> 16) and not (f & (_NEW_FREE | _DRILLED))
         if undecided_new and (f & _LOST_REMAINDER) and not undecided_old:
-            need = True  # covered by its ray's disc
+            later[n_later] = v  # covered by its ray's disc
+            n_later += 1
         elif undecided_old or undecided_new:
             _cover_bins(_voxel_bins(v, origin, res, lo, dims), cover, cover_rows)
             stats[8] += 1
-            need = True
+            later[n_later] = v
+            n_later += 1
+        else:
+            codes[v] += _count_change(f, e, hit_step, miss_step)  # (modulo 256, and the result is in range)
+    need = n_later > 0
     _resolve_cover(cover, cover_rows, bin_mark, columns, 2)
     if need:  # (the order of these rays does not matter: they only add a flag)
         for i in range(n_p):
@@ -405,31 +452,22 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             stats[6] += walk(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
                              res, inv_res, lo, dims, flags, np.uint8(_IN_U), np.uint8(_FREED_OUTSIDE_W),
                              None, None, None)
-    # 4. old and new labels of U -> counts
-    for j in range(n_u):
-        v = touched[j]
-        f = flags[v]
-        if ends_old[v] > 0:
-            old = hit_step
-        else:
-            old = miss_step if f & (_OLD_FREE | _FREED_OUTSIDE_W | _SEEN_EVERY_SWEEP) else 0
-        if _occupied_after(f, ends_old[v], ends_lost[v]):
-            new = hit_step
-        else:
-            new = miss_step if f & (_NEW_FREE | _DRILLED | _FREED_OUTSIDE_W) else 0
-        codes[v] += new - old  # (modulo 256, and the result is in range)
+    # 4. the waiting voxels' old and new labels -> counts
+    for j in range(n_later):
+        v = later[j]
+        codes[v] += _count_change(flags[v], ends[v], hit_step, miss_step)
     for i in range(n_p):
         v = end_p[i]
         if removed[i]:
             keep_p[i] = False
         elif v != NO_VOXEL:
-            keep_p[i] = _occupied_after(flags[v], ends_old[v], ends_lost[v]) if flags[v] & _IN_U else True
+            keep_p[i] = _occupied_after(flags[v], ends[v]) if flags[v] & _IN_U else True
         else:
             keep_p[i] = not stopped[i]
     for i in range(n_q):
         v = end_q[i]
         if v != NO_VOXEL:
-            keep_q[i] = _occupied_after(flags[v], ends_old[v], ends_lost[v])
+            keep_q[i] = _occupied_after(flags[v], ends[v])
     # clear the scratch for the next sweep: the flags where U is, the endpoint tables where they
     # were written (the endpoints' voxels only)
     for j in range(n_u):
@@ -437,9 +475,9 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     for i in range(n_p):
         v = end_p[i]
         if v != NO_VOXEL:
-            ends_old[v] = 0
-            ends_lost[v] = 0
-            holds_p[v] = False
+            ends[v] = 0
+            if any_removed:
+                holds_p[v] = False
     for i in range(n_q):
         v = end_q[i]
         if v != NO_VOXEL:
@@ -448,7 +486,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     columns[:] = 0
 
 
-_Scratch = namedtuple("_Scratch", "blocker_q holds_p ends_old ends_lost flags touched "
+_Scratch = namedtuple("_Scratch", "blocker_q holds_p ends flags touched "
                                   "bin_mark prefix stats cover cover_rows columns")
 # what the passes made of a scratch traced, summed over its calls (benchmarks read it)
 STATS = ("rays", "window rays", "window steps", "pasted rays", "pasted steps", "outside rays", "outside steps",
@@ -465,8 +503,8 @@ class OnlineScratch:
         self.n_vox = int(np.prod(grid.shape))
         n = self.n_vox
         # small dtypes: the walks touch these arrays at random, so cache lines matter
-        self.arrays = _Scratch(np.zeros(n, np.int16), np.zeros(n, np.bool_), np.zeros(n, np.uint16),
-                               np.zeros(n, np.uint16), np.zeros(n, np.uint8), np.zeros(n + 1, np.int32),
+        self.arrays = _Scratch(np.zeros(n, np.int16), np.zeros(n, np.bool_), np.zeros(n, np.uint32),
+                               np.zeros(n, np.uint8), np.zeros(n + 1, np.int32),
                                np.zeros(N_EL * N_AZ, np.uint8), np.zeros(n, np.uint16),
                                np.zeros(len(STATS), np.int64), np.zeros((N_EL + 1) * _COVER_W, np.int32),
                                np.array([N_EL + 1, -1], np.int64), np.zeros(N_AZ, np.uint8))

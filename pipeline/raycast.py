@@ -41,6 +41,7 @@ import numba as nb
 import numpy as np
 from wysiwyg.pipeline.config import Grid, LogOddsConfig
 from wysiwyg.pipeline.traversal import (
+    BOX_MARGIN,
     FREE,
     MODES,
     N_AZ,
@@ -54,11 +55,12 @@ from wysiwyg.pipeline.traversal import (
     azimuth_range,
     end_voxel,
     grid_args,
-    key,
     ngjit,
     ngjit_parallel,
+    object_boxes,
     popcount,
     ray_buffer,
+    segment_meets_boxes,
     trace,
     walk,
 )
@@ -209,20 +211,6 @@ def _touch(v, counted, f_stamp, flags, touched, n_touched):
 
 
 @ngjit
-def _object_boxes(pasted, pasted_object, start, stop, res, inv_res, margin, boxes):
-    """Per object, the box (x0, y0, z0, x1, y1, z1) of the voxels of its pasted points in rows
-    [start, stop), grown by margin; x1 < x0 for an object with no points there."""
-    boxes[:, :3] = np.inf
-    boxes[:, 3:] = -np.inf
-    for i in range(start, stop):
-        k = pasted_object[i]
-        for a in range(3):
-            c = key(pasted[i, a], inv_res)
-            boxes[k, a] = min(boxes[k, a], c * res - margin)
-            boxes[k, 3 + a] = max(boxes[k, 3 + a], (c + 1) * res + margin)
-
-
-@ngjit
 def _box_columns(boxes, origin, columns):
     """Marks the azimuth bins (columns (N_AZ,)) in which a ray from the origin can meet one of the
     boxes, a bin's margin on each side; returns whether any is marked."""
@@ -244,44 +232,13 @@ def _box_columns(boxes, origin, columns):
 
 
 @ngjit
-def _segment_meets_box(ox, oy, oz, px, py, pz, boxes, k):
-    """Whether the segment o -> p meets box k (slabs, in float64)."""
-    t0, t1 = 0.0, 1.0
-    for a in range(3):
-        o = ox if a == 0 else (oy if a == 1 else oz)
-        d = (px if a == 0 else (py if a == 1 else pz)) - o
-        lo, hi = boxes[k, a], boxes[k, 3 + a]
-        if d == 0.0:
-            if o < lo or o > hi:
-                return False
-            continue
-        ta, tb = (lo - o) / d, (hi - o) / d
-        if ta > tb:
-            ta, tb = tb, ta
-        t0, t1 = max(t0, ta), min(t1, tb)
-        if t0 > t1:
-            return False
-    return True
-
-
-@ngjit
 def _meets_pasted(points, i, origin, columns, boxes):
     """Whether ray i can cross a pasted voxel or end in one: its azimuth bin is marked and its
-    segment meets a box of :func:`_object_boxes`."""
-    ox, oy, oz = np.float64(origin[0]), np.float64(origin[1]), np.float64(origin[2])
-    px, py, pz = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
-    if not columns[azimuth_bin(px - ox, py - oy)]:
+    segment meets a box of :func:`object_boxes`."""
+    if not columns[azimuth_bin(np.float64(points[i, 0]) - np.float64(origin[0]),
+                               np.float64(points[i, 1]) - np.float64(origin[1]))]:
         return False
-    for k in range(boxes.shape[0]):
-        if boxes[k, 3] >= boxes[k, 0] and _segment_meets_box(ox, oy, oz, px, py, pz, boxes, k):
-            return True
-    return False
-
-
-# The boxes of the pasted voxels are grown by far more than the walk's rounding (the walked line
-# leaves the segment by under 1e-5 m at the grid's corners), so a ray that misses them crosses
-# no pasted voxel.
-_BOX_MARGIN = 0.01
+    return segment_meets_boxes(origin, points, i, boxes)
 
 
 @ngjit
@@ -321,7 +278,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                     blocker_q[v] = k
                 elif blocker_q[v] != k:
                     blocker_q[v] = -1
-        _object_boxes(pasted, pasted_object, q_off[s], q_off[s + 1], res, inv_res, _BOX_MARGIN, boxes)
+        object_boxes(pasted, pasted_object, q_off[s], q_off[s + 1], res, inv_res, BOX_MARGIN, boxes)
         any_box = _box_columns(boxes, o, columns)
         for i in range(p_off[s], p_off[s + 1]):  # real endpoints: their labels are decided at the end
             v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)

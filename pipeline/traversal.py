@@ -149,8 +149,8 @@ N_AZ = int(round(2 * math.pi / BIN))
 N_EL = int(round(math.pi / BIN))
 
 
-@nb.njit(**JIT)
-def atan2_approx(y, x):
+@nb.njit(**JIT, inline="always")
+def atan2_approx_inlined(y, x):
     """atan2 within 2e-5 rad (a polynomial on the octant), at half of libm's cost, for binning rays
     by direction: every range of bins marked from it keeps a bin's margin on each side (0.5
     degree, over 200 times the errors together), so a ray still falls in every range that its
@@ -167,10 +167,17 @@ def atan2_approx(y, x):
     return -r if y < 0.0 else r
 
 
+@nb.njit(**JIT)
+def atan2_approx(y, x):
+    """:func:`atan2_approx_inlined` as a call (LLVM leaves it out of line where it is called from
+    many places, as in the online pass, and inlines it where it pays)."""
+    return atan2_approx_inlined(y, x)
+
+
 @nb.njit(**JIT, inline="always")
 def azimuth_bin(dx, dy):
     """The azimuth bin (0 .. N_AZ - 1) of the direction (dx, dy)."""
-    return min(int((atan2_approx(dy, dx) + math.pi) / BIN), N_AZ - 1)
+    return min(int((atan2_approx_inlined(dy, dx) + math.pi) / BIN), N_AZ - 1)
 
 
 @nb.njit(**JIT)
@@ -206,10 +213,63 @@ def end_voxel(px, py, pz, inv_res, lo, dims):
     return (gz * dims[1] + gy) * dims[0] + gx
 
 
+@nb.njit(**JIT)
+def object_boxes(pasted, pasted_object, start, stop, res, inv_res, margin, boxes):
+    """Per object, the box (x0, y0, z0, x1, y1, z1) of the voxels of its pasted points in rows
+    [start, stop), grown by margin; x1 < x0 for an object with no points there."""
+    boxes[:, :3] = np.inf
+    boxes[:, 3:] = -np.inf
+    for i in range(start, stop):
+        k = pasted_object[i]
+        for a in range(3):
+            c = key(pasted[i, a], inv_res)
+            boxes[k, a] = min(boxes[k, a], c * res - margin)
+            boxes[k, 3 + a] = max(boxes[k, 3 + a], (c + 1) * res + margin)
+
+
+@nb.njit(**JIT)
+def segment_meets_box(ox, oy, oz, px, py, pz, boxes, k):
+    """Whether the segment o -> p meets box k (slabs, in float64)."""
+    t0, t1 = 0.0, 1.0
+    for a in range(3):
+        o = ox if a == 0 else (oy if a == 1 else oz)
+        d = (px if a == 0 else (py if a == 1 else pz)) - o
+        lo, hi = boxes[k, a], boxes[k, 3 + a]
+        if d == 0.0:
+            if o < lo or o > hi:
+                return False
+            continue
+        ta, tb = (lo - o) / d, (hi - o) / d
+        if ta > tb:
+            ta, tb = tb, ta
+        t0, t1 = max(t0, ta), min(t1, tb)
+        if t0 > t1:
+            return False
+    return True
+
+
+@nb.njit(**JIT)
+def segment_meets_boxes(origin, points, i, boxes):
+    """Whether ray i's segment meets one of the boxes (of :func:`object_boxes`)."""
+    ox, oy, oz = np.float64(origin[0]), np.float64(origin[1]), np.float64(origin[2])
+    px, py, pz = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+    for k in range(boxes.shape[0]):
+        if boxes[k, 3] >= boxes[k, 0] and segment_meets_box(ox, oy, oz, px, py, pz, boxes, k):
+            return True
+    return False
+
+
+# The boxes of the pasted voxels are grown by far more than the walk's rounding (the walked line
+# leaves the segment by under 1e-5 m at the grid's corners), so a ray that misses them crosses
+# no pasted voxel.
+BOX_MARGIN = 0.01
+
+
 def _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
-    """One voxel a ray marks free: into buf; as bits (free_mark) or'ed onto marks when occ_mark is
-    None, or onto the marks that have one of occ_mark's bits when misses and pending are None; or,
-    with pending, as Alg. 1's fused kernel stamps its voxels.
+    """One voxel a ray marks free: into buf; as the stamp free_mark stored into misses when marks
+    and buf are None; as bits (free_mark) or'ed onto marks when occ_mark is None, or onto the
+    marks that have one of occ_mark's bits when misses and pending are None; or, with pending, as
+    Alg. 1's fused kernel stamps its voxels.
 
     Specialised at compile time on which of marks / occ_mark / pending / buf are None (see the
     overload). All but buf are idempotent: a voxel visited twice by one ray is marked once.
@@ -219,6 +279,11 @@ def _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
 @overload(_visit, inline="always", jit_options={"error_model": "numpy"})
 def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
     if isinstance(marks, types.NoneType):
+        if isinstance(buf, types.NoneType):
+            def stamp(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
+                misses[np.uint64(idx)] = free_mark  # (a plain store, idempotent)
+            return stamp
+
         def into_buffer(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
             buf[np.uint64(n)] = idx
         return into_buffer
@@ -255,10 +320,10 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
 
     All six coordinates are float32. The voxels are the in-grid ones among the origin's voxel and
     every voxel crossed before the end voxel (OctoMap's ``computeRayKeys``); none when o and p
-    share a voxel. Each is passed to :func:`_visit` (buf; or marks and free_mark, with occ_mark
-    given or None; or marks, occ_mark, misses and pending; the unused ones are None, which numba
-    prunes at compile time). Returns the number of those voxels (the visits other than buf's may
-    see one of them twice).
+    share a voxel. Each is passed to :func:`_visit` (buf; or free_mark and misses, a stamp; or
+    marks and free_mark, with occ_mark given or None; or marks, occ_mark, misses and pending; the
+    unused ones are None, which numba prunes at compile time). Returns the number of those voxels
+    (the visits other than buf's may see one of them twice).
     """
     sx, sy, sz = key(ox, inv_res), key(oy, inv_res), key(oz, inv_res)
     ex, ey, ez = key(px, inv_res), key(py, inv_res), key(pz, inv_res)

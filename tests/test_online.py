@@ -188,7 +188,7 @@ def test_the_scratch_is_the_callers_and_reusable() -> None:
         np.testing.assert_array_equal(reused.counts.hits, fresh.counts.hits)
         np.testing.assert_array_equal(reused.counts.misses, fresh.counts.misses)
         arrays = scratch.arrays
-        for name in ("blocker_q", "holds_p", "ends_old", "ends_lost", "flags", "bin_mark", "cover", "columns"):
+        for name in ("blocker_q", "holds_p", "ends", "flags", "bin_mark", "cover", "columns"):
             assert not getattr(arrays, name).any(), name
     with pytest.raises(ValueError, match="scratch"):
         online_pass(cached, sweeps, removed, pasted, objects, origins, GRID, "drilling", scratch)

@@ -14,7 +14,7 @@ from reference_raycast import (
     reference_labels,
     reference_temporal,
 )
-from wysiwyg.pipeline import raycast
+from wysiwyg.pipeline import raycast, traversal
 from wysiwyg.pipeline.config import Grid, LogOddsConfig
 
 GRID = Grid(x_min=-4.0, x_max=4.0, y_min=-4.0, y_max=4.0, z_min=-2.0, z_max=2.0, voxel=0.5)
@@ -414,7 +414,7 @@ def test_a_ray_that_meets_a_pasted_voxel_is_never_walked_as_a_plain_one(objects,
     res = float(GRID.voxel)
     o = np.asarray(origin, np.float32)
     boxes = np.empty((obj.max() + 1, 6))
-    raycast._object_boxes(q, obj, 0, len(q), res, 1.0 / res, raycast._BOX_MARGIN, boxes)
+    traversal.object_boxes(q, obj, 0, len(q), res, 1.0 / res, traversal.BOX_MARGIN, boxes)
     columns = np.zeros(raycast.N_AZ, np.uint8)
     raycast._box_columns(boxes, o, columns)
     pasted_voxels = set(_linear([key_of(x, GRID.voxel) for x in q]))
