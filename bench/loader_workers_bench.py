@@ -9,7 +9,8 @@ arrays the dataset holds (the store's index and the object database's index: wha
 the dataset), projected to nuScenes train (28,130 samples) by the store's samples; then items/s
 over the same --items x --workers items, batches of --batch-size items through the training's
 collate (released after use, as training does), in this process and with --workers DataLoader
-worker processes (forked from the warm process), the best
+worker processes (forked from the warm process; each worker's first 3 batches, its start-up and
+the batches in flight that make its recycled segments, once in a training, are not timed), the best
 of --repeat alternating runs of each, the CPU time an item costs in either (the workers' user
 and system time, this process's), and the peak resident memory of a worker (VmHWM; the shared
 batches it holds count there and in this process). Each
@@ -32,10 +33,12 @@ import torch
 from common import machine, table
 from torch.utils.data import DataLoader
 from wysiwyg.model.anchors import head_anchors
+from wysiwyg.model.batch_memory import share_by_name
 from wysiwyg.model.dataset import Collate, StoreDataset
 from wysiwyg.pipeline.config import load_config
 
 NUSCENES_TRAIN_SAMPLES = 28_130
+WARM_BATCHES_PER_WORKER = 3  # untimed: a worker's start-up and the batches that make its segments
 
 
 def rss_mb(process: psutil.Process) -> float:
@@ -90,6 +93,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     one_thread()
+    share_by_name()  # as training does with workers
     me = psutil.Process(os.getpid())
     cfg = load_config(args.config)
     start = rss_mb(me)
@@ -128,10 +132,14 @@ def main() -> None:
     def with_workers() -> tuple[float, float, tuple[float, float, float]]:
         """items/s, a worker's peak memory, and the CPU ms an item costs: the workers' user and
         system time, this process's."""
-        loader = DataLoader(torch.utils.data.Subset(ds, timed), batch_size=b, shuffle=False,
+        # the workers' start-up, and their first batches (a worker's batches in flight make its
+        # recycled segments, once in a training), are not throughput: items before the timed ones
+        warm = list(range((WARM_BATCHES_PER_WORKER * args.workers - 1) * b))
+        loader = DataLoader(torch.utils.data.Subset(ds, warm + list(timed)), batch_size=b, shuffle=False,
                             num_workers=args.workers, worker_init_fn=one_thread, collate_fn=collate)
         batches = iter(loader)
-        next(batches)  # the workers' start-up is not throughput
+        for _ in range(len(warm) // b + 1):
+            next(batches).release()
         workers = me.children()
         before = [w.cpu_times() for w in workers]
         mine = time.process_time()

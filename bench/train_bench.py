@@ -75,7 +75,8 @@ def main() -> None:
         items = []
         for k in range(c.train.batch_size):  # the same points on the config's own grid
             it = ds[k]
-            items.append(dataclasses.replace(it, visibility=np.full(c.grid.shape, 0.5, np.float32)))
+            items.append(dataclasses.replace(it, codes=np.zeros(c.grid.shape, np.uint8),
+                                             table=np.full(256, 0.5, np.float32)))
         rows.append((f"train step, {name} (batch {c.train.batch_size})", f"{step_time(c, items, args.steps):.2f} s"))
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rows.append(("peak resident memory of this process", f"{peak:.0f} MB"))

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -29,10 +29,11 @@ from torch.utils.data import get_worker_info
 HEADER = 64  # bytes before a pooled segment's data: the magic, then the released flag
 _MAGIC = b"wysiwygB"
 _RELEASED = len(_MAGIC)
-MAX_IN_FLIGHT = 48  # segments a worker watches for release: a training batch has 11, a worker 3-4 in flight
+MAX_IN_FLIGHT = 48  # segments a worker watches for release: a training batch has 12, a worker 3-4 in flight
 _ROUND = 1 << 20  # segment sizes rounded up to whole MiB, so that batches of varying size share them
-_LARGEST_WASTE = 1.5  # a segment serves a request of at least 1 / this of its size
-_IDLE_TAKES = 12  # about one training batch's tensors
+# a segment serves a request of at least 1 / this of its size (the pillars' features vary 2x between batches)
+_LARGEST_WASTE = 2.5
+_IDLE_TAKES = 36  # about three training batches' tensors (a worker has two or three in flight)
 
 
 class _Pool:
@@ -127,6 +128,11 @@ def batch_zeros(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
     return _pooled(shape, dtype, zero=True)
 
 
+def batch_empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised tensor for a batch, the caller to fill every value (see :func:`batch_zeros`)."""
+    return _pooled(shape, dtype, zero=False)
+
+
 def stacked(tensors: list[torch.Tensor]) -> torch.Tensor:
     """torch.stack into a batch tensor (see :func:`batch_zeros`); outside a worker, one tensor is
     not copied (a view with a batch axis)."""
@@ -144,9 +150,30 @@ def is_pooled(tensor: torch.Tensor) -> bool:
     return bytes(_header(storage)[:_RELEASED].tolist()) == _MAGIC
 
 
+# The consumer's last released segments, kept mapped: torch maps a received segment afresh unless
+# the storage it made for it is still alive, so a recycled segment that comes back is then neither
+# mapped again nor faulted in.
+_kept: OrderedDict[int, torch.UntypedStorage] = OrderedDict()  # by data pointer, oldest first
+_KEPT = 2 * MAX_IN_FLIGHT
+
+
+def share_by_name() -> None:
+    """Has this process's DataLoader workers hand tensors over by the names of their shared
+    segments (torch's file_system strategy) instead of one file descriptor a tensor passed over a
+    socket: with the kept segments the training process then spends 1 ms an item on receiving
+    batches instead of 4 (batches of one, paper config). Process-wide; torch's shm manager
+    removes the segments of processes that die."""
+    torch.multiprocessing.set_sharing_strategy("file_system")
+
+
 def release(tensors: list[torch.Tensor]) -> None:
     """Hands the pooled segments of these tensors back to the worker that made them: call it when
     nothing will read them again (the worker overwrites them). Other tensors are left alone."""
     for tensor in tensors:
         if is_pooled(tensor):
-            _header(tensor.untyped_storage())[_RELEASED] = 1
+            storage = tensor.untyped_storage()
+            _header(storage)[_RELEASED] = 1
+            _kept[storage.data_ptr()] = storage
+            _kept.move_to_end(storage.data_ptr())
+            if len(_kept) > _KEPT:
+                _kept.popitem(last=False)

@@ -1,7 +1,9 @@
 """A torch Dataset over the visibility store, and the collate function that builds batches.
 
 Each item: the points of the keyframe and its sweeps (read from the dataroot through the stored
-index), the cached visibility volume, and the boxes. In training, objects from the database are
+index), the cached visibility volume (as its uint8 codes and the value of each code, looked up
+by the collate into the batch: a quarter of the bytes to flip, and made where a DataLoader worker
+sends it from), and the boxes. In training, objects from the database are
 pasted (Alg. 1 recomputes the volume over every sweep: the full, exact recompute) and the sample
 is flipped along x and y at random. Randomness comes from (seed, epoch, index), so that items
 are the same whatever the number of DataLoader workers.
@@ -19,14 +21,27 @@ import torch
 from torch.utils.data import Dataset
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, HeadAnchors, assign, class_anchors
 from wysiwyg.model.augment import PasteScratch, Scene, flip, paste, sample_objects
-from wysiwyg.model.batch_memory import recycling, release, stacked
+from wysiwyg.model.batch_memory import batch_empty, recycling, release, stacked
 from wysiwyg.model.pillars import Pillars, pillarize
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Config
 from wysiwyg.pipeline.objects import ObjectDatabase, ObjectDatabaseError, open_objects
-from wysiwyg.pipeline.raycast import TemporalCounts
-from wysiwyg.pipeline.store import COMPLETE, StoreError, VisibilityStore, encode_counts, lookup, probability_table
+from wysiwyg.pipeline.raycast import FREE, OCCUPIED, UNKNOWN, TemporalCounts
+from wysiwyg.pipeline.store import (
+    COMPLETE,
+    StoreError,
+    VisibilityStore,
+    encode_counts,
+    lookup,
+    lookup_into,
+    probability_table,
+)
 from wysiwyg.pipeline.sweeps import read_sample
+
+# the single-frame input: a voxel's label (int8, read as its byte) as the network's value
+LABEL_TABLE = np.zeros(256, np.float32)
+for _label in (FREE, UNKNOWN, OCCUPIED):
+    LABEL_TABLE[np.int8(_label).view(np.uint8)] = _label
 
 
 @dataclass(frozen=True)
@@ -35,11 +50,17 @@ class Item:
 
     token: str
     points: np.ndarray  # (N, 4) float32: x, y, z, dt
-    visibility: np.ndarray  # (Z, Y, X) float32
+    codes: np.ndarray  # (Z, Y, X) uint8: the visibility volume, coded (the store's codes, or labels' bytes)
+    table: np.ndarray  # (256,) float32: each code's value as the network reads it
     boxes: np.ndarray  # (K, 9) float64
     labels: np.ndarray  # (K,) int64, index into DETECTION_CLASSES
     weights: np.ndarray  # (K,) float64: loss weight of each box's anchors (pasted objects less)
     pasted: int = 0  # objects pasted from the database (the last boxes)
+
+    @property
+    def visibility(self) -> np.ndarray:
+        """(Z, Y, X) float32: the network's visibility input."""
+        return lookup(self.table, self.codes)
 
 
 @dataclass(frozen=True)
@@ -71,7 +92,9 @@ def collate_inputs(items: list[Item], cfg: Config, train: bool) -> Inputs:
     points = np.concatenate([np.concatenate([np.full((len(it.points), 1), b, np.float32), it.points], 1)
                              for b, it in enumerate(items)])
     pillars = pillarize(points, cfg.grid, det.max_points_per_pillar, max_pillars)
-    visibility = stacked([torch.from_numpy(it.visibility) for it in items])
+    visibility = batch_empty((len(items), *items[0].codes.shape), torch.float32)
+    for b, it in enumerate(items):
+        lookup_into(it.table, it.codes, visibility[b].numpy())
     return Inputs([it.token for it in items], pillars, visibility)
 
 
@@ -96,7 +119,7 @@ class Batch:
         """Lets the DataLoader worker that made this batch make later ones in its memory; call it
         when the step is done with the batch (nothing may read its tensors afterwards)."""
         targets = (getattr(h, f) for h in (self.large, self.small) for f in ("labels", "codes", "direction", "weight"))
-        release([self.pillars.features, self.pillars.mask, self.visibility, *targets])
+        release([self.pillars.features, self.pillars.mask, self.pillars.coords, self.visibility, *targets])
 
 
 def check_grid(store: VisibilityStore, cfg: Config) -> None:
@@ -126,6 +149,7 @@ class StoreDataset(Dataset):
         # the online pass needs integer counts: a clamped store always takes the full recompute
         self.exact = exact or self.store.spec.logodds.clamp
         self.path = "full" if self.exact else "auto"  # Alg. 1: the loader's choice, or the full recompute
+        self.table = probability_table(self.store.spec.logodds)  # a temporal code's P(occupied)
         self.index = self.store.index
         self.status = self.store.status()
         complete = np.flatnonzero(self.status == COMPLETE)
@@ -194,21 +218,19 @@ class StoreDataset(Dataset):
             pasted = paste(scene, self.db, chosen, self.cfg.grid, self.mode, cached, self._paste_scratch(),
                            self.cfg.augment.pasted_weight, self.path)
             scene = pasted.scene
-            if single:
-                volume = pasted.instantaneous.astype(np.float32)
-            else:
-                volume = lookup(probability_table(self.store.spec.logodds), pasted.codes)
+            codes = pasted.instantaneous.view(np.uint8) if single else pasted.codes
         elif single:
-            volume = self.store.instantaneous(i).astype(np.float32)
+            codes = np.asarray(self.store.instantaneous(i), np.int8).view(np.uint8)
         else:
-            volume = self.store.probability(i)
+            codes = self.store.temporal_raw(i)
+        table = LABEL_TABLE if single else self.table
         points = scene.network_points()
         boxes, labels = scene.boxes, scene.labels
         if self.train:
             for axis, enabled in (("x", self.cfg.augment.flip_x), ("y", self.cfg.augment.flip_y)):
                 if enabled and rng.random() < 0.5:
-                    points, boxes, volume = flip(points, boxes, volume, axis)
-        return Item(str(self.index.token[i]), points, volume, boxes, labels, scene.weights, n_pasted)
+                    points, boxes, codes = flip(points, boxes, codes, axis)
+        return Item(str(self.index.token[i]), points, codes, table, boxes, labels, scene.weights, n_pasted)
 
 
 class Collate:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 from torch import Tensor
-from wysiwyg.model.batch_memory import batch_zeros
+from wysiwyg.model.batch_memory import batch_empty, batch_zeros
 from wysiwyg.pipeline.config import Grid
 from wysiwyg.pipeline.traversal import NO_VOXEL, end_voxel, ngjit
 
@@ -52,7 +52,9 @@ def pillarize(points: np.ndarray, grid: Grid, max_points: int, max_pillars: int)
     mask = batch_zeros((len(coords), max_points), torch.bool)
     _fill_pillars(pts, cell_of, pillar_of, row_of, coords, float(grid.x_min), float(grid.y_min), float(grid.voxel),
                   feats.numpy(), mask.numpy())
-    return Pillars(feats, mask, torch.from_numpy(coords))
+    coords_t = batch_empty(coords.shape, torch.int64)
+    coords_t.numpy()[...] = coords
+    return Pillars(feats, mask, coords_t)
 
 
 @ngjit

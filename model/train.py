@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 from wysiwyg.model.anchors import head_anchors
+from wysiwyg.model.batch_memory import share_by_name
 from wysiwyg.model.dataset import Batch, Collate, StoreDataset
 from wysiwyg.model.losses import Losses, detection_loss, head_terms
 from wysiwyg.model.run import (
@@ -158,6 +159,8 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
             (out / f"checkpoint_epoch{epoch - KEEP_EPOCH_CHECKPOINTS}.pt").unlink(missing_ok=True)
 
     epoch, i = start_epoch, skip
+    if opts.workers > 0:
+        share_by_name()
     try:
         with open(out / METRICS_LOG if rank == 0 else os.devnull, "a") as log:
             for epoch in range(start_epoch, epochs):

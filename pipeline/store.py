@@ -139,6 +139,16 @@ def lookup(table: np.ndarray, codes: np.ndarray) -> np.ndarray:
     return out
 
 
+def lookup_into(table: np.ndarray, codes: np.ndarray, out: np.ndarray) -> None:
+    """:func:`lookup` written into out (C-contiguous, of table's dtype and codes' size), so that a
+    batch's volume is made where it is sent from."""
+    codes = np.ascontiguousarray(codes, np.uint8)
+    if out.dtype != table.dtype or out.size != codes.size or not out.flags.c_contiguous:
+        raise ValueError(f"out must be a C-contiguous {table.dtype} array of {codes.size} values, "
+                         f"got {out.dtype} {out.shape}")
+    _lookup(table, codes.reshape(-1), out.reshape(-1))
+
+
 _INDEX_ARRAYS = ("token", "scene", "timestamp", "lidar_to_ego", "ego_to_global", "sweep_count", "sweep_path",
                  "sweep_transform", "sweep_dt", "box_offsets")
 _BOX_ARRAYS = tuple(Boxes.__dataclass_fields__)

@@ -252,3 +252,33 @@ def test_train_takes_the_seed_and_the_width_control(tiny_train_store: Path, tmp_
     vanilla = dataclasses.replace(tiny, detector=dataclasses.replace(tiny.detector, fusion="none"))
     n_params = [sum(p.numel() for p in build_model(c).parameters()) for c in (cfg, tiny, vanilla)]
     assert abs(n_params[0] - n_params[1]) <= 0.1 * n_params[1] and n_params[2] < 0.8 * n_params[1]
+
+
+def test_the_batch_visibility_is_each_items_volume_looked_up_from_its_codes(small_store: Path) -> None:
+    """Items carry the stored codes and the value of each code; the collate looks them up into the
+    batch: the store's P(occupied) multi-frame, the keyframe's labels single-frame, and a flipped
+    item's volume is the flipped volume."""
+    from wysiwyg.model.augment import flip
+    from wysiwyg.model.dataset import collate_inputs
+
+    flipping = dataclasses.replace(SMALL, augment=dataclasses.replace(SMALL.augment, flip_x=True, flip_y=True))
+    for sweeps in (None, 0):
+        plain = StoreDataset(small_store, SMALL, train=False, sweeps=sweeps, limit=2)
+        store = plain.store
+        want = [store.probability(int(i)) if sweeps is None else store.instantaneous(int(i)).astype(np.float32)
+                for i in plain.samples]
+        inputs = collate_inputs([plain[0], plain[1]], SMALL, train=False)
+        assert inputs.visibility.dtype == torch.float32
+        np.testing.assert_array_equal(inputs.visibility.numpy(), np.stack(want))
+        flipped = StoreDataset(small_store, flipping, train=True, sweeps=sweeps, limit=2, augment_mode="none")
+        axes_flipped = set()
+        for k in range(2):
+            item, raw = flipped[k], plain[k]
+            expected = want[k]
+            for a, axis in enumerate("xy"):  # the item's points tell which flips it took
+                if np.array_equal(item.points[:, a], -raw.points[:, a]) and raw.points[:, a].any():
+                    expected = flip(raw.points, raw.boxes, expected, axis)[2]
+                    axes_flipped.add(axis)
+            np.testing.assert_array_equal(item.visibility, expected)
+            np.testing.assert_array_equal(collate_inputs([item], SMALL, train=True).visibility[0].numpy(), expected)
+        assert axes_flipped  # (seeded: the two items take at least one flip)
