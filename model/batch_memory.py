@@ -157,6 +157,11 @@ _kept: OrderedDict[int, torch.UntypedStorage] = OrderedDict()  # by data pointer
 _KEPT = 2 * MAX_IN_FLIGHT
 
 
+def forget_released() -> None:
+    """Unmaps the kept segments (call it when the workers that made them are gone)."""
+    _kept.clear()
+
+
 def share_by_name() -> None:
     """Has this process's DataLoader workers hand tensors over by the names of their shared
     segments (torch's file_system strategy) instead of one file descriptor a tensor passed over a

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 from wysiwyg.model.anchors import head_anchors
-from wysiwyg.model.batch_memory import share_by_name
+from wysiwyg.model.batch_memory import forget_released, share_by_name
 from wysiwyg.model.dataset import Batch, Collate, StoreDataset
 from wysiwyg.model.losses import Losses, detection_loss, head_terms
 from wysiwyg.model.run import (
@@ -201,6 +201,8 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
                     logs.append(entry)
                     if on_step:
                         on_step(entry)
+                del loader
+                forget_released()  # this epoch's workers are gone, and with them the reuse of their segments
                 i = 0
                 checkpoint(epoch + 1, 0)
     except _StepLimit:

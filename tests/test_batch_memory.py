@@ -62,8 +62,11 @@ def test_released_batches_are_recycled_and_every_batch_equals_the_one_made_here(
     # four segments a batch; the worker runs ahead by its prefetch (2), so a handful of batches'
     # segments are in flight at once, and the rest are recycled
     assert made[-1] <= TENSORS * 6 < TENSORS * len(ds)
-    # the consumer keeps its last released segments mapped, a bounded number of them
+    # the consumer keeps its last released segments mapped, a bounded number of them, until told
+    # that their workers are gone
     assert 0 < len(batch_memory._kept) <= batch_memory._KEPT
+    batch_memory.forget_released()
+    assert not batch_memory._kept
 
 
 def test_batches_never_released_are_never_overwritten() -> None:
