@@ -231,7 +231,8 @@ _LOST_REMAINDER = 128  # on the part of a window ray that Alg. 1 cuts off
 
 # a voxel's endpoints in one word: of the sweep's points (the low half), and of the rays among them
 # that Alg. 1 stops or drops (the high half), as the passes read both together
-_LOST_END = 1 << 16
+_LOST_SHIFT = 16
+_LOST_END = 1 << _LOST_SHIFT
 _END_MASK = _LOST_END - 1
 
 
@@ -239,7 +240,7 @@ _END_MASK = _LOST_END - 1
 def _occupied_after(f, ends):
     """A voxel of U's label after pasting is occupied: a pasted ray ends there, or a real point
     that Alg. 1 keeps and no pasted ray drilled (f: its flags, ends: its endpoints' word)."""
-    return (f & _PASTED_END) != 0 or ((ends & _END_MASK) > (ends >> 16) and not f & _DRILLED)
+    return (f & _PASTED_END) != 0 or ((ends & _END_MASK) > (ends >> _LOST_SHIFT) and not f & _DRILLED)
 
 
 @ngjit
@@ -427,7 +428,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         if no_end and not (f & _OLD_FREE) and seen[v] == n_sweeps:
             f |= _SEEN_EVERY_SWEEP
         flags[v] = f
-        undecided_new = (not (f & _PASTED_END)) and (e & _END_MASK) == (e >> 16) and not (f & (_NEW_FREE | _DRILLED))
+        all_ends_lost = (e & _END_MASK) == (e >> _LOST_SHIFT)
+        undecided_new = (not (f & _PASTED_END)) and all_ends_lost and not (f & (_NEW_FREE | _DRILLED))
         if undecided_new and (f & _LOST_REMAINDER) and not undecided_old:
             later[n_later] = v  # covered by its ray's disc
             n_later += 1

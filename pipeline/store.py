@@ -133,9 +133,8 @@ def _lookup(table, codes, out):
 
 def lookup(table: np.ndarray, codes: np.ndarray) -> np.ndarray:
     """table[codes] for a uint8 volume (numpy's fancy indexing is 4x slower on 5 M voxels)."""
-    codes = np.ascontiguousarray(codes, np.uint8)
-    out = np.empty(codes.shape, table.dtype)
-    _lookup(table, codes.reshape(-1), out.reshape(-1))
+    out = np.empty(np.shape(codes), table.dtype)
+    lookup_into(table, codes, out)
     return out
 
 

@@ -169,8 +169,9 @@ def atan2_approx_inlined(y, x):
 
 @nb.njit(**JIT)
 def atan2_approx(y, x):
-    """:func:`atan2_approx_inlined` as a call (LLVM leaves it out of line where it is called from
-    many places, as in the online pass, and inlines it where it pays)."""
+    """:func:`atan2_approx_inlined` as a call, for the callers off the hot loops (the boxes' bins).
+    :func:`azimuth_bin` inlines it: the online pass's loop over every ray's azimuth vectorises
+    only then (inside the pass, LLVM had left it a call per ray)."""
     return atan2_approx_inlined(y, x)
 
 
