@@ -43,12 +43,12 @@ from wysiwyg.pipeline.traversal import (
     as_origin,
     as_points,
     atan2_approx,
-    azimuth_bin,
     azimuth_range,
     end_voxel,
     grid_args,
     ngjit,
     object_boxes,
+    ray_azimuths,
     ray_buffer,
     segment_meets_boxes,
     trace,
@@ -70,23 +70,6 @@ def _ray_bin(points, i, origin, az):
     dx, dy, dz = _ray_direction(points, i, origin)
     el = atan2_approx(dz, math.sqrt(dx * dx + dy * dy)) + math.pi / 2
     return min(int(el / BIN), N_EL - 1) * N_AZ + az
-
-
-@ngjit
-def _ray_azimuths(points, origin):
-    """The azimuth bin of every ray (N,); the elevation is computed only for the rays in a marked
-    column of bins (most rays are in none), and membership is one scan over the rays, cheaper than
-    sorting them into the 259,200 bins."""
-    n = points.shape[0]
-    dx = np.empty(n, np.float64)  # contiguous, so that the second loop vectorises (2.4 -> 0.9 ms a sample)
-    dy = np.empty(n, np.float64)
-    for i in range(n):
-        dx[i] = np.float64(points[i, 0]) - np.float64(origin[0])
-        dy[i] = np.float64(points[i, 1]) - np.float64(origin[1])
-    az = np.empty(n, np.int32)
-    for i in range(n):
-        az[i] = azimuth_bin(dx[i], dy[i])
-    return az
 
 
 _ALL = (0, N_EL - 1, 0, N_AZ - 1)  # a range of every bin
@@ -303,7 +286,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             if any_removed and not removed[i]:
                 holds_p[v] = True
     # the window: rays in the bins of the pasted voxels, and the removed points' rays
-    az = _ray_azimuths(points, origin)
+    az = ray_azimuths(points, origin)
     bins = np.full(n_p, -1, np.int32)  # computed where a column is marked
     columns = scratch.columns
     for j in range(n_touched):

@@ -51,7 +51,6 @@ from wysiwyg.pipeline.traversal import (
     Mode,
     as_origin,
     as_points,
-    azimuth_bin,
     azimuth_range,
     end_voxel,
     grid_args,
@@ -59,6 +58,7 @@ from wysiwyg.pipeline.traversal import (
     ngjit_parallel,
     object_boxes,
     popcount,
+    ray_azimuths,
     ray_buffer,
     segment_meets_boxes,
     trace,
@@ -193,17 +193,17 @@ def _temporal_clamped_kernel(points, offsets, origins, res, lo, dims, hit, miss,
 
 
 # flags of the augmentation kernel, and the modes as the kernels compare them
-_OCC_P, _OCC_Q, _FREE, _DRILLED = 1, 2, 4, 8
+_OCC_P, _OCC_Q, _DRILLED = 1, 2, 4
 _CULLING, _DRILLING = int(Mode.CULLING), int(Mode.DRILLING)
+PLANE_SWEEPS = 16  # the sweeps a word of the full recompute's free plane holds (uint16)
 
 
 @ngjit
-def _touch(v, counted, f_stamp, flags, touched, n_touched):
-    """Voxel v's flags, fresh for this sweep on its first touch (stamped pending and listed); the
-    new list length. Stamps of sweep s: counted = 3 (base + s + 1) (a miss counted at once),
-    counted + 1 (the label pending), counted + 2 (pending, and marked free by a plain ray)."""
-    if f_stamp[v] < counted:
-        f_stamp[v] = counted + 1
+def _touch(v, mark, f_stamp, flags, touched, n_touched):
+    """Makes voxel v pending in the sweep stamped mark (its label decided at the sweep's end), with
+    fresh flags, on its first touch; returns the new length of the pending list."""
+    if f_stamp[v] != mark:
+        f_stamp[v] = mark
         flags[v] = 0
         touched[n_touched] = v
         return n_touched + 1
@@ -232,41 +232,49 @@ def _box_columns(boxes, origin, columns):
 
 
 @ngjit
-def _meets_pasted(points, i, origin, columns, boxes):
-    """Whether ray i can cross a pasted voxel or end in one: its azimuth bin is marked and its
-    segment meets a box of :func:`object_boxes`."""
-    if not columns[azimuth_bin(np.float64(points[i, 0]) - np.float64(origin[0]),
-                               np.float64(points[i, 1]) - np.float64(origin[1]))]:
-        return False
-    return segment_meets_boxes(origin, points, i, boxes)
+def _meets_pasted(points, i, origin, azimuth, columns, boxes):
+    """Whether ray i (of azimuth bin azimuth) can cross a pasted voxel or end in one: its bin is
+    marked and its segment meets a box of :func:`object_boxes`."""
+    return columns[azimuth] != 0 and segment_meets_boxes(origin, points, i, boxes)
+
+
+@ngjit
+def _flush_plane(plane, misses):
+    """misses += the set bits of each voxel's word of the free plane, which is zeroed (a loop LLVM
+    vectorises)."""
+    for v in range(plane.shape[0]):
+        misses[v] += popcount(plane[v])
+        plane[v] = 0
 
 
 @ngjit
 def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, origins, res, lo, dims, mode,
-                             base, q_stamp, blocker_q, p_stamp, f_stamp, flags, touched, hits, misses,
+                             base, q_stamp, blocker_q, p_stamp, f_stamp, flags, touched, plane, hits, misses,
                              keep_p, keep_q):
     """Alg. 1 over every sweep at once, summed into hits and misses. Per sweep s: the pasted
     endpoints' voxels block (q_stamp, blocker_q: object + 1, -1 for several objects), the real
     endpoints' voxels are marked (p_stamp); rays of P stop at a pasted voxel; rays of Q stop at
     another object's voxel and, per mode, at (culling) or through (drilling) P's voxels; a voxel
     is occupied if a reached pasted endpoint, or a real endpoint not drilled, lies in it, else free
-    if a ray touched it. Stamps (base + s + 1 marks sweep s; three f-stamps a sweep, see
-    :func:`_touch`) stand in for arrays zeroed per sweep; the labels are decided only on the
-    voxels left pending.
+    if a ray crossed it. Stamps (base + s + 1 marks sweep s) stand in for arrays zeroed per sweep.
 
-    A ray of P that cannot meet a pasted voxel (its segment misses the boxes of every object's
-    pasted voxels) is walked as a plain raycast's: a voxel it reaches first in the sweep can only
-    end free, as every voxel whose label depends on more (the real endpoints' voxels) is stamped
-    pending before any ray is walked, so its miss is counted at once."""
+    Every ray marks the voxels it crosses free as the temporal raycast does, as sweep s's bit
+    (s % PLANE_SWEEPS) of a word a voxel (plane, zero on entry and on return), whose bits are
+    added to the misses once per PLANE_SWEEPS sweeps: a plain store a step, and no per-voxel
+    bookkeeping on the rays that cannot meet a pasted voxel (their segment misses the boxes of
+    every object's pasted voxels), most of them. Only the endpoints' voxels, whose labels depend
+    on more than a crossing, are pending: decided at the sweep's end from their flags and their
+    bit, which is then cleared."""
     inv_res = 1.0 / res
     buf = ray_buffer(dims)
     n_obj = pasted_object.max() + 1 if pasted_object.shape[0] else 0
     boxes = np.empty((n_obj, 6), np.float64)
     columns = np.zeros(N_AZ, np.uint8)
     end_p = np.empty(points.shape[0], np.int64)
-    for s in range(p_off.shape[0] - 1):
+    n_sweeps = p_off.shape[0] - 1
+    for s in range(n_sweeps):
         mark = base + s + 1
-        counted = 3 * mark
+        bit = plane.dtype.type(1 << (s % PLANE_SWEEPS))
         o = origins[s]
         n_touched = 0
         for i in range(q_off[s], q_off[s + 1]):  # pasted endpoints block other objects' rays
@@ -280,20 +288,21 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                     blocker_q[v] = -1
         object_boxes(pasted, pasted_object, q_off[s], q_off[s + 1], res, inv_res, BOX_MARGIN, boxes)
         any_box = _box_columns(boxes, o, columns)
+        az = ray_azimuths(points[p_off[s]:p_off[s + 1]], o) if any_box else np.zeros(0, np.int32)
         for i in range(p_off[s], p_off[s + 1]):  # real endpoints: their labels are decided at the end
             v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
             end_p[i] = v
             if not skip[i] and v != NO_VOXEL:
                 p_stamp[v] = mark
-                n_touched = _touch(v, counted, f_stamp, flags, touched, n_touched)
+                n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
         for i in range(p_off[s], p_off[s + 1]):  # rays of P, stopped by pasted points
             if skip[i]:
                 keep_p[i] = False
                 continue
             v = end_p[i]
-            if not (any_box and _meets_pasted(points, i, o, columns, boxes)):
+            if not (any_box and _meets_pasted(points, i, o, az[i - p_off[s]], columns, boxes)):
                 walk(o[0], o[1], o[2], points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims,
-                     f_stamp, np.uint16(counted), 0, misses, True, None)
+                     plane, None, bit, None, None, None)
                 if v != NO_VOXEL:
                     flags[v] |= _OCC_P
                 keep_p[i] = True
@@ -301,13 +310,11 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             m = trace(o[0], o[1], o[2], points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims, buf)
             stopped = False
             for j in range(m):
-                v = buf[j]
-                if q_stamp[v] == mark and blocker_q[v] != 0:
+                u = buf[j]
+                if q_stamp[u] == mark and blocker_q[u] != 0:
                     stopped = True
                     break
-                n_touched = _touch(v, counted, f_stamp, flags, touched, n_touched)
-                flags[v] |= _FREE
-            v = end_p[i]
+                plane[u] |= bit
             if not stopped and v != NO_VOXEL:
                 if q_stamp[v] == mark and blocker_q[v] != 0:
                     stopped = True
@@ -319,51 +326,55 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             m = trace(o[0], o[1], o[2], pasted[i, 0], pasted[i, 1], pasted[i, 2], res, inv_res, lo, dims, buf)
             stopped = False
             for j in range(m):
-                v = buf[j]
-                b = blocker_q[v] if q_stamp[v] == mark else 0
+                u = buf[j]
+                b = blocker_q[u] if q_stamp[u] == mark else 0
                 if b != 0 and b != k:
                     stopped = True
                     break
-                real = p_stamp[v] == mark and b == 0
+                real = p_stamp[u] == mark and b == 0  # (so pending: P's endpoints are)
                 if real and mode == _CULLING:
                     stopped = True  # the voxel it stops at keeps what the other rays made it
                     break
-                n_touched = _touch(v, counted, f_stamp, flags, touched, n_touched)
                 if real and mode == _DRILLING:
-                    flags[v] |= _DRILLED
-                flags[v] |= _FREE
+                    flags[u] |= _DRILLED
+                plane[u] |= bit
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
             if not stopped and v != NO_VOXEL:
-                n_touched = _touch(v, counted, f_stamp, flags, touched, n_touched)
+                n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
                 flags[v] |= _OCC_Q
             keep_q[i] = not stopped
-        for t in range(n_touched):  # the sweep's labels, summed; flags keep only the occupied bit
+        for t in range(n_touched):  # the pending labels, summed; flags keep only the occupied bit
             v = touched[t]
             f = flags[v]
+            crossed = (plane[v] & bit) != 0
+            plane[v] &= ~bit  # counted here, not by the flush
             if (f & _OCC_Q) or ((f & _OCC_P) and not (f & _DRILLED)):
                 hits[v] += 1
                 flags[v] = _OCC_P
             else:
-                if (f & (_FREE | _DRILLED)) or f_stamp[v] == counted + 2:
+                if crossed or (f & _DRILLED):
                     misses[v] += 1
                 flags[v] = 0
         for i in range(p_off[s], p_off[s + 1]):
             if not skip[i]:
                 v = end_p[i]
                 if v != NO_VOXEL:
-                    keep_p[i] = f_stamp[v] > counted and flags[v] == _OCC_P
+                    keep_p[i] = f_stamp[v] == mark and flags[v] == _OCC_P
         for i in range(q_off[s], q_off[s + 1]):
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
             if v != NO_VOXEL:
-                keep_q[i] = f_stamp[v] > counted and flags[v] == _OCC_P
+                keep_q[i] = f_stamp[v] == mark and flags[v] == _OCC_P
+        if s % PLANE_SWEEPS == PLANE_SWEEPS - 1 or s == n_sweeps - 1:
+            _flush_plane(plane, misses)
 
 
 class AugmentScratch:
-    """The per-voxel stamps and flags of :func:`augmented_counts`, kept between calls (one per
-    loader process): stamps grow by the sweeps of each call, so nothing is zeroed per call.
-    Small dtypes, as the walks touch them at random (65 MB at the paper grid)."""
+    """The per-voxel stamps, flags and free plane of :func:`augmented_counts`, kept between calls
+    (one per loader process): stamps grow by the sweeps of each call, and the plane is left zero,
+    so nothing is zeroed per call. Small dtypes, as the walks touch them at random (75 MB at the
+    paper grid)."""
 
-    MAX_MARK = np.iinfo(np.uint16).max // 3 - 1  # f_stamp holds 3 (base + s + 1) + 2
+    MAX_MARK = np.iinfo(np.uint16).max - 1
 
     def __init__(self, grid: Grid) -> None:
         n_vox = int(np.prod(grid.shape))
@@ -374,6 +385,7 @@ class AugmentScratch:
         self.f_stamp = np.zeros(n_vox, np.uint16)
         self.flags = np.zeros(n_vox, np.uint8)
         self.touched = np.empty(n_vox, np.int32)
+        self.plane = np.zeros(n_vox, np.uint16)  # a bit a sweep: marked free by a ray
         self.base = 0
 
     def marks(self, n_sweeps: int) -> int:
@@ -429,7 +441,7 @@ def augmented_counts(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray]
     keep_q = np.zeros(q.shape[0], np.bool_)
     _augmented_counts_kernel(p, p_off, skip, q, q_off, obj, orig, res, lo, dims, code, scratch.marks(len(sweeps)),
                              scratch.q_stamp, scratch.blocker_q, scratch.p_stamp, scratch.f_stamp, scratch.flags,
-                             scratch.touched, hits, misses, keep_p, keep_q)
+                             scratch.touched, scratch.plane, hits, misses, keep_p, keep_q)
     return AugmentedCounts(TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape)),
                            [keep_p[p_off[i]:p_off[i + 1]] for i in range(len(sweeps))],
                            [keep_q[q_off[i]:q_off[i + 1]] for i in range(len(sweeps))])

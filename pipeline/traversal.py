@@ -182,6 +182,24 @@ def azimuth_bin(dx, dy):
 
 
 @nb.njit(**JIT)
+def ray_azimuths(points, origin):
+    """The azimuth bin (:func:`azimuth_bin`) of every ray from the origin to the points (N,), in
+    one scan that vectorises: the passes test a ray's bin before anything dearer (the online pass
+    computes the elevation only for the rays in a marked column of bins, most rays being in none;
+    cheaper than sorting them into the 259,200 bins)."""
+    n = points.shape[0]
+    dx = np.empty(n, np.float64)  # contiguous, so that the second loop vectorises (2.4 -> 0.9 ms a sample)
+    dy = np.empty(n, np.float64)
+    for i in range(n):
+        dx[i] = np.float64(points[i, 0]) - np.float64(origin[0])
+        dy[i] = np.float64(points[i, 1]) - np.float64(origin[1])
+    az = np.empty(n, np.int32)
+    for i in range(n):
+        az[i] = azimuth_bin(dx[i], dy[i])
+    return az
+
+
+@nb.njit(**JIT)
 def azimuth_range(x0, y0, x1, y1):
     """The azimuth bins (a0, a1; a1 may run past N_AZ and wraps) of the directions from the origin
     into the rectangle [x0, x1] x [y0, y1] (relative to the origin, which lies outside it), a bin's

@@ -420,10 +420,11 @@ def test_a_ray_that_meets_a_pasted_voxel_is_never_walked_as_a_plain_one(objects,
     pasted_voxels = set(_linear([key_of(x, GRID.voxel) for x in q]))
     # rays to the pasted points themselves, to the random cloud and just past the objects
     rays = np.concatenate([q, np.asarray(cloud, np.float32).reshape(-1, 3), o + 1.5 * (q - o)]).astype(np.float32)
+    azimuths = traversal.ray_azimuths(rays, o)
     for i, p in enumerate(rays):
         reached = set(kernel_ray(o, p)) | set(_linear([key_of(p, GRID.voxel)]))
         if reached & pasted_voxels:
-            assert raycast._meets_pasted(rays, i, o, columns, boxes)
+            assert raycast._meets_pasted(rays, i, o, azimuths[i], columns, boxes)
 
 
 @PROPERTY
@@ -443,6 +444,28 @@ def test_fused_alg1_with_compact_objects_equals_the_per_sweep_reference(sweeps, 
         misses += labels == -1
         np.testing.assert_array_equal(out.keep_points[s], kp)
         np.testing.assert_array_equal(out.keep_pasted[s], kq)
+    np.testing.assert_array_equal(out.counts.hits, hits)
+    np.testing.assert_array_equal(out.counts.misses, misses)
+
+
+def test_fused_alg1_over_more_sweeps_than_a_plane_word_holds() -> None:
+    """Past raycast.PLANE_SWEEPS sweeps the free plane's bits are counted and reused: still the
+    per-sweep reference summed (checked on 2.5 words' worth of sweeps)."""
+    rng = np.random.default_rng(1)
+    n = int(2.5 * raycast.PLANE_SWEEPS)
+    p = [rng.uniform(-3, 3, (25, 3)).astype(np.float32) for _ in range(n)]
+    q = [rng.uniform(-3, 3, (6, 3)).astype(np.float32) for _ in range(n)]
+    obj = [rng.integers(0, 2, 6) for _ in range(n)]
+    removed = [np.zeros(25, bool)] * n
+    origins = rng.uniform(-0.5, 0.5, (n, 3))
+    out = raycast.augmented_counts(p, removed, q, obj, origins, GRID, "drilling")
+    hits = np.zeros(GRID.shape, np.uint8)
+    misses = np.zeros(GRID.shape, np.uint8)
+    for pts, qq, oo, origin in zip(p, q, obj, origins, strict=True):
+        labels, _, _ = alg1_reference(pts, qq, oo, origin, GRID, "drilling")
+        hits += labels == 1
+        misses += labels == -1
+    assert misses.max() > raycast.PLANE_SWEEPS  # the count spans several words' bits
     np.testing.assert_array_equal(out.counts.hits, hits)
     np.testing.assert_array_equal(out.counts.misses, misses)
 
