@@ -241,7 +241,13 @@ def _count_change(f, ends, hit_step, miss_step):
 
 
 @ngjit
-def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, mode, codes, hit_step, miss_step, seen,
+def _observed_sweeps(code):
+    """In how many sweeps a voxel's code says it was observed: hits + misses."""
+    return (code >> COUNT_BITS) + (code & ((1 << COUNT_BITS) - 1))
+
+
+@ngjit
+def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, mode, codes, hit_step, miss_step,
                 n_sweeps, stamp, keep_p, keep_q, scratch, buf):
     """One sweep: updates the codes (a hit adds hit_step, a miss miss_step) in place from the original
     to the augmented labels."""
@@ -401,14 +407,18 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     n_later = 0
     for j in range(n_u):
         v = touched[j]
-        # seen: in how many sweeps the original scene observed v; all of them or none decides it
+        # seen: in how many sweeps v's code says it was observed; all of them or none decides it.
+        # The codes as the earlier sweeps' passes left them do: a pass changes its own sweep's
+        # count only, so this sweep's is still the original scene's, and "every sweep" or "none"
+        # still says whether this sweep observed v (no full-grid copy of the original counts)
         f = flags[v]
         e = ends[v]
         if prefix[v] == stamp:
             f |= _OLD_FREE | _NEW_FREE
         no_end = (e & _END_MASK) == 0
-        undecided_old = no_end and not (f & _OLD_FREE) and 0 < seen[v] < n_sweeps
-        if no_end and not (f & _OLD_FREE) and seen[v] == n_sweeps:
+        seen = _observed_sweeps(codes[v]) if no_end and not (f & _OLD_FREE) else 0
+        undecided_old = 0 < seen < n_sweeps
+        if seen == n_sweeps:
             f |= _SEEN_EVERY_SWEEP
         flags[v] = f
         all_ends_lost = (e & _END_MASK) == (e >> _LOST_SHIFT)
@@ -503,14 +513,6 @@ class OnlineScratch:
         return self.stamp
 
 
-@ngjit
-def _observed_sweeps(codes, bits, seen):
-    """hits + misses of every voxel from its code ((hits << bits) | misses)."""
-    mask = (1 << bits) - 1
-    for v in range(codes.size):
-        seen[v] = (codes[v] >> bits) + (codes[v] & mask)
-
-
 @dataclass(frozen=True)
 class OnlineResult:
     counts: TemporalCounts  # the augmented sample's counts over every sweep
@@ -550,8 +552,6 @@ def online_codes(codes: np.ndarray, sweeps: list[np.ndarray], removed: list[np.n
     if codes.dtype != np.uint8 or codes.size != n_vox or not codes.flags.c_contiguous:
         raise ValueError(f"codes must be a C-contiguous uint8 volume of {n_vox} voxels")
     flat = codes.reshape(-1)
-    seen = np.empty(n_vox, np.uint8)  # sweeps in which the original scene observed each voxel
-    _observed_sweeps(flat, COUNT_BITS, seen)
     buf = ray_buffer(dims)
     keep_p, keep_q = [], []
     for s, origin in enumerate(np.asarray(origins)):
@@ -562,7 +562,7 @@ def online_codes(codes: np.ndarray, sweeps: list[np.ndarray], removed: list[np.n
         kq = np.zeros(len(q), np.bool_)
         _sweep_pass(p, np.ascontiguousarray(removed[s], np.bool_), q,
                     np.ascontiguousarray(pasted_object[s], np.int64), as_origin(origin),
-                    res, lo, dims, int(mode_code), flat, HIT_STEP, MISS_STEP, seen, len(origins), stamp, kp, kq,
+                    res, lo, dims, int(mode_code), flat, HIT_STEP, MISS_STEP, len(origins), stamp, kp, kq,
                     scratch.arrays, buf)
         keep_p.append(kp)
         keep_q.append(kq)
