@@ -18,6 +18,7 @@ from wysiwyg.pipeline.objects import ObjectDatabase, points_in_box
 from wysiwyg.pipeline.online import OnlineScratch, online_codes
 from wysiwyg.pipeline.store import decode_counts, encode_counts
 from wysiwyg.pipeline.sweeps import DT, NETWORK_COLUMNS, SAMPLE_COLUMNS, SampleSweeps
+from wysiwyg.pipeline.traversal import ngjit
 
 # Both paths are exact. The online pass re-traces the rays in the pasted objects' angular
 # footprint, so its cost follows that footprint, not the object count: measured on the paper grid
@@ -206,24 +207,46 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
     return Pasted(Scene(kept, new_boxes, new_labels, new_weights, kept_pasted), codes, keyframe, keep_p, keep_q)
 
 
+@ngjit
+def _reversed_rows(rows, out):
+    """out[i, j] = rows[i, n - 1 - j]: numpy copies a reversed innermost axis element by element
+    (5-12 ms on a 5 MB uint8 volume, against 0.3 ms here: unsigned indices, which need no
+    negative-index wrap, let LLVM vectorise the loop)."""
+    n = rows.shape[1]
+    for i in range(rows.shape[0]):
+        row, dest = rows[i], out[i]
+        for j in range(n):
+            dest[np.uint64(j)] = row[np.uint64(n - 1 - j)]
+
+
+def mirrored(volume: np.ndarray, axis: str) -> np.ndarray:
+    """A (Z, Y, X) volume mirrored along x ('x') or y ('y'), as a new C-contiguous array."""
+    volume = np.ascontiguousarray(volume)
+    if axis == "x":
+        out = np.empty_like(volume)
+        _reversed_rows(volume.reshape(-1, volume.shape[-1]), out.reshape(-1, volume.shape[-1]))
+        return out
+    if axis == "y":
+        return np.ascontiguousarray(volume[:, ::-1, :])  # whole rows: numpy copies them as blocks
+    raise ValueError(f"flip axis must be 'x' or 'y', got {axis!r}")
+
+
 def flip(points: np.ndarray, boxes: np.ndarray, volume: np.ndarray, axis: str) -> tuple[np.ndarray, np.ndarray,
                                                                                         np.ndarray]:
     """Mirrors points (N, >=3), boxes (K, 9) and a (Z, Y, X) volume across the x = 0 ('x') or
     y = 0 ('y') plane; the grid must be symmetric about it."""
+    if axis not in ("x", "y"):
+        raise ValueError(f"flip axis must be 'x' or 'y', got {axis!r}")
     points, boxes = points.copy(), boxes.copy()
     if axis == "x":
         points[:, 0] = -points[:, 0]
         boxes[:, 0] = -boxes[:, 0]
         boxes[:, 6] = np.pi - boxes[:, 6]
         boxes[:, 7] = -boxes[:, 7]
-        volume = volume[:, :, ::-1]
-    elif axis == "y":
+    else:
         points[:, 1] = -points[:, 1]
         boxes[:, 1] = -boxes[:, 1]
         boxes[:, 6] = -boxes[:, 6]
         boxes[:, 8] = -boxes[:, 8]
-        volume = volume[:, ::-1, :]
-    else:
-        raise ValueError(f"flip axis must be 'x' or 'y', got {axis!r}")
     boxes[:, 6] = np.arctan2(np.sin(boxes[:, 6]), np.cos(boxes[:, 6]))
-    return points, boxes, np.ascontiguousarray(volume)
+    return points, boxes, mirrored(volume, axis)

@@ -186,3 +186,18 @@ def test_nearest_sweep_is_the_argmin_of_the_dt_distance(dts, dt) -> None:
     dt = np.asarray(dt, np.float32)
     expected = np.abs(dt.astype(np.float64)[:, None] - dts[None, :]).argmin(axis=1) if len(dt) else np.zeros(0)
     np.testing.assert_array_equal(nearest_sweep(dt, dts), expected)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.tuples(st.integers(1, 4), st.integers(1, 6), st.integers(1, 7)),
+       st.sampled_from(["uint8", "int8", "float32"]), st.sampled_from("xy"), st.booleans(), st.integers(0, 2**32 - 1))
+def test_a_mirrored_volume_is_numpys_flip(shape, dtype, axis, strided, seed) -> None:
+    """The volume of a flip is np.flip along x (the last axis) or y, of any dtype and layout."""
+    from wysiwyg.model.augment import mirrored
+
+    volume = np.random.default_rng(seed).integers(-100, 100, shape).astype(dtype)
+    if strided:
+        volume = np.asfortranarray(volume)
+    out = mirrored(volume, axis)
+    assert out.flags.c_contiguous and out.dtype == volume.dtype
+    np.testing.assert_array_equal(out, np.flip(volume, axis=2 if axis == "x" else 1))
