@@ -565,3 +565,29 @@ def test_kernel_caches_of_a_module_in_another_folder_are_dropped_too(tmp_path) -
     (other / "boxes._kernel-10.py311.nbi").touch()
     assert drop_stale_kernel_caches(source, ("../model/pillars",))
     assert [p.name for p in other.glob("*.nbi")] == ["boxes._kernel-10.py311.nbi"]
+
+
+coord = st.floats(-60, 60, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=400, deadline=None)
+@given(coord, coord, st.floats(1e-3, 30), st.floats(1e-3, 30), st.lists(st.tuples(st.floats(0, 1), st.floats(0, 1)),
+                                                                        max_size=20))
+def test_the_azimuth_range_of_a_rectangle_holds_every_direction_into_it(x0, y0, w, h, inside) -> None:
+    """Every direction from the origin into a rectangle that does not hold it (its corners and
+    points inside, by libm's atan2) falls in the range's bins, which are at most its span and two
+    bins' margin wide."""
+    import math
+
+    x1, y1 = x0 + w, y0 + h
+    assume(not (x0 <= 0 <= x1 and y0 <= 0 <= y1))
+    a0, a1 = traversal.azimuth_range(x0, y0, x1, y1)
+    bins = {a % traversal.N_AZ for a in range(a0, a1 + 1)}
+    directions = [math.atan2(y, x) for x in (x0, x1) for y in (y0, y1)]
+    directions += [math.atan2(y0 + v * h, x0 + u * w) for u, v in inside]
+    for d in directions:
+        assert min(int((d + math.pi) / traversal.BIN), traversal.N_AZ - 1) in bins
+    ordered = sorted(directions)
+    gaps = np.diff(ordered + [ordered[0] + 2 * math.pi])
+    span = 2 * math.pi - gaps.max()  # the smallest arc holding every direction, across the wrap or not
+    assert a1 - a0 <= span / traversal.BIN + 4
