@@ -111,12 +111,16 @@ def _voxel_bins(v, origin, res, lo, dims):
 @ngjit
 def _ray_disc_bins(dx, dy, dz, d_min, half_diag):
     """The bins within 2 asin(h / d_min) of a ray's direction: every voxel beyond distance d_min
-    that the ray crosses lies inside (h: a voxel's half diagonal). As :func:`_voxel_bins`."""
+    that the ray crosses lies inside (h: a voxel's half diagonal). As :func:`_voxel_bins`.
+
+    Bounded without libm's asin and atan2 (one a cut ray: 66 -> 35 ns a call): asin(x) <= (pi / 3) x
+    on [0, 1/2] (asin is convex there and asin(1/2) = pi / 6), and atan2_approx's error (2e-5 rad)
+    is far inside the margins."""
     if d_min <= 2.0 * half_diag:
         return _ALL
-    r = 2.0 * math.asin(half_diag / d_min) + 1.5 * BIN
-    el = math.atan2(dz, math.sqrt(dx * dx + dy * dy))
-    az = math.atan2(dy, dx)
+    r = 2.0 * (math.pi / 3) * (half_diag / d_min) + 1.5 * BIN
+    el = atan2_approx(dz, math.sqrt(dx * dx + dy * dy))
+    az = atan2_approx(dy, dx)
     e0 = max(0, int(math.floor((el - r + math.pi / 2) / BIN)) - 1)
     e1 = min(N_EL - 1, int(math.floor((el + r + math.pi / 2) / BIN)) + 1)
     steepest = max(abs(el - r), abs(el + r))
