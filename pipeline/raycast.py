@@ -249,14 +249,15 @@ def _flush_plane(plane, misses):
 
 @ngjit
 def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, origins, res, lo, dims, mode,
-                             base, q_stamp, blocker_q, p_stamp, f_stamp, flags, touched, plane, hits, misses,
+                             base, blocker_q, p_stamp, f_stamp, flags, touched, plane, hits, misses,
                              keep_p, keep_q):
     """Alg. 1 over every sweep at once, summed into hits and misses. Per sweep s: the pasted
-    endpoints' voxels block (q_stamp, blocker_q: object + 1, -1 for several objects), the real
-    endpoints' voxels are marked (p_stamp); rays of P stop at a pasted voxel; rays of Q stop at
-    another object's voxel and, per mode, at (culling) or through (drilling) P's voxels; a voxel
-    is occupied if a reached pasted endpoint, or a real endpoint not drilled, lies in it, else free
-    if a ray crossed it. Stamps (base + s + 1 marks sweep s) stand in for arrays zeroed per sweep.
+    endpoints' voxels block (blocker_q: object + 1, -1 for several objects; zero on entry, and
+    cleared after each sweep), the real endpoints' voxels are marked (p_stamp); rays of P stop at
+    a pasted voxel (the walk stops at a blocker); rays of Q stop at another object's voxel and,
+    per mode, at (culling) or through (drilling) P's voxels; a voxel is occupied if a reached
+    pasted endpoint, or a real endpoint not drilled, lies in it, else free if a ray crossed it.
+    Stamps (base + s + 1 marks sweep s) stand in for arrays zeroed per sweep.
 
     Every ray marks the voxels it crosses free as the temporal raycast does, as sweep s's bit
     (s % PLANE_SWEEPS) of a word a voxel (plane, zero on entry and on return), whose bits are
@@ -281,8 +282,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
             if v != NO_VOXEL:
                 k = pasted_object[i] + 1
-                if q_stamp[v] != mark:
-                    q_stamp[v] = mark
+                if blocker_q[v] == 0:
                     blocker_q[v] = k
                 elif blocker_q[v] != k:
                     blocker_q[v] = -1
@@ -307,16 +307,11 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                     flags[v] |= _OCC_P
                 keep_p[i] = True
                 continue
-            m = trace(o[0], o[1], o[2], points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims, buf)
-            stopped = False
-            for j in range(m):
-                u = buf[j]
-                if q_stamp[u] == mark and blocker_q[u] != 0:
-                    stopped = True
-                    break
-                plane[u] |= bit
+            # marked free up to the first pasted voxel, where it stops
+            stopped = walk(o[0], o[1], o[2], points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims,
+                           plane, None, bit, None, blocker_q, None) < 0
             if not stopped and v != NO_VOXEL:
-                if q_stamp[v] == mark and blocker_q[v] != 0:
+                if blocker_q[v] != 0:
                     stopped = True
                 else:
                     flags[v] |= _OCC_P
@@ -327,7 +322,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             stopped = False
             for j in range(m):
                 u = buf[j]
-                b = blocker_q[u] if q_stamp[u] == mark else 0
+                b = blocker_q[u]
                 if b != 0 and b != k:
                     stopped = True
                     break
@@ -364,6 +359,10 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
             if v != NO_VOXEL:
                 keep_q[i] = f_stamp[v] == mark and flags[v] == _OCC_P
+        for i in range(q_off[s], q_off[s + 1]):
+            v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+            if v != NO_VOXEL:
+                blocker_q[v] = 0
         if s % PLANE_SWEEPS == PLANE_SWEEPS - 1 or s == n_sweeps - 1:
             _flush_plane(plane, misses)
 
@@ -379,7 +378,6 @@ class AugmentScratch:
     def __init__(self, grid: Grid) -> None:
         n_vox = int(np.prod(grid.shape))
         self.shape = grid.shape
-        self.q_stamp = np.zeros(n_vox, np.uint16)
         self.blocker_q = np.zeros(n_vox, np.int16)  # object + 1, or -1 for a voxel of several objects
         self.p_stamp = np.zeros(n_vox, np.uint16)
         self.f_stamp = np.zeros(n_vox, np.uint16)
@@ -391,7 +389,7 @@ class AugmentScratch:
     def marks(self, n_sweeps: int) -> int:
         """The base of this call's stamps; every stamp array is cleared when they would overflow."""
         if self.base + n_sweeps > self.MAX_MARK:
-            for a in (self.q_stamp, self.p_stamp, self.f_stamp):
+            for a in (self.p_stamp, self.f_stamp):
                 a[:] = 0
             self.base = 0
         base, self.base = self.base, self.base + n_sweeps
@@ -440,7 +438,7 @@ def augmented_counts(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray]
     keep_p = np.zeros(p.shape[0], np.bool_)
     keep_q = np.zeros(q.shape[0], np.bool_)
     _augmented_counts_kernel(p, p_off, skip, q, q_off, obj, orig, res, lo, dims, code, scratch.marks(len(sweeps)),
-                             scratch.q_stamp, scratch.blocker_q, scratch.p_stamp, scratch.f_stamp, scratch.flags,
+                             scratch.blocker_q, scratch.p_stamp, scratch.f_stamp, scratch.flags,
                              scratch.touched, scratch.plane, hits, misses, keep_p, keep_q)
     return AugmentedCounts(TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape)),
                            [keep_p[p_off[i]:p_off[i + 1]] for i in range(len(sweeps))],

@@ -297,65 +297,69 @@ def segment_meets_boxes(origin, points, i, boxes):
 BOX_MARGIN = 0.01
 
 
-def _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
+def _visit(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
     """One voxel a ray marks free: into buf; as the stamp free_mark stored into misses when marks
     and buf are None; as bits (free_mark) or'ed onto marks when occ_mark is None, or onto the
-    marks that have one of occ_mark's bits when misses and pending are None; or, with pending, as
-    Alg. 1's fused kernel stamps its voxels.
+    marks that have one of occ_mark's bits when misses and blocker are None; or, with blocker (an
+    array), as bits onto marks unless the voxel's blocker entry is set. Returns whether the walk
+    stops there (only the last kind ever does, at a blocked voxel).
 
-    Specialised at compile time on which of marks / occ_mark / pending / buf are None (see the
+    Specialised at compile time on which of marks / occ_mark / blocker / buf are None (see the
     overload). All but buf are idempotent: a voxel visited twice by one ray is marked once.
     """
 
 
 @overload(_visit, inline="always", jit_options={"error_model": "numpy"})
-def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
+def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
     if isinstance(marks, types.NoneType):
         if isinstance(buf, types.NoneType):
-            def stamp(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
+            def stamp(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
                 misses[np.uint64(idx)] = free_mark  # (a plain store, idempotent)
+                return False
             return stamp
 
-        def into_buffer(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
+        def into_buffer(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
             buf[np.uint64(n)] = idx
+            return False
         return into_buffer
-    if not isinstance(pending, types.NoneType):
-        def count_first_visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
-            # marks: three stamps a sweep, occ_mark (counted free), occ_mark + 1 (label pending),
-            # occ_mark + 2 (pending, marked free); older sweeps' stamps are smaller. A voxel not yet
-            # stamped in the sweep can only end free, as the caller stamps pending every voxel
-            # whose label depends on more, so its miss is counted now. Branch-free (unpredictable).
-            u = np.uint64(idx)  # a walk's indices are in the grid: no negative-index wrap
-            s = marks[u]
-            new = s < occ_mark
-            marks[u] = s + new * (occ_mark - s) + (s == occ_mark + 1)
-            misses[u] += new
-        return count_first_visit
+    if not isinstance(blocker, types.NoneType):
+        def until_blocked(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
+            # free_mark's bits onto marks until a voxel whose blocker entry is set: there the walk
+            # stops, marking nothing more (a predictable branch: rays are blocked once at most)
+            u = np.uint64(idx)
+            if blocker[u] != 0:
+                return True
+            marks[u] |= free_mark
+            return False
+        return until_blocked
 
     if isinstance(occ_mark, types.NoneType):
-        def set_bits(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
+        def set_bits(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
             # one read-modify-write: whether the voxel holds a point is the caller's to apply after
             marks[np.uint64(idx)] |= free_mark
+            return False
         return set_bits
 
-    def flag_flagged(idx, n, marks, occ_mark, free_mark, misses, pending, buf):
+    def flag_flagged(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
         # free_mark's bits onto the voxels that have one of occ_mark's (branch-free)
         u = np.uint64(idx)
         f = marks[u]
         marks[u] = f | (free_mark * ((f & occ_mark) != 0))
+        return False
     return flag_flagged
 
 
 @nb.njit(**JIT, inline="always")
-def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses, pending, buf):
+def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses, blocker, buf):
     """Walks one ray from the origin o to the point p over the voxels it marks free.
 
     All six coordinates are float32. The voxels are the in-grid ones among the origin's voxel and
     every voxel crossed before the end voxel (OctoMap's ``computeRayKeys``); none when o and p
     share a voxel. Each is passed to :func:`_visit` (buf; or free_mark and misses, a stamp; or
-    marks and free_mark, with occ_mark given or None; or marks, occ_mark, misses and pending; the
-    unused ones are None, which numba prunes at compile time). Returns the number of those voxels
-    (the visits other than buf's may see one of them twice).
+    marks and free_mark, with occ_mark given or None; or marks, free_mark and blocker; the unused
+    ones are None, which numba prunes at compile time). Returns the number of those voxels (the
+    visits other than buf's may see one of them twice), or -1 when a voxel's blocker entry stopped
+    the ray there (the voxels before it marked, none after).
     """
     sx, sy, sz = key(ox, inv_res), key(oy, inv_res), key(oz, inv_res)
     ex, ey, ez = key(px, inv_res), key(py, inv_res), key(pz, inv_res)
@@ -419,82 +423,84 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
     n = 0
     remaining = abs(ex - sx) + abs(ey - sy) + abs(ez - sz)
     if n_out == 0:
-        _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
+        if _visit(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
+            return -1  # a blocked voxel: stopped there
         n = 1
         # The fast phase. From inside the grid, until the last steps before the end voxel, only
         # leaving the grid can stop the walk (the stopping rules fire only within a voxel or two
         # of the end), so each axis gets a budget of steps to the grid's face and a step tests
         # only the budget of the axis it takes; z, the rare axis of a LiDAR's rays, is tested
         # first (tz <= min(tx, ty) is OctoMap's choice of z). Measured on the real sweep: 7.3 ->
-        # 6.5 ms. Visits without Alg. 1's stamps first go through the branch-free loop below;
-        # the last steps go through the full loop at the end.
+        # 6.5 ms. The visits first go through the branch-free loop below; the last steps go
+        # through the full loop at the end.
         far = remaining + 1
         bx = (nx - gx if stx > 0 else gx + 1) if stx != 0 else far
         by = (ny - gy if sty > 0 else gy + 1) if sty != 0 else far
         bz = (nz - gz if stz > 0 else gz + 1) if stz != 0 else far
-        if pending is None:
-            # Without Alg. 1's stamps (whose heavier visit the double visit below costs more than
-            # the branch saves), the planar steps go branch-free (the x-or-y choice is what the
-            # CPU mispredicts). Per step of the major planar axis a (the larger of |dx|,
-            # |dy|), the minor axis b steps first or not (a blend on its tMax) and the voxel is
-            # visited either way (again, when b did not step: the bits' visit is idempotent, and
-            # the buffer's count does not advance); then a steps. With b's crossings
-            # farther apart than a's by a margin over rounding, b cannot cross twice or tie
-            # between two of a's, so OctoMap's choice is a's after b's step. z, rare, is tested by a
-            # predictable branch and taken by the full rule. a stops 2 voxels before the end key
-            # (the stopping rules cannot fire farther than a voxel from it) and one step before
-            # leaving the grid; b and z may leave it. Measured on the real sweep with set_bits:
-            # 6.2 -> 5.4 ms.
-            x_major = abs(dx) >= abs(dy)
-            if x_major:
-                ta, dda, sda, ba, tb, ddb, sdb, bb = tx, ddx, sdx, bx, ty, ddy, sdy, by
-                major_steps = min(bx - 1, abs(ex - sx) - 2)
-            else:
-                ta, dda, sda, ba, tb, ddb, sdb, bb = ty, ddy, sdy, by, tx, ddx, sdx, bx
-                major_steps = min(by - 1, abs(ey - sy) - 2)
-            if major_steps > 0 and ddb - dda > 1e-9 * (flen + ddb + 1.0):
-                steps = 0
-                k = 0
-                while k < major_steps:
-                    if tz <= ta:  # z comes before a: z or b, by OctoMap's rule
-                        if tz <= tb:
-                            tz += ddz
-                            idx += sdz
-                            bz -= 1
-                            if bz == 0:
-                                return n
-                        else:  # tb < tz <= ta
-                            tb += ddb
-                            idx += sdb
-                            bb -= 1
-                            if bb == 0:
-                                return n
-                        steps += 1
-                        _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
-                        n += 1
-                        continue
-                    # b first where its tMax is smaller; a tie goes to the later axis (y)
-                    tb_next = add_if_le(tb, ta, ddb) if x_major else add_if_lt(tb, ta, ddb)
-                    stepped = changed_mask(tb_next, tb)  # -1 or 0
-                    tb = tb_next
-                    bb += stepped
-                    if bb == 0:
-                        return n
-                    idx += sdb & stepped
-                    _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
-                    n -= stepped
-                    ta += dda
-                    idx += sda
-                    k += 1
-                    steps -= stepped
-                    _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
+        # The planar steps go branch-free (the x-or-y choice is what the CPU mispredicts). Per
+        # step of the major planar axis a (the larger of |dx|, |dy|), the minor axis b steps
+        # first or not (a blend on its tMax) and the voxel is visited either way (again, when b
+        # did not step: the marking visits are idempotent, and the buffer's count does not
+        # advance); then a steps. With b's crossings
+        # farther apart than a's by a margin over rounding, b cannot cross twice or tie
+        # between two of a's, so OctoMap's choice is a's after b's step. z, rare, is tested by a
+        # predictable branch and taken by the full rule. a stops 2 voxels before the end key
+        # (the stopping rules cannot fire farther than a voxel from it) and one step before
+        # leaving the grid; b and z may leave it. Measured on the real sweep with set_bits:
+        # 6.2 -> 5.4 ms.
+        x_major = abs(dx) >= abs(dy)
+        if x_major:
+            ta, dda, sda, ba, tb, ddb, sdb, bb = tx, ddx, sdx, bx, ty, ddy, sdy, by
+            major_steps = min(bx - 1, abs(ex - sx) - 2)
+        else:
+            ta, dda, sda, ba, tb, ddb, sdb, bb = ty, ddy, sdy, by, tx, ddx, sdx, bx
+            major_steps = min(by - 1, abs(ey - sy) - 2)
+        if major_steps > 0 and ddb - dda > 1e-9 * (flen + ddb + 1.0):
+            steps = 0
+            k = 0
+            while k < major_steps:
+                if tz <= ta:  # z comes before a: z or b, by OctoMap's rule
+                    if tz <= tb:
+                        tz += ddz
+                        idx += sdz
+                        bz -= 1
+                        if bz == 0:
+                            return n
+                    else:  # tb < tz <= ta
+                        tb += ddb
+                        idx += sdb
+                        bb -= 1
+                        if bb == 0:
+                            return n
+                    steps += 1
+                    if _visit(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
+                        return -1  # a blocked voxel: stopped there
                     n += 1
-                remaining -= steps + k
-                ba -= k
-                if x_major:
-                    tx, bx, ty, by = ta, ba, tb, bb
-                else:
-                    ty, by, tx, bx = ta, ba, tb, bb
+                    continue
+                # b first where its tMax is smaller; a tie goes to the later axis (y)
+                tb_next = add_if_le(tb, ta, ddb) if x_major else add_if_lt(tb, ta, ddb)
+                stepped = changed_mask(tb_next, tb)  # -1 or 0
+                tb = tb_next
+                bb += stepped
+                if bb == 0:
+                    return n
+                idx += sdb & stepped
+                if _visit(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
+                    return -1  # a blocked voxel: stopped there
+                n -= stepped
+                ta += dda
+                idx += sda
+                k += 1
+                steps -= stepped
+                if _visit(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
+                    return -1  # a blocked voxel: stopped there
+                n += 1
+            remaining -= steps + k
+            ba -= k
+            if x_major:
+                tx, bx, ty, by = ta, ba, tb, bb
+            else:
+                ty, by, tx, bx = ta, ba, tb, bb
         while remaining > 4:
             if tz <= min(tx, ty):
                 tz += ddz
@@ -515,7 +521,8 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
                 if by == 0:
                     return n
             remaining -= 1
-            _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
+            if _visit(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
+                return -1  # a blocked voxel: stopped there
             n += 1
         if stx != 0:
             gx = nx - bx if stx > 0 else bx - 1
@@ -558,7 +565,8 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
             if min(tx, min(ty, tz)) > flen:
                 break  # passed the endpoint without entering its voxel (rounding)
         if n_out == 0:
-            _visit(idx, n, marks, occ_mark, free_mark, misses, pending, buf)
+            if _visit(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
+                return -1  # a blocked voxel: stopped there
             n += 1
     return n
 
