@@ -359,10 +359,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
             if v != NO_VOXEL:
                 keep_q[i] = f_stamp[v] == mark and flags[v] == _OCC_P
-        for i in range(q_off[s], q_off[s + 1]):
-            v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
-            if v != NO_VOXEL:
-                blocker_q[v] = 0
+                blocker_q[v] = 0  # (for the next sweep)
         if s % PLANE_SWEEPS == PLANE_SWEEPS - 1 or s == n_sweeps - 1:
             _flush_plane(plane, misses)
 
