@@ -22,10 +22,12 @@ from wysiwyg.pipeline.traversal import ngjit
 
 # Both paths are exact. The online pass re-traces the rays in the pasted objects' angular
 # footprint, so its cost follows that footprint, not the object count: measured on the paper grid
-# (bench/loader_bench.py --samples 120, 0 to 6 objects), it is 0.2x-1.0x of the full recompute
-# while the objects' summed azimuth span stays under 2.5 rad, and 1.2x-1.6x beyond; a box within
-# 2 m of the sensor puts every direction in its window. At the tiny grid the full recompute is
-# cheaper whatever the count.
+# (bench/loader_bench.py --samples 120, 0 to 6 objects; the full recompute 1.1-1.4x a plain
+# raycast), it is 0.22-0.76x of the full recompute while the objects' summed azimuth span stays
+# under 1 rad (median 0.35x), 0.47-1.19x up to 1.5 rad, 0.69-1.44x up to 2.5 (median 0.88x), and
+# 1.2x-1.6x beyond; a box within 2 m of the sensor puts every direction in its window. Thresholds
+# refitted on those samples (1.0-2.5 rad, 2-4 m) did no better than these by more than 0.5 % of
+# the overhead. At the tiny grid the full recompute is cheaper whatever the count.
 ONLINE_MAX_SPAN = 2.5  # rad, the pasted boxes' azimuth spans summed, seen from the keyframe sensor
 ONLINE_MIN_DISTANCE = 2.0  # m, the nearest pasted box corner from the keyframe sensor (BEV)
 ONLINE_MIN_VOXELS = 2_000_000

@@ -113,7 +113,7 @@ def _ray_disc_bins(dx, dy, dz, d_min, half_diag):
     """The bins within 2 asin(h / d_min) of a ray's direction: every voxel beyond distance d_min
     that the ray crosses lies inside (h: a voxel's half diagonal). As :func:`_voxel_bins`.
 
-    Bounded without libm's asin and atan2 (one a cut ray: 66 -> 35 ns a call): asin(x) <= (pi / 3) x
+    Bounded without libm's asin and atan2 (a call a cut ray, 66 -> 35 ns): asin(x) <= (pi / 3) x
     on [0, 1/2] (asin is convex there and asin(1/2) = pi / 6), and atan2_approx's error (2e-5 rad)
     is far inside the margins."""
     if d_min <= 2.0 * half_diag:

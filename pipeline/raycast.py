@@ -261,7 +261,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
 
     Every ray marks the voxels it crosses free as the temporal raycast does, as sweep s's bit
     (s % PLANE_SWEEPS) of a word a voxel (plane, zero on entry and on return), whose bits are
-    added to the misses once per PLANE_SWEEPS sweeps: a plain store a step, and no per-voxel
+    added to the misses once per PLANE_SWEEPS sweeps: one or a step, and no per-voxel
     bookkeeping on the rays that cannot meet a pasted voxel (their segment misses the boxes of
     every object's pasted voxels), most of them. Only the endpoints' voxels, whose labels depend
     on more than a crossing, are pending: decided at the sweep's end from their flags and their
