@@ -330,8 +330,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         stop_at = -1
         cut = 0
         if alive:  # up to the first pasted voxel: the same mark before and after
-            while cut < m and blocker_q[buf[cut]] == 0:
-                prefix[buf[cut]] = np.uint16(stamp)
+            while cut < m and blocker_q[np.uint64(buf[cut])] == 0:
+                prefix[np.uint64(buf[cut])] = np.uint16(stamp)
                 cut += 1
             if cut < m:
                 alive = False
@@ -341,10 +341,11 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             # branch-free. (A voxel that another ray marks free before any pasted voxel is free before
             # and after, as step 3 finds; 1.3 % of these voxels, not worth a look here.)
             v = buf[j]
-            f = flags[v]
+            u = np.uint64(v)  # (unsigned: no negative-index wrap in these loops)
+            f = flags[u]
             touched[n_touched] = v  # (the list has a spare slot)
             n_touched += not (f & _IN_U)
-            flags[v] = f | _IN_U | _OLD_FREE | (_LOST_REMAINDER if stop_at != v else 0)
+            flags[u] = f | _IN_U | _OLD_FREE | (_LOST_REMAINDER if stop_at != v else 0)
         v = end_p[i]
         if v != NO_VOXEL:
             if not flags[v] & _IN_U:
@@ -380,23 +381,24 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         alive = True
         for j in range(m):
             v = buf[j]
-            b = blocker_q[v]
+            u = np.uint64(v)
+            b = blocker_q[u]
             if b != 0 and b != k:
                 alive = False
                 break
-            real = (holds_p[v] if any_removed else (ends[v] & _END_MASK) != 0) and b == 0
+            real = (holds_p[u] if any_removed else (ends[u] & _END_MASK) != 0) and b == 0
             if real:
                 if mode == _CULLING:
                     alive = False
                     break
                 if mode == _DRILLING:
-                    flags[v] |= _DRILLED
-            elif prefix[v] == stamp and not flags[v] & _IN_U:
+                    flags[u] |= _DRILLED
+            elif prefix[u] == stamp and not flags[u] & _IN_U:
                 continue  # free before and after through a ray of W, and no endpoint changes here
-            if not flags[v] & _IN_U:
+            if not flags[u] & _IN_U:
                 touched[n_touched] = v
                 n_touched += 1
-            flags[v] |= _IN_U | _NEW_FREE
+            flags[u] |= _IN_U | _NEW_FREE
         v = end_q[i]
         if alive and v != NO_VOXEL:
             flags[v] |= _PASTED_END
@@ -411,20 +413,21 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     n_later = 0
     for j in range(n_u):
         v = touched[j]
+        u = np.uint64(v)
         # seen: in how many sweeps v's code says it was observed; all of them or none decides it.
         # The codes as the earlier sweeps' passes left them do: a pass changes its own sweep's
         # count only, so this sweep's is still the original scene's, and "every sweep" or "none"
         # still says whether this sweep observed v (no full-grid copy of the original counts)
-        f = flags[v]
-        e = ends[v]
-        if prefix[v] == stamp:
+        f = flags[u]
+        e = ends[u]
+        if prefix[u] == stamp:
             f |= _OLD_FREE | _NEW_FREE
         no_end = (e & _END_MASK) == 0
-        seen = _observed_sweeps(codes[v]) if no_end and not (f & _OLD_FREE) else 0
+        seen = _observed_sweeps(codes[u]) if no_end and not (f & _OLD_FREE) else 0
         undecided_old = 0 < seen < n_sweeps
         if seen == n_sweeps:
             f |= _SEEN_EVERY_SWEEP
-        flags[v] = f
+        flags[u] = f
         all_ends_lost = (e & _END_MASK) == (e >> _LOST_SHIFT)
         undecided_new = (not (f & _PASTED_END)) and all_ends_lost and not (f & (_NEW_FREE | _DRILLED))
         if undecided_new and (f & _LOST_REMAINDER) and not undecided_old:
@@ -436,7 +439,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             later[n_later] = v
             n_later += 1
         else:
-            codes[v] += _count_change(f, e, hit_step, miss_step)  # (modulo 256, and the result is in range)
+            codes[u] += _count_change(f, e, hit_step, miss_step)  # (modulo 256, and the result is in range)
     need = n_later > 0
     _resolve_cover(cover, cover_rows, bin_mark, columns, 2)
     if need:  # (the order of these rays does not matter: they only add a flag)
@@ -453,7 +456,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                              None, None, None)
     # 4. the waiting voxels' old and new labels -> counts
     for j in range(n_later):
-        v = later[j]
+        v = np.uint64(later[j])
         codes[v] += _count_change(flags[v], ends[v], hit_step, miss_step)
     for i in range(n_p):
         v = end_p[i]
@@ -470,7 +473,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     # clear the scratch for the next sweep: the flags where U is, the endpoint tables where they
     # were written (the endpoints' voxels only)
     for j in range(n_u):
-        flags[touched[j]] = 0
+        flags[np.uint64(touched[j])] = 0
     for i in range(n_p):
         v = end_p[i]
         if v != NO_VOXEL:
