@@ -271,7 +271,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     stats[0] += n_p
     end_p = np.empty(n_p, np.int64)
     end_q = np.empty(n_q, np.int64)
-    # endpoint tables (cleared through the touched list at the end)
+    # endpoint tables (cleared at the end through the endpoints' voxels)
     for i in range(n_q):
         v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
         end_q[i] = v

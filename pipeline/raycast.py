@@ -367,7 +367,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
 class AugmentScratch:
     """The per-voxel stamps, flags and free plane of :func:`augmented_counts`, kept between calls
     (one per loader process): stamps grow by the sweeps of each call, and the plane is left zero,
-    so nothing is zeroed per call. Small dtypes, as the walks touch them at random (75 MB at the
+    so nothing is zeroed per call. Small dtypes, as the walks touch them at random (67 MB at the
     paper grid)."""
 
     MAX_MARK = np.iinfo(np.uint16).max - 1

@@ -441,13 +441,12 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
         # step of the major planar axis a (the larger of |dx|, |dy|), the minor axis b steps
         # first or not (a blend on its tMax) and the voxel is visited either way (again, when b
         # did not step: the marking visits are idempotent, and the buffer's count does not
-        # advance); then a steps. With b's crossings
-        # farther apart than a's by a margin over rounding, b cannot cross twice or tie
-        # between two of a's, so OctoMap's choice is a's after b's step. z, rare, is tested by a
-        # predictable branch and taken by the full rule. a stops 2 voxels before the end key
-        # (the stopping rules cannot fire farther than a voxel from it) and one step before
-        # leaving the grid; b and z may leave it. Measured on the real sweep with set_bits:
-        # 6.2 -> 5.4 ms.
+        # advance); then a steps. With b's crossings farther apart than a's by a margin over
+        # rounding, b cannot cross twice or tie between two of a's, so OctoMap's choice is a's
+        # after b's step. z, rare, is tested by a predictable branch and taken by the full rule.
+        # a stops 2 voxels before the end key (the stopping rules cannot fire farther than a
+        # voxel from it) and one step before leaving the grid; b and z may leave it. Measured on
+        # the real sweep with set_bits: 6.2 -> 5.4 ms.
         x_major = abs(dx) >= abs(dy)
         if x_major:
             ta, dda, sda, ba, tb, ddb, sdb, bb = tx, ddx, sdx, bx, ty, ddy, sdy, by
