@@ -136,6 +136,18 @@ def popcount(typingctx, x):
 
 
 @intrinsic
+def opaque(typingctx, x):
+    """x (int64), through an empty inline asm that the optimiser cannot see into (any target: the
+    asm is empty). A mask made of a compare otherwise becomes that compare's selects again: the
+    planar step's ``sdb & stepped`` was a compare and two conditional moves (the != compare's
+    parity flag), and the budget's ``bb += stepped`` an and with 1 and a subtraction."""
+    def codegen(context, builder, signature, args):
+        fnty = ir.FunctionType(ir.IntType(64), [ir.IntType(64)])
+        return builder.asm(fnty, "", "=r,0", [args[0]], side_effect=False)
+    return types.int64(types.int64), codegen
+
+
+@intrinsic
 def changed_mask(typingctx, new, old):
     """-1 (int64) if new != old, else 0."""
     def codegen(context, builder, signature, args):
@@ -478,7 +490,7 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
                     continue
                 # b first where its tMax is smaller; a tie goes to the later axis (y)
                 tb_next = add_if_le(tb, ta, ddb) if x_major else add_if_lt(tb, ta, ddb)
-                stepped = changed_mask(tb_next, tb)  # -1 or 0
+                stepped = opaque(changed_mask(tb_next, tb))  # -1 or 0, an integer for and / add
                 tb = tb_next
                 bb += stepped
                 if bb == 0:
