@@ -489,10 +489,36 @@ def _stack_sweeps(sweeps: Sequence[np.ndarray], origins: np.ndarray) -> tuple[np
     pts = [as_points(s, f"sweep {i}") for i, s in enumerate(sweeps)]
     offsets = np.zeros(len(pts) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(p) for p in pts])
-    stacked = np.empty((offsets[-1], 3), np.float32)
-    for p, a, b in zip(pts, offsets[:-1], offsets[1:], strict=True):
-        stacked[a:b] = p[:, :3]
+    stacked = _stack_buffer(int(offsets[-1]))
+    for p, a in zip(pts, offsets[:-1], strict=True):
+        _copy_xyz(p, stacked, a)
     return stacked, offsets, np.ascontiguousarray(orig.astype(np.float32))
+
+
+@ngjit
+def _copy_xyz(points, out, start):
+    """out[start + i] = points[i, :3]: numpy's copy of the strided (N, 5) rows took 4x as long."""
+    for i in range(points.shape[0]):
+        for a in range(3):
+            out[start + i, a] = points[i, a]
+
+
+_STACK_KEPT_MAX = 2_000_000  # points: the largest stack kept between calls (24 MB)
+_stacks = threading.local()
+
+
+def _stack_buffer(n: int) -> np.ndarray:
+    """Room for n stacked points (n, 3) float32, valid until the calling thread's next call: the
+    kernels read it only during the call. Kept per thread up to _STACK_KEPT_MAX points, as fresh
+    pages cost more here than the copy (a 3.5 MB stack of 11 sweeps: 2.7 ms with a new array
+    against 0.7 ms kept, on this project's 2-core VM)."""
+    if n > _STACK_KEPT_MAX:
+        return np.empty((n, 3), np.float32)
+    kept = getattr(_stacks, "kept", None)
+    if kept is None or kept.shape[0] < n:
+        kept = np.empty((min(_STACK_KEPT_MAX, max(n, 3 * n // 2)), 3), np.float32)
+        _stacks.kept = kept
+    return kept[:n]
 
 
 def temporal_counts(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Grid,

@@ -231,6 +231,27 @@ def test_temporal_counts_of_more_sweeps_than_a_word_holds(n_sweeps, threads) -> 
     np.testing.assert_array_equal(again.misses, sum((lab == -1).astype(np.uint8) for lab in labels))
 
 
+@pytest.mark.parametrize("kept_max", [raycast._STACK_KEPT_MAX, 100])
+def test_stacked_sweeps_are_the_sweeps_whatever_the_kept_buffer_held(kept_max, monkeypatch) -> None:
+    """The sweeps' x y z are copied into a buffer kept between calls (or a fresh one past its
+    size): a smaller stack after a larger one, and (N, 5) rows, come out as the sweeps."""
+    monkeypatch.setattr(raycast, "_STACK_KEPT_MAX", kept_max)
+    rng = np.random.default_rng(5)
+    for sizes in ([300, 200, 250], [40, 7], [0, 90], [500, 500, 500]):
+        sweeps = [rng.uniform(-6, 6, size=(n, 5)).astype(np.float32) for n in sizes]
+        stacked, offsets, origins = raycast._stack_sweeps(sweeps, np.zeros((len(sizes), 3)))
+        np.testing.assert_array_equal(stacked, np.concatenate([s[:, :3] for s in sweeps]))
+        np.testing.assert_array_equal(offsets, np.concatenate([[0], np.cumsum(sizes)]))
+    big = [rng.uniform(-6, 6, size=(400, 3)).astype(np.float32) for _ in range(3)]
+    small = [rng.uniform(-6, 6, size=(50, 3)).astype(np.float32) for _ in range(2)]
+    origins = rng.uniform(-1, 1, size=(3, 3))
+    raycast.temporal_counts(big, origins, GRID, threads=1)
+    counts = raycast.temporal_counts(small, origins[:2], GRID, threads=1)
+    labels = [raycast.instantaneous_visibility(c, o, GRID) for c, o in zip(small, origins[:2], strict=True)]
+    np.testing.assert_array_equal(counts.hits, sum((lab == 1).astype(np.uint8) for lab in labels))
+    np.testing.assert_array_equal(counts.misses, sum((lab == -1).astype(np.uint8) for lab in labels))
+
+
 sweep_sets = st.lists(st.tuples(clouds, origin3), min_size=1, max_size=5)
 
 
