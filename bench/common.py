@@ -39,10 +39,11 @@ def median_ms(fn: Callable[[], object], repeat: int = 15, warmup: int = 2) -> fl
 
 
 def paired_ms(one: Callable[[], object], two: Callable[[], object], repeat: int = 15,
-              warmup: int = 2) -> tuple[float, float, float]:
-    """Medians of one and two timed in alternation, and the median of their ratio call by call:
-    on this VM the speed drifts from minute to minute, so a ratio of two separate medians mixes
-    the drift in."""
+              warmup: int = 2) -> tuple[float, float, float, float]:
+    """Medians of one and two timed in alternation, the median of their ratio call by call, and
+    the ratio of their best times: on this VM the speed drifts from minute to minute, so a ratio
+    of two separate medians mixes the drift in, and a spell that slows one kind of call for a
+    while (the second core shared with other guests) shows in the median but not in the best."""
     for _ in range(warmup):
         one()
         two()
@@ -55,7 +56,7 @@ def paired_ms(one: Callable[[], object], two: Callable[[], object], repeat: int 
         two()
         b.append(time.perf_counter() - start)
     ratios = [x / y for x, y in zip(a, b, strict=True)]
-    return 1e3 * statistics.median(a), 1e3 * statistics.median(b), statistics.median(ratios)
+    return 1e3 * statistics.median(a), 1e3 * statistics.median(b), statistics.median(ratios), min(a) / min(b)
 
 
 def table(rows: list[tuple], header: tuple) -> str:

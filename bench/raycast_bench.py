@@ -3,7 +3,8 @@
     .venv/bin/python bench/raycast_bench.py [--repeat 15]
 
 Prints ms per instantaneous sweep and per 11-sweep temporal occupancy with 1 and 2 threads (timed
-in alternation; the speed-up is the median of the call-by-call ratios), voxel steps per sweep and
+in alternation; the speed-up as the median of the call-by-call ratios and as the ratio of the best
+times, which a spell of the VM's second core moves less), voxel steps per sweep and
 ns per step, and OctoMap's insertPointCloud (pyoctomap) for the same input, at the paper grid
 (400 x 400 x 32, 0.25 m). bench/cores_bench.py gives what two processes get in the same minutes.
 """
@@ -73,6 +74,7 @@ def main() -> None:
                      f"{1e6 * temp[k] / steps_seq:.2f}"))
     numba.set_num_threads(1)
     rows.append(("two threads / one (median, call by call)", f"{inst[2]:.2f}x", f"{temp[2]:.2f}x", "", ""))
+    rows.append(("two threads / one (best of each)", f"{inst[3]:.2f}x", f"{temp[3]:.2f}x", "", ""))
     clamped = median_ms(lambda: raycast.temporal_logodds(sweeps, origins, grid, LogOddsConfig(clamp=True)),
                         max(3, args.repeat // 3))
     rows.append(("wysiwyg, clamped (serial)", "", f"{clamped:.0f}", "", f"{1e6 * clamped / steps_seq:.2f}"))
