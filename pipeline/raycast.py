@@ -497,7 +497,8 @@ def _stack_sweeps(sweeps: Sequence[np.ndarray], origins: np.ndarray) -> tuple[np
 
 @ngjit
 def _copy_xyz(points, out, start):
-    """out[start + i] = points[i, :3]: numpy's copy of the strided (N, 5) rows took 4x as long."""
+    """out[start + i] = points[i, :3]. (A new array filled by numpy's copy of the strided (N, 5)
+    rows made the stack 4x as slow: see :func:`_stack_buffer`.)"""
     for i in range(points.shape[0]):
         for a in range(3):
             out[start + i, a] = points[i, a]
