@@ -101,8 +101,15 @@ def _chunks(n: int, n_chunks: int) -> np.ndarray:
 
 @ngjit_parallel
 def _instantaneous_kernel(points, origin, res, lo, dims, bounds, out):
+    """The volume of one sweep into out (any contents on entry). It is zeroed here, by the
+    threads: calloc clears memory it reuses on the calling thread alone, a serial 5 MB before
+    the parallel walks (two threads against one: 1.17-1.21x -> 1.23-1.29x in a slow spell of
+    the VM's second core, alternating in one process)."""
     inv_res = 1.0 / res
     free = np.int8(FREE)
+    step = 1 << 16
+    for b in nb.prange((out.shape[0] + step - 1) // step):
+        out[b * step:min(out.shape[0], (b + 1) * step)] = UNKNOWN
     # the rays first: a free mark is a plain write (FREE | anything is FREE), so the threads'
     # writes commute; then the endpoints' voxels, which are occupied whatever crossed them
     for c in nb.prange(bounds.shape[0] - 1):
@@ -451,7 +458,7 @@ def instantaneous_visibility(points: np.ndarray, origin: np.ndarray, grid: Grid,
     """
     pts, o = as_points(points, "points"), as_origin(origin)
     res, lo, dims = grid_args(grid)
-    out = np.zeros(int(np.prod(grid.shape)), dtype=np.int8)
+    out = np.empty(int(np.prod(grid.shape)), dtype=np.int8)  # zeroed by the kernel's threads
     n_chunks = max(1, (threads or nb.get_num_threads()) * 4)
     _instantaneous_kernel(pts, o, res, lo, dims, _chunks(len(pts), n_chunks), out)
     return out.reshape(grid.shape)
