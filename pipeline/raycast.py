@@ -103,8 +103,9 @@ def _chunks(n: int, n_chunks: int) -> np.ndarray:
 def _instantaneous_kernel(points, origin, res, lo, dims, bounds, out):
     """The volume of one sweep into out (any contents on entry). It is zeroed here, by the
     threads: calloc clears memory it reuses on the calling thread alone, a serial 5 MB before
-    the parallel walks (two threads against one: 1.17-1.21x -> 1.23-1.29x in a slow spell of
-    the VM's second core, alternating in one process)."""
+    the parallel walks (two threads against one, in slow spells of the VM's second core,
+    alternating in one process: better in three runs of four, 1.05-1.21x -> 1.12-1.29x, equal in
+    the fourth)."""
     inv_res = 1.0 / res
     free = np.int8(FREE)
     step = 1 << 16
@@ -512,7 +513,7 @@ def _copy_xyz(points, out, start):
 
 
 _STACK_KEPT_MAX = 2_000_000  # points: the largest stack kept between calls (24 MB)
-_stacks = threading.local()
+_kept = threading.local()  # the scratch arrays kept per calling thread: the stack, the bit planes
 
 
 def _stack_buffer(n: int) -> np.ndarray:
@@ -522,10 +523,10 @@ def _stack_buffer(n: int) -> np.ndarray:
     against 0.7 ms kept, on this project's 2-core VM)."""
     if n > _STACK_KEPT_MAX:
         return np.empty((n, 3), np.float32)
-    kept = getattr(_stacks, "kept", None)
+    kept = getattr(_kept, "stack", None)
     if kept is None or kept.shape[0] < n:
         kept = np.empty((min(_STACK_KEPT_MAX, max(n, 3 * n // 2)), 3), np.float32)
-        _stacks.kept = kept
+        _kept.stack = kept
     return kept[:n]
 
 
@@ -555,19 +556,16 @@ def temporal_counts(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Gri
     return TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape))
 
 
-_planes = threading.local()
-
-
 def _bit_planes(n_chunks: int, n_vox: int, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
     """The temporal kernel's zeroed bit planes, kept per calling thread and shape: the kernel leaves
     them zero, and fresh pages cost more here than the walk's work on them (about 3 ms a 5 MB volume
     faulted in, measured on this project's 2-core VM)."""
-    if not hasattr(_planes, "kept"):
-        _planes.kept = {}
+    if not hasattr(_kept, "planes"):
+        _kept.planes = {}
     shape = (n_chunks, n_vox, dtype)
-    if shape not in _planes.kept:
-        _planes.kept[shape] = (np.zeros(shape[:2], dtype), np.zeros(shape[:2], dtype))
-    return _planes.kept[shape]
+    if shape not in _kept.planes:
+        _kept.planes[shape] = (np.zeros(shape[:2], dtype), np.zeros(shape[:2], dtype))
+    return _kept.planes[shape]
 
 
 def temporal_logodds(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Grid,
