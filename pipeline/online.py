@@ -52,7 +52,7 @@ from wysiwyg.pipeline.traversal import (
     ray_buffer,
     segment_meets_boxes,
     trace,
-    walk,
+    walk_rays,
 )
 
 _CULLING, _DRILLING = int(Mode.CULLING), int(Mode.DRILLING)
@@ -308,6 +308,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             bins[i] = _ray_bin(points, i, origin, az[i])
             in_w[i] |= bin_mark[bins[i]] == 1
     stopped = np.zeros(n_p, np.bool_)
+    plain = np.empty(n_p, np.int64)  # rays walked by walk_rays
+    n_plain = 0
     # 2. W's rays: original marks, and Alg. 1 marks (stopped at pasted voxels)
     n_objects = pasted_object.max() + 1 if n_q else 0
     boxes = np.empty((n_objects, 6), np.float64)
@@ -319,8 +321,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             # it crosses no pasted voxel and ends in none: it marks its voxels free before and after
             # pasting, and its endpoint stays (its voxel changes only where a pasted ray reaches it)
             stats[1] += 1
-            stats[2] += walk(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
-                             res, inv_res, lo, dims, None, None, np.uint16(stamp), prefix, None, None)
+            plain[n_plain] = i  # walked below, four at a time (no ray here reads their stamps)
+            n_plain += 1
             continue
         m = trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
                    res, inv_res, lo, dims, buf)
@@ -371,6 +373,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         if not alive and v != NO_VOXEL:
             ends[v] += _LOST_END  # (v is in U) rays outside W keep their endpoint: a pasted voxel is
             # never inside another bin's rays
+    stats[2] += walk_rays(origin[0], origin[1], origin[2], points, plain, 0, n_plain, res, inv_res, lo, dims, None,
+                          None, np.uint16(stamp), prefix)
     # the pasted rays
     for i in range(n_q):
         k = np.int16(pasted_object[i] + 1)
@@ -443,6 +447,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     need = n_later > 0
     _resolve_cover(cover, cover_rows, bin_mark, columns, 2)
     if need:  # (the order of these rays does not matter: they only add a flag)
+        n_plain = 0
         for i in range(n_p):
             if in_w[i] or not columns[az[i]] & 2:
                 continue
@@ -451,9 +456,10 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             if bin_mark[bins[i]] != 2:
                 continue
             stats[5] += 1
-            stats[6] += walk(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
-                             res, inv_res, lo, dims, flags, np.uint8(_IN_U), np.uint8(_FREED_OUTSIDE_W),
-                             None, None, None)
+            plain[n_plain] = i
+            n_plain += 1
+        stats[6] += walk_rays(origin[0], origin[1], origin[2], points, plain, 0, n_plain, res, inv_res, lo, dims,
+                              flags, np.uint8(_IN_U), np.uint8(_FREED_OUTSIDE_W), None)
     # 4. the waiting voxels' old and new labels -> counts
     for j in range(n_later):
         v = np.uint64(later[j])

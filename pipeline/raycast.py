@@ -63,6 +63,7 @@ from wysiwyg.pipeline.traversal import (
     segment_meets_boxes,
     trace,
     walk,
+    walk_rays,
 )
 
 __all__ = ["FREE", "MODES", "OCCUPIED", "UNKNOWN", "Mode", "AugmentScratch", "AugmentedCounts", "AugmentedSweep",
@@ -114,9 +115,8 @@ def _instantaneous_kernel(points, origin, res, lo, dims, bounds, out):
     # the rays first: a free mark is a plain write (FREE | anything is FREE), so the threads'
     # writes commute; then the endpoints' voxels, which are occupied whatever crossed them
     for c in nb.prange(bounds.shape[0] - 1):
-        for i in range(bounds[c], bounds[c + 1]):
-            walk(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
-                 res, inv_res, lo, dims, out, None, free, None, None, None)
+        walk_rays(origin[0], origin[1], origin[2], points, None, bounds[c], bounds[c + 1], res, inv_res, lo, dims,
+                  out, None, free, None)
     for i in nb.prange(points.shape[0]):
         v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
         if v != NO_VOXEL:
@@ -133,9 +133,8 @@ def _sweep_bits(points, origin, res, lo, dims, bit, free, occ):
         v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
         if v != NO_VOXEL:
             occ[v] |= bit
-    for i in range(points.shape[0]):
-        walk(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
-             res, inv_res, lo, dims, free, None, bit, None, None, None)
+    walk_rays(origin[0], origin[1], origin[2], points, None, 0, points.shape[0], res, inv_res, lo, dims, free, None,
+              bit, None)
 
 
 @ngjit

@@ -25,7 +25,9 @@ import numpy as np
 from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic, overload
+from wysiwyg.pipeline import lanes
 from wysiwyg.pipeline.config import Grid
+from wysiwyg.pipeline.lanes import LANES
 
 warnings.filterwarnings("ignore", category=nb.core.errors.NumbaIRAssumptionWarning)
 
@@ -78,6 +80,7 @@ def drop_stale_kernel_caches(source: Path = Path(__file__), dependents: tuple[st
 
 
 drop_stale_kernel_caches()
+drop_stale_kernel_caches(Path(lanes.__file__))  # inlined with the walk
 
 OCCUPIED = np.int8(1)
 UNKNOWN = np.int8(0)
@@ -362,22 +365,10 @@ def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
 
 
 @nb.njit(**JIT, inline="always")
-def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses, blocker, buf):
-    """Walks one ray from the origin o to the point p over the voxels it marks free.
-
-    All six coordinates are float32. The voxels are the in-grid ones among the origin's voxel and
-    every voxel crossed before the end voxel (OctoMap's ``computeRayKeys``); none when o and p
-    share a voxel. Each is passed to :func:`_visit` (buf; or free_mark and misses, a stamp; or
-    marks and free_mark, with occ_mark given or None; or marks, free_mark and blocker; the unused
-    ones are None, which numba prunes at compile time). Returns the number of those voxels (the
-    visits other than buf's may see one of them twice), or -1 when a voxel's blocker entry stopped
-    the ray there (the voxels before it marked, none after).
-    """
-    sx, sy, sz = key(ox, inv_res), key(oy, inv_res), key(oz, inv_res)
-    ex, ey, ez = key(px, inv_res), key(py, inv_res), key(pz, inv_res)
-    if sx == ex and sy == ey and sz == ez:
-        return 0
-    # direction and length in float32, as octomath::Vector3
+def _ray_axes(ox, oy, oz, px, py, pz, sx, sy, sz, res):
+    """OctoMap's set-up of the walk of the ray from o to p (float32), whose start voxel's keys are
+    sx, sy, sz: the direction (float32, normalised in float32, as octomath::Vector3), each axis'
+    step (-1, 0, 1), first tMax and tDelta (float64), and the length (float32, as float64)."""
     dx = px - ox
     dy = py - oy
     dz = pz - oz
@@ -405,7 +396,26 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
         ddz = res / abs(np.float64(dz))
     else:
         tz, ddz = big, big
-    flen = np.float64(length)
+    return dx, dy, dz, stx, sty, stz, tx, ty, tz, ddx, ddy, ddz, np.float64(length)
+
+
+@nb.njit(**JIT, inline="always")
+def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses, blocker, buf):
+    """Walks one ray from the origin o to the point p over the voxels it marks free.
+
+    All six coordinates are float32. The voxels are the in-grid ones among the origin's voxel and
+    every voxel crossed before the end voxel (OctoMap's ``computeRayKeys``); none when o and p
+    share a voxel. Each is passed to :func:`_visit` (buf; or free_mark and misses, a stamp; or
+    marks and free_mark, with occ_mark given or None; or marks, free_mark and blocker; the unused
+    ones are None, which numba prunes at compile time). Returns the number of those voxels (the
+    visits other than buf's may see one of them twice), or -1 when a voxel's blocker entry stopped
+    the ray there (the voxels before it marked, none after).
+    """
+    sx, sy, sz = key(ox, inv_res), key(oy, inv_res), key(oz, inv_res)
+    ex, ey, ez = key(px, inv_res), key(py, inv_res), key(pz, inv_res)
+    if sx == ex and sy == ey and sz == ez:
+        return 0
+    dx, dy, dz, stx, sty, stz, tx, ty, tz, ddx, ddy, ddz, flen = _ray_axes(ox, oy, oz, px, py, pz, sx, sy, sz, res)
 
     nx, ny, nz = dims[0], dims[1], dims[2]
     gx, gy, gz = sx - lo[0], sy - lo[1], sz - lo[2]
@@ -580,6 +590,179 @@ def walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, marks, occ_mark, free_m
                 return -1  # a blocked voxel: stopped there
             n += 1
     return n
+
+
+# The lane walk's state word: the voxel's index above three budget fields of LANE_FIELD bits, the
+# steps left to the grid's face on x, y and z less one. A step adds its axis' constant (the index's
+# step, less one in that axis' field), so a field that was 0 borrows from the next: its top bit
+# set says the ray has left the grid (and, as that field reads negative, the fields above are then
+# no longer exact, which no longer matters).
+LANE_FIELD = 13
+LANE_INDEX_SHIFT = 3 * LANE_FIELD + 1
+LANE_FAR = (1 << (LANE_FIELD - 1)) - 1  # the budget of an axis the ray does not move on (never spent)
+LANE_SIGNS = (1 << (LANE_FIELD - 1)) | (1 << (2 * LANE_FIELD - 1)) | (1 << (3 * LANE_FIELD - 1))
+
+
+@nb.njit(**JIT, inline="always")
+def lanes_fit(dims):
+    """Whether the lane walk's state word holds a grid of these dims (x, y, z): each axis' budget
+    in a field, the voxel's index in the bits above them (positive). Else walk_rays walks each ray
+    alone."""
+    return (max(dims[0], max(dims[1], dims[2])) <= LANE_FAR + 1
+            and dims[0] * dims[1] * dims[2] < 1 << (63 - LANE_INDEX_SHIFT))
+
+
+LANE_BLOCK = 64  # rays set up at once, in a loop that LLVM vectorises
+
+
+@nb.njit(**JIT, inline="always")
+def _lane_block(ox, oy, oz, sx, sy, sz, qx, qy, qz, n, res, inv_res, lx, ly, lz, nx, ny, nz, t_out, w_out):
+    """The lane walk's start of the n rays from o to (qx, qy, qz)[:n] (o's voxel (sx, sy, sz) in the
+    grid), a ray a column: into t_out (7, n) tMax and tDelta (x y z) and the length; into w_out
+    (6, n) the state word at the start voxel, the word's step on each axis, the end voxel's index
+    (-1 outside the grid, which the ray leaves first), and 1 for a ray that marks something (its
+    end voxel is not its start voxel), else 0. One loop without a branch, whose divisions LLVM
+    does four at a time: the walk took 0.90 of its time with a ray set up as its lane took it."""
+    gx, gy, gz = sx - lx, sy - ly, sz - lz
+    start_word = ((gz * ny + gy) * nx + gx) << LANE_INDEX_SHIFT
+    for j in range(n):
+        px, py, pz = qx[j], qy[j], qz[j]
+        ex, ey, ez = key(px, inv_res), key(py, inv_res), key(pz, inv_res)
+        _, _, _, stx, sty, stz, tx, ty, tz, ddx, ddy, ddz, flen = _ray_axes(ox, oy, oz, px, py, pz, sx, sy, sz, res)
+        bx = (nx - gx if stx > 0 else gx + 1) if stx != 0 else LANE_FAR
+        by = (ny - gy if sty > 0 else gy + 1) if sty != 0 else LANE_FAR
+        bz = (nz - gz if stz > 0 else gz + 1) if stz != 0 else LANE_FAR
+        egx, egy, egz = ex - lx, ey - ly, ez - lz
+        inside = (egx >= 0) & (egy >= 0) & (egz >= 0) & (egx < nx) & (egy < ny) & (egz < nz)
+        t_out[0, j], t_out[1, j], t_out[2, j] = tx, ty, tz
+        t_out[3, j], t_out[4, j], t_out[5, j], t_out[6, j] = ddx, ddy, ddz, flen
+        w_out[0, j] = start_word | (bx - 1) | ((by - 1) << LANE_FIELD) | ((bz - 1) << (2 * LANE_FIELD))
+        w_out[1, j] = (stx << LANE_INDEX_SHIFT) - 1
+        w_out[2, j] = ((sty * nx) << LANE_INDEX_SHIFT) - (1 << LANE_FIELD)
+        w_out[3, j] = ((stz * nx * ny) << LANE_INDEX_SHIFT) - (1 << (2 * LANE_FIELD))
+        w_out[4, j] = (egz * ny + egy) * nx + egx if inside else -1
+        w_out[5, j] = (ex != sx) | (ey != sy) | (ez != sz)
+
+
+@nb.njit(**JIT)
+def _walk_each(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses):
+    """:func:`walk_rays` by :func:`walk`, ray by ray (a call, not inlined: the kernels that inline
+    walk_rays compile faster without a second copy of the walk)."""
+    total = 0
+    for k in range(start, stop):
+        i = k if rays is None else rays[k]
+        total += walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims, marks, occ_mark,
+                      free_mark, misses, None, None)
+    return total
+
+
+@nb.njit(**JIT, inline="always")
+def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses):
+    """:func:`walk` of the rays from the origin o (float32) to points[rays[k]] for k in [start,
+    stop) (rays None: to points[k]), for the marking visits only (marks and free_mark, with occ_mark
+    given or None; or the stamp free_mark into misses), which are idempotent and commute: the same
+    voxels are marked as by walk, ray by ray. Returns the number of visits (the sum of walk's).
+
+    Four rays are walked at once, one per lane of a vector (:mod:`wysiwyg.pipeline.lanes`), by
+    OctoMap's rule on every step without a branch: each lane takes the axis of the smallest tMax
+    (ties to the later axis) and stops on leaving the grid, at its end voxel, or past its endpoint
+    (OctoMap's two rules, tested on every step as OctoMap does). A lane whose ray stopped takes the
+    next ray; the loop leaves the vector code only then. Where the state word cannot hold the grid
+    (:func:`lanes_fit`), and for rays from outside the grid, each ray is walked alone. The caller
+    is compiled with IEEE division (``JIT``'s error_model="numpy"): the rays are set up in blocks
+    without a branch, so a ray that ends in its start voxel is divided by its length, maybe zero,
+    before it is skipped.
+
+    Measured on the real sweep (one thread, the instantaneous visits, alternating in one process):
+    0.66 of the time of :func:`walk` ray by ray (3.8 against 5.7 ms), whose branches on the rarer
+    axes' crossings the CPU mispredicts."""
+    if not lanes_fit(dims) or end_voxel(ox, oy, oz, inv_res, lo, dims) == NO_VOXEL:
+        return _walk_each(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark,
+                          misses)
+    lx, ly, lz, nx, ny, nz = lo[0], lo[1], lo[2], dims[0], dims[1], dims[2]
+    sx, sy, sz = key(ox, inv_res), key(oy, inv_res), key(oz, inv_res)
+    t_block = np.empty((7, LANE_BLOCK), np.float64)
+    w_block = np.empty((6, LANE_BLOCK), np.int64)
+    qx, qy, qz = np.empty(LANE_BLOCK, np.float32), np.empty(LANE_BLOCK, np.float32), np.empty(LANE_BLOCK, np.float32)
+    n_block = pos = 0
+    t_rows = np.empty((7, LANES), np.float64)  # tx ty tz, ddx ddy ddz, the length: a lane a column
+    w_rows = np.empty((6, LANES), np.int64)  # the word, its steps on x y z, the end voxel, stopped
+    visit = np.empty((1, LANES), np.int64)
+    live_lane = np.ones(LANES, np.bool_)
+    w_rows[5, :] = 1  # every lane stopped: the first pass fills them
+    signs = lanes.splat(LANE_SIGNS)
+    total = 0
+    k = start
+    live = LANES
+    while True:
+        # the lanes whose ray stopped take the next ray that goes through them
+        for lane in range(LANES):
+            if w_rows[5, lane] == 0 or not live_lane[lane]:
+                continue
+            loaded = False
+            while True:
+                if pos == n_block:
+                    if k >= stop:
+                        break
+                    n_block = min(LANE_BLOCK, stop - k)
+                    for j in range(n_block):
+                        i = k + j if rays is None else rays[k + j]
+                        qx[j], qy[j], qz[j] = points[i, 0], points[i, 1], points[i, 2]
+                    _lane_block(ox, oy, oz, sx, sy, sz, qx, qy, qz, n_block, res, inv_res, lx, ly, lz, nx, ny, nz,
+                                t_block, w_block)
+                    k += n_block
+                    pos = 0
+                j = pos
+                pos += 1
+                if w_block[5, j] == 0:
+                    continue
+                for r in range(7):
+                    t_rows[r, lane] = t_block[r, j]
+                for r in range(5):
+                    w_rows[r, lane] = w_block[r, j]
+                loaded = True
+                break
+            if not loaded:
+                live_lane[lane] = False
+                live -= 1
+        if live == 0:
+            return total
+        if live < LANES:  # the lanes left without a ray repeat a live one's (the visits are idempotent)
+            src = 0
+            while not live_lane[src]:
+                src += 1
+            for lane in range(LANES):
+                if not live_lane[lane]:
+                    t_rows[:, lane] = t_rows[:, src]
+                    w_rows[:5, lane] = w_rows[:5, src]
+        TX, TY, TZ = lanes.load(t_rows, 0), lanes.load(t_rows, 1), lanes.load(t_rows, 2)
+        DX, DY, DZ, LENGTH = lanes.load(t_rows, 3), lanes.load(t_rows, 4), lanes.load(t_rows, 5), lanes.load(t_rows, 6)
+        W, SX, SY, SZ, END = (lanes.load(w_rows, 0), lanes.load(w_rows, 1), lanes.load(w_rows, 2),
+                              lanes.load(w_rows, 3), lanes.load(w_rows, 4))
+        while True:
+            # the voxel each lane is in (a new ray's: its start voxel), then one step by OctoMap's rule
+            lanes.store(visit, 0, lanes.shift_right(W, LANE_INDEX_SHIFT))
+            for lane in range(LANES):
+                _visit(visit[0, lane], 0, marks, occ_mark, free_mark, misses, None, None)
+            total += live
+            x_before_y = lanes.less(TX, TY)
+            on_x = lanes.both(x_before_y, lanes.less(TX, TZ))
+            on_y = lanes.where_not(x_before_y, lanes.less(TY, TZ))
+            TX = lanes.add(TX, lanes.where(on_x, DX))
+            TY = lanes.add(TY, lanes.where(on_y, DY))
+            TZ = lanes.add(TZ, lanes.where_not(lanes.either(on_x, on_y), DZ))
+            W = lanes.add(W, lanes.pick(on_x, SX, lanes.pick(on_y, SY, SZ)))
+            # stopped: out of the grid, at the end voxel, or past the endpoint
+            at_end = lanes.equal(lanes.shift_right(W, LANE_INDEX_SHIFT), END)
+            past_end = lanes.less(LENGTH, lanes.minimum(lanes.minimum(TX, TY), TZ))
+            stopped = lanes.either(lanes.either(lanes.both(W, signs), at_end), past_end)
+            if lanes.any_set(stopped):
+                break
+        lanes.store(t_rows, 0, TX)
+        lanes.store(t_rows, 1, TY)
+        lanes.store(t_rows, 2, TZ)
+        lanes.store(w_rows, 0, W)
+        lanes.store(w_rows, 5, stopped)
 
 
 @nb.njit(**JIT, inline="always")

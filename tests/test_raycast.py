@@ -195,6 +195,88 @@ def test_empty_and_bad_input() -> None:
         raycast.instantaneous_visibility(np.zeros((4, 3)), (0, 0), GRID)
 
 
+@traversal.ngjit  # (the kernels' options: the lane walk relies on IEEE division)
+def _lanes_against_each_ray(points, rays, origin, res, lo, dims, lane_marks, ray_marks):
+    """Bit 2 set by the lane walk of points[rays] and by the walk of each ray alone; their visits."""
+    inv_res = 1.0 / res
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    n_lanes = traversal.walk_rays(ox, oy, oz, points, rays, 0, rays.shape[0], res, inv_res, lo, dims, lane_marks,
+                                  None, np.uint8(2), None)
+    n_each = 0
+    for i in rays:
+        n_each += traversal.walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims,
+                                 ray_marks, None, np.uint8(2), None, None, None)
+    return n_lanes, n_each
+
+
+@traversal.ngjit
+def _stamps_against_each_ray(points, origin, res, lo, dims, lane_stamps, ray_stamps):
+    """The stamp 7 stored by the lane walk of all points and by the walk of each ray alone."""
+    inv_res = 1.0 / res
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    n_lanes = traversal.walk_rays(ox, oy, oz, points, None, 0, points.shape[0], res, inv_res, lo, dims, None, None,
+                                  np.uint16(7), lane_stamps)
+    n_each = 0
+    for i in range(points.shape[0]):
+        n_each += traversal.walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims,
+                                 None, None, np.uint16(7), ray_stamps, None, None)
+    return n_lanes, n_each
+
+
+far3 = st.tuples(st.floats(-1e4, 1e4, width=32), st.floats(-1e4, 1e4, width=32), st.floats(-1e3, 1e3, width=32))
+
+
+@pytest.fixture(scope="module")
+def lane_helpers() -> None:
+    """The two helpers compiled before the property test: compiling inside hypothesis' run takes
+    four times as long."""
+    res, lo, dims = traversal.grid_args(GRID)
+    n_vox = int(np.prod(GRID.shape))
+    pts, o = np.zeros((1, 3), np.float32), np.zeros(3, np.float32)
+    _lanes_against_each_ray(pts, np.zeros(1, np.int64), o, res, lo, dims, np.zeros(n_vox, np.uint8),
+                            np.zeros(n_vox, np.uint8))
+    _stamps_against_each_ray(pts, o, res, lo, dims, np.zeros(n_vox, np.uint16), np.zeros(n_vox, np.uint16))
+
+
+@PROPERTY
+@given(origin3, st.lists(st.one_of(point3, far3, origin3), max_size=14), st.randoms(use_true_random=False))
+def test_the_lane_walk_marks_what_the_walk_of_each_ray_marks(lane_helpers, origin, points, random) -> None:
+    """Four rays a vector, a lane taking the next ray as its ray stops: the same voxels marked and
+    visited as by the walk of each ray, whatever the rays (from outside the grid, ending in the
+    origin's voxel, far beyond the grid, fewer than the lanes) and in whatever order, repeated."""
+    pts = np.asarray(points, np.float32).reshape(-1, 3)
+    rays = np.asarray([random.randrange(len(pts)) for _ in range(random.randrange(2 * len(pts) + 1))] if len(pts)
+                      else [], np.int64)
+    o = np.asarray(origin, np.float32)
+    res, lo, dims = traversal.grid_args(GRID)
+    n_vox = int(np.prod(GRID.shape))
+    lane_marks, ray_marks = np.full(n_vox, 1, np.uint8), np.full(n_vox, 1, np.uint8)
+    n_lanes, n_each = _lanes_against_each_ray(pts, rays, o, res, lo, dims, lane_marks, ray_marks)
+    np.testing.assert_array_equal(lane_marks, ray_marks)
+    assert n_lanes == n_each
+    lane_stamps, ray_stamps = np.zeros(n_vox, np.uint16), np.zeros(n_vox, np.uint16)
+    n_lanes, n_each = _stamps_against_each_ray(pts, o, res, lo, dims, lane_stamps, ray_stamps)
+    np.testing.assert_array_equal(lane_stamps, ray_stamps)
+    assert n_lanes == n_each
+
+
+@pytest.mark.parametrize(("nx", "fits"), [(4096, True), (4097, False)])
+def test_the_lane_walk_of_a_grid_its_state_word_cannot_hold(lane_helpers, nx, fits) -> None:
+    """Past 4096 voxels on an axis the lane walk's budgets do not fit their fields: each ray is then
+    walked alone, with the same marks."""
+    grid = Grid(x_min=0.0, x_max=nx * 0.25, y_min=-0.5, y_max=0.5, z_min=-0.5, z_max=0.5, voxel=0.25)
+    res, lo, dims = traversal.grid_args(grid)
+    assert traversal.lanes_fit(dims) == fits
+    rng = np.random.default_rng(nx)
+    pts = np.column_stack([rng.uniform(-10, nx * 0.25 + 10, 40), rng.uniform(-1, 1, 40),
+                           rng.uniform(-1, 1, 40)]).astype(np.float32)
+    o = np.asarray([nx * 0.125, 0.1, 0.05], np.float32)
+    lane_marks, ray_marks = np.zeros(int(np.prod(grid.shape)), np.uint8), np.zeros(int(np.prod(grid.shape)), np.uint8)
+    n_lanes, n_each = _lanes_against_each_ray(pts, np.arange(40), o, res, lo, dims, lane_marks, ray_marks)
+    np.testing.assert_array_equal(lane_marks, ray_marks)
+    assert n_lanes == n_each > 40 * nx // 8
+
+
 def test_threads_give_the_same_volume() -> None:
     rng = np.random.default_rng(0)
     pts = rng.uniform(-6, 6, size=(3000, 3)).astype(np.float32)
