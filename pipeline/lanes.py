@@ -82,8 +82,8 @@ def load(typingctx, arr, row):
 def store(typingctx, arr, row, v):
     """v into row ``row`` of arr (as :func:`load`). The store is volatile, so that LLVM keeps it: the
     lanes are then read back one by one through memory (the load ports), instead of being taken out
-    of the register by shuffles, which compete with the walk's own vector work (0.95 of the walk's
-    time on the real sweep)."""
+    of the register by shuffles, which compete with the walk's own vector work (0.94 of the walk's
+    time on the real sweep, one thread, alternating in one process)."""
     def codegen(context, builder, signature, args):
         p = _row_pointer(context, builder, arr, args[0], args[1], args[2].type)
         builder.store(args[2], p, align=8).volatile = True
