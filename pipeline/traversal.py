@@ -632,6 +632,8 @@ def _lane_block(ox, oy, oz, sx, sy, sz, qx, qy, qz, n, res, inv_res, lx, ly, lz,
         bx = (nx - gx if stx > 0 else gx + 1) if stx != 0 else LANE_FAR
         by = (ny - gy if sty > 0 else gy + 1) if sty != 0 else LANE_FAR
         bz = (nz - gz if stz > 0 else gz + 1) if stz != 0 else LANE_FAR
+        # end_voxel's index, from the keys taken here and the grid as scalars: end_voxel itself
+        # (lo and dims read from arrays in the loop) made the walk 1.03-1.07x slower
         egx, egy, egz = ex - lx, ey - ly, ez - lz
         inside = (egx >= 0) & (egy >= 0) & (egz >= 0) & (egx < nx) & (egy < ny) & (egz < nz)
         t_out[0, j], t_out[1, j], t_out[2, j] = tx, ty, tz

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
@@ -195,7 +196,12 @@ def test_empty_and_bad_input() -> None:
         raycast.instantaneous_visibility(np.zeros((4, 3)), (0, 0), GRID)
 
 
-@traversal.ngjit  # (the kernels' options: the lane walk relies on IEEE division)
+# IEEE division, as the kernels (the lane walk relies on it); not cached on disk, where a helper
+# would keep an inlined walk that has since changed (traversal's cache stamps cover its own modules)
+_jit = nb.njit(error_model="numpy")
+
+
+@_jit
 def _lanes_against_each_ray(points, rays, origin, res, lo, dims, lane_marks, ray_marks):
     """Bit 2 set by the lane walk of points[rays] and by the walk of each ray alone; their visits."""
     inv_res = 1.0 / res
@@ -209,7 +215,7 @@ def _lanes_against_each_ray(points, rays, origin, res, lo, dims, lane_marks, ray
     return n_lanes, n_each
 
 
-@traversal.ngjit
+@_jit
 def _stamps_against_each_ray(points, origin, res, lo, dims, lane_stamps, ray_stamps):
     """The stamp 7 stored by the lane walk of all points and by the walk of each ray alone."""
     inv_res = 1.0 / res
