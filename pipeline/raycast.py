@@ -279,6 +279,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
     boxes = np.empty((n_obj, 6), np.float64)
     columns = np.zeros(N_AZ, np.uint8)
     end_p = np.empty(points.shape[0], np.int64)
+    plain = np.empty(points.shape[0], np.int64)  # a sweep's rays that cannot meet a pasted voxel
     n_sweeps = p_off.shape[0] - 1
     for s in range(n_sweeps):
         mark = base + s + 1
@@ -302,14 +303,15 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             if not skip[i] and v != NO_VOXEL:
                 p_stamp[v] = mark
                 n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
+        n_plain = 0
         for i in range(p_off[s], p_off[s + 1]):  # rays of P, stopped by pasted points
             if skip[i]:
                 keep_p[i] = False
                 continue
             v = end_p[i]
             if not (any_box and _meets_pasted(points, i, o, az[i - p_off[s]], columns, boxes)):
-                walk(o[0], o[1], o[2], points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims,
-                     plane, None, bit, None, None, None)
+                plain[n_plain] = i  # walked below, four at a time (no ray of this sweep reads the plane)
+                n_plain += 1
                 if v != NO_VOXEL:
                     flags[v] |= _OCC_P
                 keep_p[i] = True
@@ -323,6 +325,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                 else:
                     flags[v] |= _OCC_P
             keep_p[i] = not stopped
+        walk_rays(o[0], o[1], o[2], points, plain, 0, n_plain, res, inv_res, lo, dims, plane, None, bit, None)
         for i in range(q_off[s], q_off[s + 1]):  # rays of Q: stopped by other objects; P's voxels per mode
             k = pasted_object[i] + 1
             m = trace(o[0], o[1], o[2], pasted[i, 0], pasted[i, 1], pasted[i, 2], res, inv_res, lo, dims, buf)
