@@ -250,6 +250,76 @@ def _observed_sweeps(code):
     return (code >> COUNT_BITS) + (code & ((1 << COUNT_BITS) - 1))
 
 
+# Which real points' endpoints the pass needs (all of them where points are removed, naive mode,
+# whose removed rays may go anywhere). Every other ray that puts a voxel in U or walks a pasted
+# ray's steps has its azimuth bin in a "reach" column: W's rays (in a marked column) and the pasted
+# rays (their endpoints in the grid or not). Two rays into one voxel's box, whose centre is at
+# least r - h from the origin (r: a point's distance in it, h: the half diagonal), are within
+# theta = 2 asin(h / (r - h)) of each other, and their azimuths within asin(theta / m) when the
+# point rises at most 40 degrees (so the other at most 40 degrees + theta; m, the cosine of that,
+# bounds both horizontal parts, and the chord between them is at most theta). Beyond _REACH_NEAR
+# half diagonals asin(x) <= 1.002 x gives theta <= 2.004 h / (r - h) <= 0.182, and asin(theta / m)
+# <= 1.05 theta / m. A point farther than that, not steeper, and more than that angle and three
+# bins (the two bins' widths and atan2_approx's error) from every reach column cannot end in a
+# voxel of U or of a pasted ray: it stays out of the endpoint tables, and is kept. On the
+# synthetic mini_train (paper config) this takes the endpoint tables, the keep masks and the
+# clearing from 4.8 to 3.0 ms an item; the bound is about twice the widest spread sampled.
+_HALF_DIAGONAL = 0.8660254037844386
+_REACH_NEAR = 12.0  # in half diagonals
+_REACH_TAN_ELEVATION = math.tan(math.radians(40.0))
+_REACH_COS = 0.63  # <= cos(40 degrees + 0.182)
+
+
+@ngjit
+def _reach_distances(columns, pasted_azimuths, reach):
+    """reach[a] = the circular distance in bins from column a to the nearest reach column (one marked
+    in columns' bit 1, or a pasted ray's), N_AZ where there is none."""
+    reach[:] = N_AZ
+    for a in range(N_AZ):
+        if columns[a] & 1:
+            reach[a] = 0
+    for a in pasted_azimuths:
+        reach[a] = 0
+    for _ in range(2):  # around the circle twice, each way: every distance settles
+        for a in range(N_AZ):
+            reach[a] = min(reach[a], reach[a - 1] + 1)
+        for a in range(N_AZ - 1, -1, -1):
+            reach[a] = min(reach[a], reach[(a + 1) % N_AZ] + 1)
+    return reach
+
+
+@ngjit
+def _may_end_in_reach(dx, dy, dz, distance, h):
+    """Whether the point at (dx, dy, dz) from the origin, its azimuth bin distance bins from the
+    nearest reach column, may end in a voxel that a reach column's ray crosses (see above)."""
+    horizontal2 = dx * dx + dy * dy
+    r2 = horizontal2 + dz * dz
+    if r2 <= (_REACH_NEAR * h) ** 2 or dz * dz > _REACH_TAN_ELEVATION ** 2 * horizontal2:
+        return True
+    return (distance - 3) * BIN * _REACH_COS * (math.sqrt(r2) - h) <= 1.05 * 2.004 * h
+
+
+@ngjit
+def _real_endpoints(points, removed, any_removed, origin, az, reach, res, lo, dims, end_p, ends, holds_p):
+    """The real points' end voxels (NO_VOXEL for those that cannot end in a voxel of U or of a pasted
+    ray, with no points removed) into end_p, their counts into ends, and holds_p where points are
+    removed."""
+    inv_res = 1.0 / res
+    h = _HALF_DIAGONAL * res
+    ox, oy, oz = np.float64(origin[0]), np.float64(origin[1]), np.float64(origin[2])
+    for i in range(points.shape[0]):
+        dx, dy, dz = np.float64(points[i, 0]) - ox, np.float64(points[i, 1]) - oy, np.float64(points[i, 2]) - oz
+        if not any_removed and not _may_end_in_reach(dx, dy, dz, reach[az[i]], h):
+            end_p[i] = NO_VOXEL
+            continue
+        v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
+        end_p[i] = v
+        if v != NO_VOXEL:
+            ends[v] += 1
+            if any_removed and not removed[i]:
+                holds_p[v] = True
+
+
 @ngjit
 def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, mode, codes, hit_step, miss_step,
                 n_sweeps, stamp, keep_p, keep_q, scratch, buf):
@@ -285,22 +355,19 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                 flags[v] = _IN_U
                 touched[n_touched] = v
                 n_touched += 1
-    # holds_p (a kept real point ends here) is written only where points are removed; otherwise
-    # it is ends' low half being nonzero, which the passes read anyway
-    any_removed = removed.any()
-    for i in range(n_p):
-        v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
-        end_p[i] = v
-        if v != NO_VOXEL:
-            ends[v] += 1
-            if any_removed and not removed[i]:
-                holds_p[v] = True
-    # the window: rays in the bins of the pasted voxels, and the removed points' rays
-    az = ray_azimuths(points, origin)
-    bins = np.full(n_p, -1, np.int32)  # computed where a column is marked
+    # the window's bins: those of the pasted voxels (and the removed points' rays)
     columns = scratch.columns
     for j in range(n_touched):
         _fill_bins(_voxel_bins(touched[j], origin, res, lo, dims), bin_mark, columns, 1)
+    az = ray_azimuths(points, origin)
+    # holds_p (a kept real point ends here) is written only where points are removed; otherwise
+    # it is ends' low half being nonzero, which the passes read anyway. Only the points that may
+    # end in a voxel of U or of a pasted ray enter the tables (the others' end_p is NO_VOXEL: they
+    # are kept, as their voxel is not in U)
+    any_removed = removed.any()
+    _real_endpoints(points, removed, any_removed, origin, az, _reach_distances(columns, ray_azimuths(pasted, origin),
+                    scratch.reach), res, lo, dims, end_p, ends, holds_p)
+    bins = np.full(n_p, -1, np.int32)  # computed where a column is marked
     in_w = np.empty(n_p, np.bool_)
     for i in range(n_p):
         in_w[i] = removed[i]
@@ -495,7 +562,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
 
 
 _Scratch = namedtuple("_Scratch", "blocker_q holds_p ends flags touched "
-                                  "bin_mark prefix stats cover cover_rows columns")
+                                  "bin_mark prefix stats cover cover_rows columns reach")
 # what the passes made of a scratch traced, summed over its calls (benchmarks read it)
 STATS = ("rays", "window rays", "window steps", "pasted rays", "pasted steps", "outside rays", "outside steps",
          "changed voxels", "undecided voxels")
@@ -515,7 +582,8 @@ class OnlineScratch:
                                np.zeros(n, np.uint8), np.zeros(n + 1, np.int32),
                                np.zeros(N_EL * N_AZ, np.uint8), np.zeros(n, np.uint16),
                                np.zeros(len(STATS), np.int64), np.zeros((N_EL + 1) * _COVER_W, np.int32),
-                               np.array([N_EL + 1, -1], np.int64), np.zeros(N_AZ, np.uint8))
+                               np.array([N_EL + 1, -1], np.int64), np.zeros(N_AZ, np.uint8),
+                               np.empty(N_AZ, np.int64))
         self.stamp = 0
 
     def next_stamp(self) -> int:

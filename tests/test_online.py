@@ -11,9 +11,18 @@ from hypothesis import strategies as st
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import Grid, load_config
 from wysiwyg.pipeline.objects import points_in_box
-from wysiwyg.pipeline.online import BIN, OnlineScratch, atan2_approx, online_pass
+from wysiwyg.pipeline.online import (
+    _HALF_DIAGONAL,
+    BIN,
+    N_AZ,
+    OnlineScratch,
+    _may_end_in_reach,
+    atan2_approx,
+    online_pass,
+)
 from wysiwyg.pipeline.simulate import lidar
 from wysiwyg.pipeline.sweeps import drop_near_sensor, load_sweep, moved_copies
+from wysiwyg.pipeline.traversal import azimuth_bin
 
 GRID = Grid(x_min=-4.0, x_max=4.0, y_min=-4.0, y_max=4.0, z_min=-2.0, z_max=2.0, voxel=0.5)
 
@@ -219,3 +228,26 @@ def test_ray_bins_use_an_atan2_far_inside_the_bins_margin(y, x) -> None:
     err = abs(atan2_approx(y, x) - math.atan2(y, x))
     err = min(err, abs(err - 2 * math.pi))  # -pi and pi are the same direction
     assert err <= 2e-5 < BIN / 400
+
+
+_unit = st.floats(-1.0, 1.0)
+_in_box = st.one_of(st.tuples(_unit, _unit, _unit), st.tuples(*[st.sampled_from([-1.0, 1.0])] * 3))  # corners too
+
+
+@settings(max_examples=3000, deadline=None)
+@given(st.tuples(_unit, _unit, _unit), st.floats(0.0, 2 * math.pi),
+       st.one_of(st.floats(-1.2, 1.2), st.floats(0.6, 0.7), st.floats(-0.7, -0.6)),
+       st.one_of(st.floats(12.0, 16.0), st.floats(16.0, 400.0)), _in_box, _in_box, st.sampled_from([0.1, 0.25, 0.5]))
+def test_a_point_in_a_voxel_is_near_the_azimuth_of_every_ray_into_it(o, azimuth, elevation, r, u, w, res) -> None:
+    """The online pass leaves out of its endpoint tables the real points that cannot end in a voxel
+    of U: a point p and any ray into the voxel box holding p (through x) have azimuth bins close
+    enough that the bound keeps p whenever a reach column holds the ray's bin. (The voxel's centre
+    r half diagonals from the origin: the bound is tightest just beyond its near limit, 12.)"""
+    h = _HALF_DIAGONAL * res
+    c = np.array(o) + r * h * np.array([math.cos(elevation) * math.cos(azimuth),
+                                        math.cos(elevation) * math.sin(azimuth), math.sin(elevation)])
+    p = c + np.array(u) * res / 2 - np.array(o)
+    x = c + np.array(w) * res / 2 - np.array(o)
+    a_p, a_x = azimuth_bin(p[0], p[1]), azimuth_bin(x[0], x[1])
+    distance = min(abs(a_p - a_x), N_AZ - abs(a_p - a_x))
+    assert _may_end_in_reach(p[0], p[1], p[2], distance, h)
