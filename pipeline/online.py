@@ -263,7 +263,7 @@ def _observed_sweeps(code):
 # bins (the two bins' widths and atan2_approx's error) from every reach column cannot end in a
 # voxel of U or of a pasted ray: it stays out of the endpoint tables, and is kept. On the
 # synthetic mini_train (paper config) this takes the endpoint tables, the keep masks and the
-# clearing from 4.8 to 3.0 ms an item; the bound is about twice the widest spread sampled.
+# clearing from 4.8 to 3.2 ms an item; the bound is about twice the widest spread sampled.
 _HALF_DIAGONAL = 0.8660254037844386
 _REACH_NEAR = 12.0  # in half diagonals
 _REACH_TAN_ELEVATION = math.tan(math.radians(40.0))
