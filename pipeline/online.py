@@ -432,7 +432,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             cx = (first % nx + lo[0] + 0.5) * res - np.float64(origin[0])
             cy = ((first // nx) % ny + lo[1] + 0.5) * res - np.float64(origin[1])
             cz = (first // (nx * ny) + lo[2] + 0.5) * res - np.float64(origin[2])
-            h = 0.8660254037844386 * res
+            h = _HALF_DIAGONAL * res
             dx, dy, dz = _ray_direction(points, i, origin)
             _cover_bins(_ray_disc_bins(dx, dy, dz, math.sqrt(cx * cx + cy * cy + cz * cz) - 2 * h, h), cover,
                         cover_rows)
