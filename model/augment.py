@@ -17,7 +17,7 @@ from wysiwyg.pipeline.config import Augment, AugmentConfig, Grid
 from wysiwyg.pipeline.objects import ObjectDatabase, points_in_box
 from wysiwyg.pipeline.online import OnlineScratch, online_codes
 from wysiwyg.pipeline.store import decode_counts, encode_counts
-from wysiwyg.pipeline.sweeps import DT, NETWORK_COLUMNS, SAMPLE_COLUMNS, SampleSweeps
+from wysiwyg.pipeline.sweeps import DT, SAMPLE_COLUMNS, SampleSweeps
 from wysiwyg.pipeline.traversal import ngjit
 
 # Both paths are exact. The online pass re-traces the rays in the pasted objects' angular
@@ -59,17 +59,18 @@ def online_pays(boxes: np.ndarray, grid: Grid) -> bool:
 class Scene:
     """One training sample in the keyframe lidar frame."""
 
-    sample: SampleSweeps  # the scene's own points of every sweep, keyframe first
+    sample: SampleSweeps  # the scene's own points of every sweep as read, keyframe first
     boxes: np.ndarray  # (K, 9): x, y, z, w, l, h, yaw, vx, vy (velocity NaN -> 0)
     labels: np.ndarray  # (K,) class index
     weights: np.ndarray  # (K,) loss weight of each box (pasted ones: AugmentConfig.pasted_weight)
     pasted: np.ndarray = field(default_factory=lambda: np.zeros((0, len(SAMPLE_COLUMNS)), np.float32))
     # (M, 5) SAMPLE_COLUMNS: the pasted points that survive Alg. 1, in sweep order
+    keep_points: list[np.ndarray] | None = None  # per sweep, which of sample's points survive Alg. 1
+    # (None: all); masks, not copies, as the network's points are one copy of them anyway
 
     def network_points(self) -> np.ndarray:
         """(N, 4) x, y, z, dt in the order pillars are filled: keyframe, older sweeps, pasted last."""
-        return np.concatenate([self.sample.network_points(),
-                               self.pasted[:, NETWORK_COLUMNS].astype(np.float32)])
+        return self.sample.network_points(self.keep_points, self.pasted)
 
 
 @dataclass(frozen=True)
@@ -185,6 +186,8 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
     of the two (benchmarks)."""
     if mode == Augment.NONE.value:
         raise ValueError("paste needs a pasting mode: naive, culling or drilling")
+    if scene.keep_points is not None:
+        raise ValueError("paste takes a scene as read: this one's points were already filtered by Alg. 1")
     removed, pasted, objects = split_pasted(scene, db, chosen, mode)
     online = cached is not None and (path == "online" or (path == "auto"
                                                           and online_pays(db.box(chosen).reshape(-1, 7), grid)))
@@ -198,15 +201,13 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
                                        mode, scratch.full)
         codes, keep_p, keep_q = encode_counts(out.counts), out.keep_points, out.keep_pasted
     keyframe = decode_counts(codes).labels() if len(scene.sample) == 1 else None  # one sweep: the keyframe's volume
-    # np.compress: a sixth of boolean indexing's time on (N, 5) rows
-    kept = SampleSweeps([np.compress(kp, pts, axis=0) for pts, kp in zip(scene.sample.points, keep_p, strict=True)],
-                        scene.sample.origins, scene.sample.dts, scene.sample.dropped)
     kept_pasted = np.concatenate([scene.pasted] + [np.compress(kq, q, axis=0) for q, kq in zip(pasted, keep_q,
                                                                                               strict=True)])
     new_boxes = np.concatenate([scene.boxes, np.nan_to_num(np.concatenate([db.box(chosen), db.velocity(chosen)], 1))])
     new_labels = np.concatenate([scene.labels, db.label[chosen]])
     new_weights = np.concatenate([scene.weights, np.full(len(chosen), weight)])
-    return Pasted(Scene(kept, new_boxes, new_labels, new_weights, kept_pasted), codes, keyframe, keep_p, keep_q)
+    return Pasted(Scene(scene.sample, new_boxes, new_labels, new_weights, kept_pasted, keep_p), codes, keyframe,
+                  keep_p, keep_q)
 
 
 @ngjit

@@ -107,9 +107,41 @@ class SampleSweeps:
         """(N, 5) all sweeps' points, SAMPLE_COLUMNS."""
         return np.concatenate(self.points) if self.points else np.zeros((0, len(SAMPLE_COLUMNS)), np.float32)
 
-    def network_points(self) -> np.ndarray:
-        """(N, 4) float32 x, y, z, dt: what the detector reads, keyframe first."""
-        return self.merged()[:, NETWORK_COLUMNS].astype(np.float32)
+    def network_points(self, keep: list[np.ndarray] | None = None, extra: np.ndarray | None = None) -> np.ndarray:
+        """(N, 4) float32 x, y, z, dt: what the detector reads, keyframe first; of sweep s only the
+        points keep[s] marks (all when keep is None), then the rows of extra ((M, 5), SAMPLE_COLUMNS).
+        One pass into one array (a loader item's merge, column pick and cast were three copies)."""
+        if keep is not None and len(keep) != len(self.points):
+            raise ValueError(f"{len(keep)} keep masks for {len(self.points)} sweeps")
+        parts = [(p, None if keep is None else keep[s]) for s, p in enumerate(self.points)]
+        if extra is not None:
+            parts.append((extra, None))
+        parts = [(np.ascontiguousarray(p, np.float32), None if k is None else np.ascontiguousarray(k, np.bool_))
+                 for p, k in parts]
+        for p, k in parts:
+            if p.ndim != 2 or p.shape[1] != len(SAMPLE_COLUMNS) or (k is not None and k.shape != (len(p),)):
+                raise ValueError(f"points {p.shape} and keep mask {None if k is None else k.shape}: need "
+                                 f"(N, {len(SAMPLE_COLUMNS)}) and (N,)")
+        out = np.empty((sum(len(p) if k is None else int(np.count_nonzero(k)) for p, k in parts),
+                        len(NETWORK_COLUMNS)), np.float32)
+        row = 0
+        for p, k in parts:
+            row = _network_rows(p, np.ones(len(p), np.bool_) if k is None else k, out, row)
+        return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _network_rows(points, keep, out, row):
+    """Writes x, y, z, dt of the points (N, 5) that keep marks into out from row on; returns the
+    next row."""
+    for i in range(points.shape[0]):
+        if keep[i]:
+            out[row, 0] = points[i, X]
+            out[row, 1] = points[i, Y]
+            out[row, 2] = points[i, Z]
+            out[row, 3] = points[i, DT]
+            row += 1
+    return row
 
 
 def load_sample_sweeps(files: list[str], transforms: np.ndarray, dts: np.ndarray, near_radius: float

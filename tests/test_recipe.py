@@ -143,6 +143,8 @@ def test_pasted_points_come_last(tiny_train_store: Path) -> None:
         np.testing.assert_array_equal(points[:n_own], own[:, NETWORK_COLUMNS].astype(np.float32))
         assert (np.diff(points[:n_own, 3]) >= 0).all()  # keyframe (dt 0) first, older sweeps after
         assert len(points) - n_own == sum(int(kq.sum()) for kq in out.keep_pasted)
+        with pytest.raises(ValueError, match="already filtered"):  # its sample is the scene as read
+            paste(out.scene, ds.db, chosen, RECIPE.grid, "drilling")
         return
     pytest.fail("nothing was pasted in six samples")
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from wysiwyg.pipeline.sweeps import DT, drop_near_sensor, load_sample_sweeps, transform
+from wysiwyg.pipeline.sweeps import DT, NETWORK_COLUMNS, SampleSweeps, drop_near_sensor, load_sample_sweeps, transform
 
 
 def reference(raw: np.ndarray, matrix: np.ndarray, dt: float, radius: float) -> tuple[np.ndarray, int]:
@@ -50,3 +51,27 @@ def test_the_sweep_kernel_equals_the_numpy_steps(tmp_path_factory, seed: int, ya
     np.testing.assert_array_equal(got.points[0], want)
     assert got.dropped == dropped and got.points[0].dtype == np.float32
     np.testing.assert_array_equal(got.origins[0], matrix[:3, 3])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.booleans(), st.booleans())
+def test_network_points_are_the_kept_rows_merged_in_the_network_columns(seed: int, masked: bool, extra: bool) -> None:
+    rng = np.random.default_rng(seed)
+    n_sweeps = int(rng.integers(1, 5))
+    points = [rng.normal(0, 10, (int(rng.integers(0, 50)), 5)).astype(np.float32) for _ in range(n_sweeps)]
+    keep = [rng.random(len(p)) < rng.random() for p in points] if masked else None
+    more = rng.normal(0, 10, (int(rng.integers(0, 20)), 5)).astype(np.float32) if extra else None
+    sample = SampleSweeps(points, np.zeros((len(points), 3)), np.arange(len(points), dtype=np.float64))
+    rows = [p if keep is None else p[k] for p, k in zip(points, keep or points, strict=True)]
+    want = np.concatenate(rows + ([more] if extra else []))[:, NETWORK_COLUMNS].astype(np.float32)
+    got = sample.network_points(keep, more)
+    assert got.dtype == np.float32 and got.flags.c_contiguous
+    np.testing.assert_array_equal(got, want)
+
+
+def test_network_points_refuse_a_keep_mask_of_another_length() -> None:
+    sample = SampleSweeps([np.zeros((3, 5), np.float32)], np.zeros((1, 3)), np.zeros(1))
+    with pytest.raises(ValueError, match="keep mask"):
+        sample.network_points([np.ones(2, bool)])
+    with pytest.raises(ValueError, match="2 keep masks for 1 sweeps"):
+        sample.network_points([np.ones(3, bool)] * 2)
