@@ -300,13 +300,15 @@ def _may_end_in_reach(dx, dy, dz, distance, h):
 
 
 @ngjit
-def _real_endpoints(points, removed, any_removed, origin, az, reach, res, lo, dims, end_p, ends, holds_p):
+def _real_endpoints(points, removed, any_removed, origin, az, reach, res, lo, dims, end_p, ends, holds_p, ended):
     """The real points' end voxels (NO_VOXEL for those that cannot end in a voxel of U or of a pasted
     ray, with no points removed) into end_p, their counts into ends, and holds_p where points are
-    removed."""
+    removed; the points with an end voxel are listed in ended, and their count returned (the keep
+    masks and the clearing visit only them)."""
     inv_res = 1.0 / res
     h = _HALF_DIAGONAL * res
     ox, oy, oz = np.float64(origin[0]), np.float64(origin[1]), np.float64(origin[2])
+    n_ended = 0
     for i in range(points.shape[0]):
         dx, dy, dz = np.float64(points[i, 0]) - ox, np.float64(points[i, 1]) - oy, np.float64(points[i, 2]) - oz
         if not any_removed and not _may_end_in_reach(dx, dy, dz, reach[az[i]], h):
@@ -316,8 +318,11 @@ def _real_endpoints(points, removed, any_removed, origin, az, reach, res, lo, di
         end_p[i] = v
         if v != NO_VOXEL:
             ends[v] += 1
+            ended[n_ended] = i
+            n_ended += 1
             if any_removed and not removed[i]:
                 holds_p[v] = True
+    return n_ended
 
 
 @ngjit
@@ -365,25 +370,31 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     # end in a voxel of U or of a pasted ray enter the tables (the others' end_p is NO_VOXEL: they
     # are kept, as their voxel is not in U)
     any_removed = removed.any()
-    _real_endpoints(points, removed, any_removed, origin, az, _reach_distances(columns, ray_azimuths(pasted, origin),
-                    scratch.reach), res, lo, dims, end_p, ends, holds_p)
+    ended = np.empty(n_p, np.int64)
+    n_ended = _real_endpoints(points, removed, any_removed, origin, az,
+                              _reach_distances(columns, ray_azimuths(pasted, origin), scratch.reach), res, lo, dims,
+                              end_p, ends, holds_p, ended)
     bins = np.full(n_p, -1, np.int32)  # computed where a column is marked
     in_w = np.empty(n_p, np.bool_)
+    w_rays = np.empty(n_p, np.int64)
+    n_w = 0
     for i in range(n_p):
         in_w[i] = removed[i]
         if columns[az[i]] & 1:
             bins[i] = _ray_bin(points, i, origin, az[i])
             in_w[i] |= bin_mark[bins[i]] == 1
-    stopped = np.zeros(n_p, np.bool_)
+        w_rays[n_w] = i
+        n_w += in_w[i]
+    # the keep masks: a point is kept unless removed, or stopped with no end voxel, or its end voxel is
+    # in U and occupied after pasting (set below for the points listed in ended, then W's rays)
+    keep_p[:] = True
     plain = np.empty(n_p, np.int64)  # rays walked by walk_rays
     n_plain = 0
     # 2. W's rays: original marks, and Alg. 1 marks (stopped at pasted voxels)
     n_objects = pasted_object.max() + 1 if n_q else 0
     boxes = np.empty((n_objects, 6), np.float64)
     object_boxes(pasted, pasted_object, 0, n_q, res, inv_res, BOX_MARGIN, boxes)
-    for i in range(n_p):
-        if not in_w[i]:
-            continue
+    for i in w_rays[:n_w]:
         if not removed[i] and not segment_meets_boxes(origin, points, i, boxes):
             # it crosses no pasted voxel and ends in none: it marks its voxels free before and after
             # pasting, and its endpoint stays (its voxel changes only where a pasted ray reaches it)
@@ -436,7 +447,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             dx, dy, dz = _ray_direction(points, i, origin)
             _cover_bins(_ray_disc_bins(dx, dy, dz, math.sqrt(cx * cx + cy * cy + cz * cz) - 2 * h, h), cover,
                         cover_rows)
-        stopped[i] = not alive and not removed[i]
+        if removed[i] or (not alive and v == NO_VOXEL):
+            keep_p[i] = False
         if not alive and v != NO_VOXEL:
             ends[v] += _LOST_END  # (v is in U) rays outside W keep their endpoint: a pasted voxel is
             # never inside another bin's rays
@@ -531,14 +543,10 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     for j in range(n_later):
         v = np.uint64(later[j])
         codes[v] += _count_change(flags[v], ends[v], hit_step, miss_step)
-    for i in range(n_p):
+    for i in ended[:n_ended]:
         v = end_p[i]
-        if removed[i]:
-            keep_p[i] = False
-        elif v != NO_VOXEL:
-            keep_p[i] = _occupied_after(flags[v], ends[v]) if flags[v] & _IN_U else True
-        else:
-            keep_p[i] = not stopped[i]
+        if flags[v] & _IN_U and not removed[i]:
+            keep_p[i] = _occupied_after(flags[v], ends[v])
     for i in range(n_q):
         v = end_q[i]
         if v != NO_VOXEL:
@@ -547,12 +555,11 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     # were written (the endpoints' voxels only)
     for j in range(n_u):
         flags[np.uint64(touched[j])] = 0
-    for i in range(n_p):
+    for i in ended[:n_ended]:
         v = end_p[i]
-        if v != NO_VOXEL:
-            ends[v] = 0
-            if any_removed:
-                holds_p[v] = False
+        ends[v] = 0
+        if any_removed:
+            holds_p[v] = False
     for i in range(n_q):
         v = end_q[i]
         if v != NO_VOXEL:

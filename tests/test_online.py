@@ -22,7 +22,7 @@ from wysiwyg.pipeline.online import (
 )
 from wysiwyg.pipeline.simulate import lidar
 from wysiwyg.pipeline.sweeps import drop_near_sensor, load_sweep, moved_copies
-from wysiwyg.pipeline.traversal import azimuth_bin
+from wysiwyg.pipeline.traversal import azimuth_bin, ray_azimuths
 
 GRID = Grid(x_min=-4.0, x_max=4.0, y_min=-4.0, y_max=4.0, z_min=-2.0, z_max=2.0, voxel=0.5)
 
@@ -228,6 +228,31 @@ def test_ray_bins_use_an_atan2_far_inside_the_bins_margin(y, x) -> None:
     err = abs(atan2_approx(y, x) - math.atan2(y, x))
     err = min(err, abs(err - 2 * math.pi))  # -pi and pi are the same direction
     assert err <= 2e-5 < BIN / 400
+
+
+_coordinate = st.one_of(st.floats(-100.0, 100.0, width=32), st.sampled_from([0.0, -0.0, 1e-6, -1e-6, 50.0, -50.0]))
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.lists(st.tuples(_coordinate, _coordinate), min_size=1, max_size=40), _coordinate, _coordinate)
+def test_the_rays_azimuth_bins_are_those_of_directions_within_the_atan2_bound(xy, ox, oy) -> None:
+    """ray_azimuths works in float32 (eight lanes): each bin is that of a direction within 2e-5 rad
+    of the ray's exact one (the float32 inputs' difference, exact in float64)."""
+    points = np.zeros((len(xy), 5), np.float32)
+    points[:, :2] = xy
+    origin = np.array([ox, oy, 0.0], np.float32)
+    got = ray_azimuths(points, origin)
+
+    def bin_of(theta: float) -> int:
+        theta = (theta + math.pi) % (2 * math.pi) - math.pi
+        return min(int((theta + math.pi) / BIN), N_AZ - 1)
+
+    for (x, y), b in zip(points[:, :2], got, strict=True):
+        dx, dy = float(x) - float(origin[0]), float(y) - float(origin[1])
+        if dx == 0.0 and dy == 0.0:
+            continue  # no azimuth (the voxels above and below the origin mark every bin)
+        theta = math.atan2(dy, dx)
+        assert b in {bin_of(theta - 2e-5), bin_of(theta), bin_of(theta + 2e-5)}, (dx, dy, b)
 
 
 _unit = st.floats(-1.0, 1.0)
