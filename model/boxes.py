@@ -7,6 +7,7 @@ about z (0 along +x); boxes with velocity append ``(vx, vy)`` in m/s.
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 import torch
 from torch import Tensor
@@ -86,28 +87,52 @@ def nms(boxes: Tensor, scores: Tensor, iou_threshold: float, max_out: int | None
 def bev_corners(boxes: np.ndarray) -> np.ndarray:
     """(N, >=7) boxes -> (N, 4, 2) corners of their rotated BEV rectangles, counter-clockwise."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, np.shape(boxes)[-1])
-    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-    half_l, half_w = boxes[:, 4] / 2, boxes[:, 3] / 2
-    along = np.stack([c, s], 1)  # the heading: l lies along it
-    across = np.stack([-s, c], 1)
-    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64)  # (along, across) per corner
-    return (boxes[:, None, :2] + signs[None, :, 0:1] * (half_l[:, None, None] * along[:, None])
-            + signs[None, :, 1:2] * (half_w[:, None, None] * across[:, None]))
+    out = np.empty((len(boxes), 4, 2), np.float64)
+    _corners(np.ascontiguousarray(boxes[:, :BOX_DIMS]), out)  # (a loop: numpy's dozen small ops cost 60 us)
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _corners(boxes, out):
+    for i in range(boxes.shape[0]):
+        c, s = np.cos(boxes[i, 6]), np.sin(boxes[i, 6])  # the heading: l lies along (c, s), w across (-s, c)
+        half_l, half_w = boxes[i, 4] / 2, boxes[i, 3] / 2
+        for k, (sign_along, sign_across) in enumerate(((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))):
+            out[i, k, 0] = boxes[i, 0] + sign_along * (half_l * c) + sign_across * (half_w * -s)
+            out[i, k, 1] = boxes[i, 1] + sign_along * (half_l * s) + sign_across * (half_w * c)
 
 
 def bev_overlaps(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N, M) bool: whether the rotated BEV rectangles of boxes a (N, >=7) and b (M, >=7) overlap
-    (separating axis test; touching counts as overlapping), as SECOND's collision test."""
+    (separating axis test; touching counts as overlapping), as SECOND's collision test. A loop
+    over the pairs (the object sampler's dozen candidates against a scene's boxes: 1.7 ms in numpy's
+    broadcast products, tens of microseconds here)."""
     ca, cb = bev_corners(a), bev_corners(b)
-    if not len(ca) or not len(cb):
-        return np.zeros((len(ca), len(cb)), bool)
-    # the candidate separating axes: each rectangle's two edge directions, (N or M, 2, 2)
-    axes_a = np.stack([ca[:, 1] - ca[:, 0], ca[:, 3] - ca[:, 0]], 1)
-    axes_b = np.stack([cb[:, 1] - cb[:, 0], cb[:, 3] - cb[:, 0]], 1)
-    n, m = len(ca), len(cb)
-    axes = np.concatenate([np.broadcast_to(axes_a[:, None], (n, m, 2, 2)),
-                           np.broadcast_to(axes_b[None], (n, m, 2, 2))], 2)  # (N, M, 4, 2)
-    pa = np.einsum("nmkd,ncd->nmkc", axes, ca)  # (N, M, 4 axes, 4 corners)
-    pb = np.einsum("nmkd,mcd->nmkc", axes, cb)
-    separated = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
-    return ~separated.any(-1)
+    out = np.zeros((len(ca), len(cb)), np.bool_)
+    _overlaps(ca, cb, out)
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _separated_on(axis_x, axis_y, p, q):
+    """Whether the projections of the corners p and q (4, 2) on the axis leave a gap."""
+    p_lo, p_hi, q_lo, q_hi = np.inf, -np.inf, np.inf, -np.inf
+    for c in range(4):
+        u = axis_x * p[c, 0] + axis_y * p[c, 1]
+        w = axis_x * q[c, 0] + axis_y * q[c, 1]
+        p_lo, p_hi, q_lo, q_hi = min(p_lo, u), max(p_hi, u), min(q_lo, w), max(q_hi, w)
+    return p_hi < q_lo or q_hi < p_lo
+
+
+@nb.njit(cache=True, nogil=True)
+def _overlaps(ca, cb, out):
+    """out[i, j]: no edge direction of either rectangle (corners (4, 2), counter-clockwise)
+    separates ca[i] and cb[j]."""
+    for i in range(ca.shape[0]):
+        for j in range(cb.shape[0]):
+            hit = True
+            for r in (ca[i], cb[j]):
+                for k in (1, 3):
+                    if hit and _separated_on(r[k, 0] - r[0, 0], r[k, 1] - r[0, 1], ca[i], cb[j]):
+                        hit = False
+            out[i, j] = hit

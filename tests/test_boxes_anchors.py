@@ -10,7 +10,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from wysiwyg.model.anchors import ANCHORS, IGNORE, NEGATIVE, anchor_grid, anchors_per_cell, assign, direction_bin
-from wysiwyg.model.boxes import BoxCoder, nearest_bev, nearest_bev_iou, nms
+from wysiwyg.model.boxes import BoxCoder, bev_corners, bev_overlaps, nearest_bev, nearest_bev_iou, nms
 
 
 def test_coder_round_trip_and_hand_values() -> None:
@@ -133,3 +133,50 @@ def test_assignment_equals_the_dense_reference(seed: int, n: int, spread: float,
     want = assign_reference(a, owner, classes, boxes, cls, weight)
     for field in ("labels", "codes", "direction", "weight"):
         assert torch.equal(getattr(got, field), getattr(want, field)), field
+
+
+def reference_corners(boxes: np.ndarray) -> np.ndarray:
+    """The corners by numpy's broadcasting: centre + (+-l/2) along the heading + (+-w/2) across."""
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    along, across = np.stack([c, s], 1), np.stack([-s, c], 1)
+    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64)
+    return (boxes[:, None, :2] + signs[None, :, 0:1] * (boxes[:, 4, None, None] / 2 * along[:, None])
+            + signs[None, :, 1:2] * (boxes[:, 3, None, None] / 2 * across[:, None]))
+
+
+def reference_overlaps(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Every pair, every candidate axis (both rectangles' edge directions), by brute force."""
+    ca, cb = reference_corners(a), reference_corners(b)
+    out = np.zeros((len(a), len(b)), bool)
+    for i in range(len(a)):
+        for j in range(len(b)):
+            axes = [r[k] - r[0] for r in (ca[i], cb[j]) for k in (1, 3)]
+            out[i, j] = not any((ca[i] @ ax).max() < (cb[j] @ ax).min() or (cb[j] @ ax).max() < (ca[i] @ ax).min()
+                                for ax in axes)
+    return out
+
+
+_box = st.tuples(st.integers(-6, 6), st.integers(-6, 6), st.integers(1, 4), st.integers(1, 6),
+                 st.one_of(st.sampled_from([0.0, math.pi / 2, math.pi / 4, -math.pi]), st.floats(-4.0, 4.0)))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_box, min_size=0, max_size=6), st.lists(_box, min_size=0, max_size=6))
+def test_bev_overlaps_equal_the_brute_force_separating_axis_test(a, b) -> None:
+    """Integer centres and sizes with right-angle headings touch exactly (touching overlaps)."""
+    def boxes(rows):
+        return np.array([[x, y, 0.0, w, length, 1.0, yaw] for x, y, w, length, yaw in rows], np.float64).reshape(-1, 7)
+    a, b = boxes(a), boxes(b)
+    np.testing.assert_allclose(bev_corners(a), reference_corners(a), rtol=0, atol=1e-12)
+    got = bev_overlaps(a, b)
+    assert got.shape == (len(a), len(b))
+    np.testing.assert_array_equal(got, reference_overlaps(a, b))
+
+
+def test_touching_rectangles_overlap_and_apart_ones_do_not() -> None:
+    unit = np.array([[0.0, 0.0, 0.0, 2.0, 2.0, 1.0, 0.0]])
+    moved = unit.copy()
+    moved[0, 0] = 2.0  # sharing the edge x = 1
+    assert bev_overlaps(unit, moved)[0, 0]
+    moved[0, 0] = 2.001
+    assert not bev_overlaps(unit, moved)[0, 0]
