@@ -188,11 +188,9 @@ def _resolve_cover(cover, rows, bin_mark, columns, mark):
     the cover."""
     if rows[0] > rows[1]:
         return
-    for a in range(_COVER_W):  # prefix sums down the rows, then along each row
-        run = 0
-        for e in range(rows[0], rows[1] + 1):
-            run += cover[e * _COVER_W + a]
-            cover[e * _COVER_W + a] = run
+    for e in range(rows[0] + 1, rows[1] + 1):  # prefix sums down the rows (row by row: contiguous, in lanes),
+        for a in range(_COVER_W):  # then along each row
+            cover[e * _COVER_W + a] += cover[(e - 1) * _COVER_W + a]
     for e in range(rows[0], rows[1] + 1):
         run = 0
         for a in range(_COVER_W):
