@@ -29,6 +29,7 @@ import math
 from collections import namedtuple
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 from wysiwyg.pipeline.config import Grid
 from wysiwyg.pipeline.raycast import TemporalCounts
@@ -36,6 +37,7 @@ from wysiwyg.pipeline.store import COUNT_BITS, HIT_STEP, MISS_STEP, decode_count
 from wysiwyg.pipeline.traversal import (
     BIN,
     BOX_MARGIN,
+    JIT,
     N_AZ,
     N_EL,
     NO_VOXEL,
@@ -43,6 +45,7 @@ from wysiwyg.pipeline.traversal import (
     as_origin,
     as_points,
     atan2_approx,
+    azimuth_bin_32,
     azimuth_range,
     end_voxel,
     grid_args,
@@ -287,29 +290,67 @@ def _reach_distances(columns, pasted_azimuths, reach):
 
 
 @ngjit
-def _may_end_in_reach(dx, dy, dz, distance, h):
-    """Whether the point at (dx, dy, dz) from the origin, its azimuth bin distance bins from the
-    nearest reach column, may end in a voxel that a reach column's ray crosses (see above)."""
+def _reach_limits(h):
+    """The bound's constants in float32 for the half diagonal h: near r2, tan^2 of the elevation, the
+    right-hand side and h; each moved 1e-5 of itself the safe way, far more than float32's rounding."""
+    return (np.float32((_REACH_NEAR * h) ** 2 * (1 + 1e-5)), np.float32(_REACH_TAN_ELEVATION ** 2 * (1 - 1e-5)),
+            np.float32(1.05 * 2.004 * h * (1 + 1e-5)), np.float32(h))
+
+
+@nb.njit(**JIT, inline="always")
+def _reach_test(dx, dy, dz, scale, limits):
+    """The bound in float32 (a scan of these runs in lanes), scale = (distance - 3) BIN _REACH_COS."""
+    near2, tan2, bound, h = limits
     horizontal2 = dx * dx + dy * dy
     r2 = horizontal2 + dz * dz
-    if r2 <= (_REACH_NEAR * h) ** 2 or dz * dz > _REACH_TAN_ELEVATION ** 2 * horizontal2:
-        return True
-    return (distance - 3) * BIN * _REACH_COS * (math.sqrt(r2) - h) <= 1.05 * 2.004 * h
+    return (r2 <= near2) | (dz * dz > tan2 * horizontal2) | (scale * (np.sqrt(r2) - h) <= bound)
 
 
 @ngjit
-def _real_endpoints(points, removed, any_removed, origin, az, reach, res, lo, dims, end_p, ends, holds_p, ended):
+def _may_end_in_reach(dx, dy, dz, distance, h):
+    """Whether the point at (dx, dy, dz) from the origin, its azimuth bin distance bins from the
+    nearest reach column, may end in a voxel that a reach column's ray crosses (see above), as the
+    scan over the points (:func:`_scan_points`) decides it."""
+    return _reach_test(np.float32(dx), np.float32(dy), np.float32(dz), np.float32((distance - 3) * BIN * _REACH_COS),
+                       _reach_limits(h))
+
+
+@ngjit
+def _scan_points(points, origin, reach, h, az, need):
+    """Every ray's azimuth bin into az (as :func:`ray_azimuths`), and into need whether its point may
+    end in a voxel of U or of a pasted ray (:func:`_may_end_in_reach`, reach: the distances to the
+    reach columns): in float32, over contiguous copies of the directions, so that each loop runs in
+    eight lanes (with the filter's table look-up in a loop of its own: 2.3 -> 0.9 ms a sample)."""
+    n = points.shape[0]
+    ox, oy, oz = np.float32(origin[0]), np.float32(origin[1]), np.float32(origin[2])
+    dx, dy, dz = np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.float32)
+    for i in range(n):
+        dx[i] = np.float32(points[i, 0]) - ox
+        dy[i] = np.float32(points[i, 1]) - oy
+        dz[i] = np.float32(points[i, 2]) - oz
+    for i in range(n):
+        az[i] = azimuth_bin_32(dx[i], dy[i])
+    scale = np.empty(N_AZ, np.float32)
+    for a in range(N_AZ):
+        scale[a] = np.float32((reach[a] - 3) * BIN * _REACH_COS)
+    column_scale = np.empty(n, np.float32)
+    for i in range(n):
+        column_scale[i] = scale[az[i]]
+    limits = _reach_limits(h)
+    for i in range(n):
+        need[i] = _reach_test(dx[i], dy[i], dz[i], column_scale[i], limits)
+
+
+@ngjit
+def _real_endpoints(points, removed, any_removed, need, res, lo, dims, end_p, ends, holds_p, ended):
     """The real points' end voxels (NO_VOXEL for those that cannot end in a voxel of U or of a pasted
-    ray, with no points removed) into end_p, their counts into ends, and holds_p where points are
-    removed; the points with an end voxel are listed in ended, and their count returned (the keep
-    masks and the clearing visit only them)."""
+    ray, need false, with no points removed) into end_p, their counts into ends, and holds_p where
+    points are removed; the points with an end voxel are listed in ended, and their count returned
+    (the keep masks and the clearing visit only them)."""
     inv_res = 1.0 / res
-    h = _HALF_DIAGONAL * res
-    ox, oy, oz = np.float64(origin[0]), np.float64(origin[1]), np.float64(origin[2])
     n_ended = 0
     for i in range(points.shape[0]):
-        dx, dy, dz = np.float64(points[i, 0]) - ox, np.float64(points[i, 1]) - oy, np.float64(points[i, 2]) - oz
-        if not any_removed and not _may_end_in_reach(dx, dy, dz, reach[az[i]], h):
+        if not any_removed and not need[i]:
             end_p[i] = NO_VOXEL
             continue
         v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
@@ -362,16 +403,17 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     columns = scratch.columns
     for j in range(n_touched):
         _fill_bins(_voxel_bins(touched[j], origin, res, lo, dims), bin_mark, columns, 1)
-    az = ray_azimuths(points, origin)
     # holds_p (a kept real point ends here) is written only where points are removed; otherwise
     # it is ends' low half being nonzero, which the passes read anyway. Only the points that may
     # end in a voxel of U or of a pasted ray enter the tables (the others' end_p is NO_VOXEL: they
     # are kept, as their voxel is not in U)
     any_removed = removed.any()
+    az = np.empty(n_p, np.int32)
+    need = np.empty(n_p, np.bool_)
+    _scan_points(points, origin, _reach_distances(columns, ray_azimuths(pasted, origin), scratch.reach),
+                 _HALF_DIAGONAL * res, az, need)
     ended = np.empty(n_p, np.int64)
-    n_ended = _real_endpoints(points, removed, any_removed, origin, az,
-                              _reach_distances(columns, ray_azimuths(pasted, origin), scratch.reach), res, lo, dims,
-                              end_p, ends, holds_p, ended)
+    n_ended = _real_endpoints(points, removed, any_removed, need, res, lo, dims, end_p, ends, holds_p, ended)
     bins = np.full(n_p, -1, np.int32)  # computed where a column is marked
     in_w = np.empty(n_p, np.bool_)
     w_rays = np.empty(n_p, np.int64)

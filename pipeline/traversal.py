@@ -203,15 +203,30 @@ _C1_32, _C3_32, _C5_32, _C7_32, _C9_32 = (np.float32(c) for c in (0.9998660, -0.
                                                                     0.0208351))
 
 
+@nb.njit(**JIT, inline="always")
+def azimuth_bin_32(x, y):
+    """:func:`azimuth_bin` of the float32 direction (x, y), in float32: a loop of these runs in
+    eight lanes, its conversion to bins included, which float64 has no vector instruction for. The
+    rounding adds under 1e-6 rad to the polynomial's 1e-5, so a bin is still that of a direction
+    within 2e-5 rad of the ray's, as the bins' margins assume."""
+    zero = np.float32(0.0)
+    ax, ay = abs(x), abs(y)
+    big, small = max(ax, ay), min(ax, ay)
+    a = small / (big if big > zero else np.float32(1.0))
+    s = a * a
+    r = a * (_C1_32 + s * (_C3_32 + s * (_C5_32 + s * (_C7_32 + s * _C9_32))))
+    r = _HALF_PI_32 - r if ay > ax else r
+    r = _PI_32 - r if x < zero else r
+    r = -r if y < zero else r
+    return min(np.int32((r + _PI_32) * _PER_BIN_32), np.int32(N_AZ - 1))
+
+
 @nb.njit(**JIT)
 def ray_azimuths(points, origin):
-    """The azimuth bin of every ray from the origin to the points (N,), as :func:`azimuth_bin`
-    but in float32, in one scan that vectorises: the passes test a ray's bin before anything dearer
-    (the online pass computes the elevation only for the rays in a marked column of bins, most rays
-    being in none; cheaper than sorting them into the 259,200 bins). In float32 the loop runs in
-    eight lanes, its conversion to bins included, which float64 has no vector instruction for (1.3
-    -> 0.5 ms a sample); the rounding adds under 1e-6 rad to the polynomial's 1e-5, so a bin is
-    still that of a direction within 2e-5 rad of the ray's, as the bins' margins assume."""
+    """The azimuth bin (:func:`azimuth_bin_32`) of every ray from the origin to the points (N,), in
+    one scan that vectorises (1.3 -> 0.5 ms a sample against float64): the passes test a ray's bin
+    before anything dearer (the online pass computes the elevation only for the rays in a marked
+    column of bins, most rays being in none; cheaper than sorting them into the 259,200 bins)."""
     n = points.shape[0]
     ox, oy = np.float32(origin[0]), np.float32(origin[1])
     dx = np.empty(n, np.float32)  # contiguous, so that the second loop vectorises
@@ -220,18 +235,8 @@ def ray_azimuths(points, origin):
         dx[i] = np.float32(points[i, 0]) - ox
         dy[i] = np.float32(points[i, 1]) - oy
     az = np.empty(n, np.int32)
-    zero, one = np.float32(0.0), np.float32(1.0)
     for i in range(n):
-        x, y = dx[i], dy[i]
-        ax, ay = abs(x), abs(y)
-        big, small = max(ax, ay), min(ax, ay)
-        a = small / (big if big > zero else one)
-        s = a * a
-        r = a * (_C1_32 + s * (_C3_32 + s * (_C5_32 + s * (_C7_32 + s * _C9_32))))
-        r = _HALF_PI_32 - r if ay > ax else r
-        r = _PI_32 - r if x < zero else r
-        r = -r if y < zero else r
-        az[i] = min(np.int32((r + _PI_32) * _PER_BIN_32), np.int32(N_AZ - 1))
+        az[i] = azimuth_bin_32(dx[i], dy[i])
     return az
 
 
