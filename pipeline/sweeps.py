@@ -113,20 +113,18 @@ class SampleSweeps:
         One pass into one array (a loader item's merge, column pick and cast were three copies)."""
         if keep is not None and len(keep) != len(self.points):
             raise ValueError(f"{len(keep)} keep masks for {len(self.points)} sweeps")
-        parts = [(p, None if keep is None else keep[s]) for s, p in enumerate(self.points)]
+        parts = list(zip(self.points, keep or [None] * len(self.points), strict=True))
         if extra is not None:
             parts.append((extra, None))
-        parts = [(np.ascontiguousarray(p, np.float32), None if k is None else np.ascontiguousarray(k, np.bool_))
-                 for p, k in parts]
+        parts = [(np.ascontiguousarray(p, np.float32),
+                  np.ones(len(p), np.bool_) if k is None else np.ascontiguousarray(k, np.bool_)) for p, k in parts]
         for p, k in parts:
-            if p.ndim != 2 or p.shape[1] != len(SAMPLE_COLUMNS) or (k is not None and k.shape != (len(p),)):
-                raise ValueError(f"points {p.shape} and keep mask {None if k is None else k.shape}: need "
-                                 f"(N, {len(SAMPLE_COLUMNS)}) and (N,)")
-        out = np.empty((sum(len(p) if k is None else int(np.count_nonzero(k)) for p, k in parts),
-                        len(NETWORK_COLUMNS)), np.float32)
+            if p.ndim != 2 or p.shape[1] != len(SAMPLE_COLUMNS) or k.shape != (len(p),):
+                raise ValueError(f"points {p.shape} and keep mask {k.shape}: need (N, {len(SAMPLE_COLUMNS)}) and (N,)")
+        out = np.empty((sum(int(np.count_nonzero(k)) for _, k in parts), len(NETWORK_COLUMNS)), np.float32)
         row = 0
         for p, k in parts:
-            row = _network_rows(p, np.ones(len(p), np.bool_) if k is None else k, out, row)
+            row = _network_rows(p, k, out, row)
         return out
 
 

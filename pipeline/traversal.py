@@ -164,6 +164,10 @@ N_AZ = int(round(2 * math.pi / BIN))
 N_EL = int(round(math.pi / BIN))
 
 
+# Abramowitz & Stegun 4.4.49 on [0, 1], |error| <= 1e-5: atan(a) = a (c1 + c3 a^2 + ... + c9 a^8)
+_C1, _C3, _C5, _C7, _C9 = 0.9998660, -0.3302995, 0.1801410, -0.0851330, 0.0208351
+
+
 @nb.njit(**JIT, inline="always")
 def atan2_approx_inlined(y, x):
     """atan2 within 2e-5 rad (a polynomial on the octant), at half of libm's cost, for binning rays
@@ -175,8 +179,7 @@ def atan2_approx_inlined(y, x):
     big, small = max(ax, ay), min(ax, ay)
     a = small / (big if big > 0.0 else 1.0)  # 0 for the zero vector, whose azimuth is arbitrary
     s = a * a
-    # Abramowitz & Stegun 4.4.49 on [0, 1], |error| <= 1e-5
-    r = a * (0.9998660 + s * (-0.3302995 + s * (0.1801410 + s * (-0.0851330 + s * 0.0208351))))
+    r = a * (_C1 + s * (_C3 + s * (_C5 + s * (_C7 + s * _C9))))
     r = 0.5 * math.pi - r if ay > ax else r
     r = math.pi - r if x < 0.0 else r
     return -r if y < 0.0 else r
@@ -199,8 +202,7 @@ def azimuth_bin(dx, dy):
 
 # atan2_approx's polynomial and constants in float32, for the scan over every ray's azimuth
 _PI_32, _HALF_PI_32, _PER_BIN_32 = np.float32(math.pi), np.float32(math.pi / 2), np.float32(1.0 / BIN)
-_C1_32, _C3_32, _C5_32, _C7_32, _C9_32 = (np.float32(c) for c in (0.9998660, -0.3302995, 0.1801410, -0.0851330,
-                                                                    0.0208351))
+_C1_32, _C3_32, _C5_32, _C7_32, _C9_32 = (np.float32(c) for c in (_C1, _C3, _C5, _C7, _C9))
 
 
 @nb.njit(**JIT, inline="always")
