@@ -493,7 +493,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             ends[v] += _LOST_END  # (v is in U) rays outside W keep their endpoint: a pasted voxel is
             # never inside another bin's rays
     stats[2] += walk_rays(origin[0], origin[1], origin[2], points, plain, 0, n_plain, res, inv_res, lo, dims, None,
-                          None, np.uint16(stamp), prefix)
+                          None, np.uint16(stamp), prefix, None, None)
     # the pasted rays
     for i in range(n_q):
         k = np.int16(pasted_object[i] + 1)
@@ -578,7 +578,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             plain[n_plain] = i
             n_plain += 1
         stats[6] += walk_rays(origin[0], origin[1], origin[2], points, plain, 0, n_plain, res, inv_res, lo, dims,
-                              flags, np.uint8(_IN_U), np.uint8(_FREED_OUTSIDE_W), None)
+                              flags, np.uint8(_IN_U), np.uint8(_FREED_OUTSIDE_W), None, None, None)
     # 4. the waiting voxels' old and new labels -> counts
     for j in range(n_later):
         v = np.uint64(later[j])

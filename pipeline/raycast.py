@@ -44,25 +44,21 @@ from wysiwyg.pipeline.traversal import (
     BOX_MARGIN,
     FREE,
     MODES,
-    N_AZ,
     NO_VOXEL,
     OCCUPIED,
     UNKNOWN,
     Mode,
     as_origin,
     as_points,
-    azimuth_range,
     end_voxel,
     grid_args,
     ngjit,
     ngjit_parallel,
     object_boxes,
     popcount,
-    ray_azimuths,
     ray_buffer,
-    segment_meets_boxes,
+    rays_meet_boxes,
     trace,
-    walk,
     walk_rays,
 )
 
@@ -116,7 +112,7 @@ def _instantaneous_kernel(points, origin, res, lo, dims, bounds, out):
     # writes commute; then the endpoints' voxels, which are occupied whatever crossed them
     for c in nb.prange(bounds.shape[0] - 1):
         walk_rays(origin[0], origin[1], origin[2], points, None, bounds[c], bounds[c + 1], res, inv_res, lo, dims,
-                  out, None, free, None)
+                  out, None, free, None, None, None)
     for i in nb.prange(points.shape[0]):
         v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
         if v != NO_VOXEL:
@@ -134,7 +130,7 @@ def _sweep_bits(points, origin, res, lo, dims, bit, free, occ):
         if v != NO_VOXEL:
             occ[v] |= bit
     walk_rays(origin[0], origin[1], origin[2], points, None, 0, points.shape[0], res, inv_res, lo, dims, free, None,
-              bit, None)
+              bit, None, None, None)
 
 
 @ngjit
@@ -199,93 +195,56 @@ def _temporal_clamped_kernel(points, offsets, origins, res, lo, dims, hit, miss,
                     logodds[v] = min(max(value, lo_clamp), hi_clamp)
 
 
-# flags of the augmentation kernel, and the modes as the kernels compare them
-_OCC_P, _OCC_Q, _DRILLED = 1, 2, 4
+# the modes as the kernels compare them
 _CULLING, _DRILLING = int(Mode.CULLING), int(Mode.DRILLING)
-PLANE_SWEEPS = 16  # the sweeps a word of the full recompute's free plane holds (uint16)
+PLANE_SWEEPS = 16  # the sweeps a word of the full recompute's label planes holds (uint16)
 
 
 @ngjit
-def _touch(v, mark, f_stamp, flags, touched, n_touched):
-    """Makes voxel v pending in the sweep stamped mark (its label decided at the sweep's end), with
-    fresh flags, on its first touch; returns the new length of the pending list."""
-    if f_stamp[v] != mark:
-        f_stamp[v] = mark
-        flags[v] = 0
-        touched[n_touched] = v
-        return n_touched + 1
-    return n_touched
-
-
-@ngjit
-def _box_columns(boxes, origin, columns):
-    """Marks the azimuth bins (columns (N_AZ,)) in which a ray from the origin can meet one of the
-    boxes, a bin's margin on each side; returns whether any is marked."""
-    columns[:] = 0
-    ox, oy = np.float64(origin[0]), np.float64(origin[1])
-    marked = False
-    for k in range(boxes.shape[0]):
-        x0, y0, x1, y1 = boxes[k, 0] - ox, boxes[k, 1] - oy, boxes[k, 3] - ox, boxes[k, 4] - oy
-        if x1 < x0:
-            continue
-        marked = True
-        if x0 <= 0.0 <= x1 and y0 <= 0.0 <= y1:
-            columns[:] = 1
-            return True
-        a0, a1 = azimuth_range(x0, y0, x1, y1)
-        for a in range(a0, a1 + 1):
-            columns[a % N_AZ] = 1
-    return marked
-
-
-@ngjit
-def _meets_pasted(points, i, origin, azimuth, columns, boxes):
-    """Whether ray i (of azimuth bin azimuth) can cross a pasted voxel or end in one: its bin is
-    marked and its segment meets a box of :func:`object_boxes`."""
-    return columns[azimuth] != 0 and segment_meets_boxes(origin, points, i, boxes)
-
-
-@ngjit
-def _flush_plane(plane, misses):
-    """misses += the set bits of each voxel's word of the free plane, which is zeroed (a loop LLVM
-    vectorises)."""
+def _flush_planes(plane, occ, hits, misses):
+    """hits += the set bits of each voxel's word of the occupied plane, misses += those of the free
+    plane that the occupied one lacks; both are zeroed (a loop LLVM vectorises)."""
     for v in range(plane.shape[0]):
-        misses[v] += popcount(plane[v])
+        o = occ[v]
+        hits[v] += popcount(o)
+        misses[v] += popcount(plane[v] & ~o)
         plane[v] = 0
+        occ[v] = 0
 
 
 @ngjit
 def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, origins, res, lo, dims, mode,
-                             base, blocker_q, p_stamp, f_stamp, flags, touched, plane, hits, misses,
+                             base, blocker_q, p_stamp, drilled, drilled_list, plane, occ, hits, misses,
                              keep_p, keep_q):
     """Alg. 1 over every sweep at once, summed into hits and misses. Per sweep s: the pasted
     endpoints' voxels block (blocker_q: object + 1, -1 for several objects; zero on entry, and
-    cleared after each sweep), the real endpoints' voxels are marked (p_stamp); rays of P stop at
-    a pasted voxel (the walk stops at a blocker); rays of Q stop at another object's voxel and,
-    per mode, at (culling) or through (drilling) P's voxels; a voxel is occupied if a reached
-    pasted endpoint, or a real endpoint not drilled, lies in it, else free if a ray crossed it.
-    Stamps (base + s + 1 marks sweep s) stand in for arrays zeroed per sweep.
+    cleared after each sweep), the real endpoints' voxels are marked (p_stamp: base + s + 1); rays
+    of P stop at a pasted voxel; rays of Q stop at another object's voxel and, per mode, at
+    (culling) or through (drilling) P's voxels.
 
-    Every ray marks the voxels it crosses free as the temporal raycast does, as sweep s's bit
-    (s % PLANE_SWEEPS) of a word a voxel (plane, zero on entry and on return), whose bits are
-    added to the misses once per PLANE_SWEEPS sweeps: one or a step, and no per-voxel
-    bookkeeping on the rays that cannot meet a pasted voxel (their segment misses the boxes of
-    every object's pasted voxels), most of them. Only the endpoints' voxels, whose labels depend
-    on more than a crossing, are pending: decided at the sweep's end from their flags and their
-    bit, which is then cleared."""
+    A sweep's labels are two bits of a word a voxel, as the temporal raycast's (bit s %
+    PLANE_SWEEPS; both planes zero on entry and on return, added to the counts once per
+    PLANE_SWEEPS sweeps): occ, a kept real endpoint or a reached pasted one lies here (occupied);
+    plane, a ray crossed it (free where occ is not set). Alg. 1 departs from that rule only where a
+    pasted ray drilled a real endpoint's voxel (never a pasted endpoint's, which blocks it): it is
+    free, its occ bit cleared at the sweep's end. So a ray that cannot meet a pasted voxel (its
+    segment misses the boxes of every object's pasted voxels), most of them, costs what it costs
+    the temporal raycast: its walk and one bit at its endpoint."""
     inv_res = 1.0 / res
     buf = ray_buffer(dims)
     n_obj = pasted_object.max() + 1 if pasted_object.shape[0] else 0
     boxes = np.empty((n_obj, 6), np.float64)
-    columns = np.zeros(N_AZ, np.uint8)
     end_p = np.empty(points.shape[0], np.int64)
     plain = np.empty(points.shape[0], np.int64)  # a sweep's rays that cannot meet a pasted voxel
+    meets = np.empty(points.shape[0], np.bool_)  # whether a ray's segment meets a pasted object's box
+    meeting = np.empty(points.shape[0], np.int64)  # those that can
+    blocked = np.empty(points.shape[0], np.bool_)  # a meeting ray stopped by a pasted voxel
+    stopped_rays = np.empty(points.shape[0], np.int64)  # the rays of P that a pasted voxel stopped
     n_sweeps = p_off.shape[0] - 1
     for s in range(n_sweeps):
         mark = base + s + 1
         bit = plane.dtype.type(1 << (s % PLANE_SWEEPS))
         o = origins[s]
-        n_touched = 0
         for i in range(q_off[s], q_off[s + 1]):  # pasted endpoints block other objects' rays
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
             if v != NO_VOXEL:
@@ -295,90 +254,102 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                 elif blocker_q[v] != k:
                     blocker_q[v] = -1
         object_boxes(pasted, pasted_object, q_off[s], q_off[s + 1], res, inv_res, BOX_MARGIN, boxes)
-        any_box = _box_columns(boxes, o, columns)
-        az = ray_azimuths(points[p_off[s]:p_off[s + 1]], o) if any_box else np.zeros(0, np.int32)
-        for i in range(p_off[s], p_off[s + 1]):  # real endpoints: their labels are decided at the end
+        any_box = (boxes[:, 3] >= boxes[:, 0]).any()
+        if any_box:
+            rays_meet_boxes(points, p_off[s], p_off[s + 1], o, boxes, meets)
+        for i in range(p_off[s], p_off[s + 1]):  # real endpoints (the pasted rays drill or stop there)
             v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
             end_p[i] = v
             if not skip[i] and v != NO_VOXEL:
                 p_stamp[v] = mark
-                n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
         n_plain = 0
-        for i in range(p_off[s], p_off[s + 1]):  # rays of P, stopped by pasted points
+        n_meet = 0
+        for i in range(p_off[s], p_off[s + 1]):  # rays of P: those that can meet a pasted voxel apart
+            keep_p[i] = not skip[i]
             if skip[i]:
-                keep_p[i] = False
                 continue
+            if any_box and meets[i - p_off[s]]:
+                meeting[n_meet] = i
+                n_meet += 1
+                continue
+            plain[n_plain] = i
+            n_plain += 1
             v = end_p[i]
-            if not (any_box and _meets_pasted(points, i, o, az[i - p_off[s]], columns, boxes)):
-                plain[n_plain] = i  # walked below, four at a time (no ray of this sweep reads the plane)
-                n_plain += 1
-                if v != NO_VOXEL:
-                    flags[v] |= _OCC_P
-                keep_p[i] = True
-                continue
-            # marked free up to the first pasted voxel, where it stops
-            stopped = walk(o[0], o[1], o[2], points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims,
-                           plane, None, bit, None, blocker_q, None) < 0
-            if not stopped and v != NO_VOXEL:
-                if blocker_q[v] != 0:
-                    stopped = True
-                else:
-                    flags[v] |= _OCC_P
-            keep_p[i] = not stopped
-        walk_rays(o[0], o[1], o[2], points, plain, 0, n_plain, res, inv_res, lo, dims, plane, None, bit, None)
+            if v != NO_VOXEL:
+                occ[v] |= bit
+        # both four at a time; the meeting rays mark free up to the first pasted voxel, where they stop
+        walk_rays(o[0], o[1], o[2], points, plain, 0, n_plain, res, inv_res, lo, dims, plane, None, bit, None, None,
+                  None)
+        blocked[:n_meet] = False
+        walk_rays(o[0], o[1], o[2], points, meeting, 0, n_meet, res, inv_res, lo, dims, plane, None, bit, None,
+                  blocker_q, blocked)
+        n_stopped = 0
+        for t in range(n_meet):
+            i = meeting[t]
+            v = end_p[i]
+            stopped = blocked[t] or (v != NO_VOXEL and blocker_q[v] != 0)
+            if stopped:
+                keep_p[i] = False
+                stopped_rays[n_stopped] = i
+                n_stopped += 1
+            elif v != NO_VOXEL:
+                occ[v] |= bit
+        n_drilled = 0
         for i in range(q_off[s], q_off[s + 1]):  # rays of Q: stopped by other objects; P's voxels per mode
             k = pasted_object[i] + 1
             m = trace(o[0], o[1], o[2], pasted[i, 0], pasted[i, 1], pasted[i, 2], res, inv_res, lo, dims, buf)
             stopped = False
             for j in range(m):
-                u = buf[j]
+                u = np.uint64(buf[j])
                 b = blocker_q[u]
                 if b != 0 and b != k:
                     stopped = True
                     break
-                real = p_stamp[u] == mark and b == 0  # (so pending: P's endpoints are)
-                if real and mode == _CULLING:
-                    stopped = True  # the voxel it stops at keeps what the other rays made it
-                    break
-                if real and mode == _DRILLING:
-                    flags[u] |= _DRILLED
+                if p_stamp[u] == mark and b == 0:  # a real endpoint's voxel
+                    if mode == _CULLING:
+                        stopped = True  # the voxel it stops at keeps what the other rays made it
+                        break
+                    if mode == _DRILLING and not drilled[u]:
+                        drilled[u] = True
+                        drilled_list[n_drilled] = u
+                        n_drilled += 1
                 plane[u] |= bit
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
             if not stopped and v != NO_VOXEL:
-                n_touched = _touch(v, mark, f_stamp, flags, touched, n_touched)
-                flags[v] |= _OCC_Q
+                occ[v] |= bit
             keep_q[i] = not stopped
-        for t in range(n_touched):  # the pending labels, summed; flags keep only the occupied bit
-            v = touched[t]
-            f = flags[v]
-            crossed = (plane[v] & bit) != 0
-            plane[v] &= ~bit  # counted here, not by the flush
-            if (f & _OCC_Q) or ((f & _OCC_P) and not (f & _DRILLED)):
-                hits[v] += 1
-                flags[v] = _OCC_P
-            else:
-                if crossed or (f & _DRILLED):
-                    misses[v] += 1
-                flags[v] = 0
-        for i in range(p_off[s], p_off[s + 1]):
-            if not skip[i]:
+        for t in range(n_drilled):  # drilled: free (the pasted ray marked it), not occupied
+            u = np.uint64(drilled_list[t])
+            occ[u] &= ~bit
+            drilled[u] = False
+        # a point survives where its voxel ends occupied: the rays kept above unless drilled, the
+        # stopped ones where another ray's endpoint keeps their voxel occupied
+        if n_drilled:
+            for i in range(p_off[s], p_off[s + 1]):
+                v = end_p[i]
+                if not skip[i] and v != NO_VOXEL:
+                    keep_p[i] = (occ[v] & bit) != 0
+        else:
+            for t in range(n_stopped):
+                i = stopped_rays[t]
                 v = end_p[i]
                 if v != NO_VOXEL:
-                    keep_p[i] = f_stamp[v] == mark and flags[v] == _OCC_P
+                    keep_p[i] = (occ[v] & bit) != 0
         for i in range(q_off[s], q_off[s + 1]):
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
             if v != NO_VOXEL:
-                keep_q[i] = f_stamp[v] == mark and flags[v] == _OCC_P
+                keep_q[i] = (occ[v] & bit) != 0
                 blocker_q[v] = 0  # (for the next sweep)
         if s % PLANE_SWEEPS == PLANE_SWEEPS - 1 or s == n_sweeps - 1:
-            _flush_plane(plane, misses)
+            _flush_planes(plane, occ, hits, misses)
 
 
 class AugmentScratch:
-    """The per-voxel stamps, flags and free plane of :func:`augmented_counts`, kept between calls
-    (one per loader process): stamps grow by the sweeps of each call, and the plane is left zero,
-    so nothing is zeroed per call. Small dtypes, as the walks touch them at random (67 MB at the
-    paper grid)."""
+    """The per-voxel stamps, blockers and label planes of :func:`augmented_counts`, kept between
+    calls (one per loader process): stamps grow by the sweeps of each call, and the rest is left
+    cleared, so nothing is zeroed per call. Small dtypes, as the walks touch them at random (56 MB
+    at the paper grid, and the list of a sweep's drilled voxels, touched only as far as it is
+    used)."""
 
     MAX_MARK = np.iinfo(np.uint16).max - 1
 
@@ -386,18 +357,17 @@ class AugmentScratch:
         n_vox = int(np.prod(grid.shape))
         self.shape = grid.shape
         self.blocker_q = np.zeros(n_vox, np.int16)  # object + 1, or -1 for a voxel of several objects
-        self.p_stamp = np.zeros(n_vox, np.uint16)
-        self.f_stamp = np.zeros(n_vox, np.uint16)
-        self.flags = np.zeros(n_vox, np.uint8)
-        self.touched = np.empty(n_vox, np.int32)
+        self.p_stamp = np.zeros(n_vox, np.uint16)  # a real endpoint of the stamped sweep lies here
+        self.drilled = np.zeros(n_vox, np.bool_)
+        self.drilled_list = np.empty(n_vox, np.int32)
         self.plane = np.zeros(n_vox, np.uint16)  # a bit a sweep: marked free by a ray
+        self.occ = np.zeros(n_vox, np.uint16)  # a bit a sweep: occupied
         self.base = 0
 
     def marks(self, n_sweeps: int) -> int:
-        """The base of this call's stamps; every stamp array is cleared when they would overflow."""
+        """The base of this call's stamps; the stamps are cleared when they would overflow."""
         if self.base + n_sweeps > self.MAX_MARK:
-            for a in (self.p_stamp, self.f_stamp):
-                a[:] = 0
+            self.p_stamp[:] = 0
             self.base = 0
         base, self.base = self.base, self.base + n_sweeps
         return base
@@ -445,8 +415,8 @@ def augmented_counts(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray]
     keep_p = np.zeros(p.shape[0], np.bool_)
     keep_q = np.zeros(q.shape[0], np.bool_)
     _augmented_counts_kernel(p, p_off, skip, q, q_off, obj, orig, res, lo, dims, code, scratch.marks(len(sweeps)),
-                             scratch.blocker_q, scratch.p_stamp, scratch.f_stamp, scratch.flags,
-                             scratch.touched, scratch.plane, hits, misses, keep_p, keep_q)
+                             scratch.blocker_q, scratch.p_stamp, scratch.drilled, scratch.drilled_list,
+                             scratch.plane, scratch.occ, hits, misses, keep_p, keep_q)
     return AugmentedCounts(TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape)),
                            [keep_p[p_off[i]:p_off[i + 1]] for i in range(len(sweeps))],
                            [keep_q[q_off[i]:q_off[i + 1]] for i in range(len(sweeps))])

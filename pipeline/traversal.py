@@ -333,6 +333,44 @@ def segment_meets_boxes(origin, points, i, boxes):
     return False
 
 
+# A slab test's parameters, computed with the direction's reciprocal rather than divisions, differ
+# from :func:`segment_meets_box`'s by a few ulps in [0, 1]; this slack makes rays_meet_boxes say
+# "meets" wherever segment_meets_box does.
+_SLAB_SLACK = 1e-12
+_FLAT = 1e300  # the reciprocal of an axis the ray does not move on: (lo - o) * _FLAT is +-huge, or 0
+
+
+@nb.njit(**JIT)
+def rays_meet_boxes(points, start, stop, origin, boxes, meets):
+    """meets[j] = whether the segment from the origin to points[start + j] meets one of the boxes
+    (of :func:`object_boxes`), for j < stop - start: :func:`segment_meets_boxes` for a sweep's rays
+    at once, in loops without a branch that run in lanes (a box a pass over the rays, their
+    directions' reciprocals computed once), never false where segment_meets_boxes is true."""
+    n = stop - start
+    ox, oy, oz = np.float64(origin[0]), np.float64(origin[1]), np.float64(origin[2])
+    inv = np.empty((3, n), np.float64)
+    for j in range(n):
+        i = start + j
+        dx, dy, dz = np.float64(points[i, 0]) - ox, np.float64(points[i, 1]) - oy, np.float64(points[i, 2]) - oz
+        inv[0, j] = 1.0 / dx if dx != 0.0 else _FLAT
+        inv[1, j] = 1.0 / dy if dy != 0.0 else _FLAT
+        inv[2, j] = 1.0 / dz if dz != 0.0 else _FLAT
+    meets[:n] = False
+    for k in range(boxes.shape[0]):
+        if boxes[k, 3] < boxes[k, 0]:
+            continue  # no points of this object in these rows
+        lx, ly, lz = boxes[k, 0] - ox, boxes[k, 1] - oy, boxes[k, 2] - oz
+        hx, hy, hz = boxes[k, 3] - ox, boxes[k, 4] - oy, boxes[k, 5] - oz
+        ix, iy, iz = inv[0], inv[1], inv[2]
+        for j in range(n):
+            ax, bx = lx * ix[j], hx * ix[j]
+            ay, by = ly * iy[j], hy * iy[j]
+            az, bz = lz * iz[j], hz * iz[j]
+            t0 = max(max(0.0, min(ax, bx)), max(min(ay, by), min(az, bz)))
+            t1 = min(min(1.0, max(ax, bx)), min(max(ay, by), max(az, bz)))
+            meets[j] |= t0 <= t1 + _SLAB_SLACK
+
+
 # The boxes of the pasted voxels are grown by far more than the walk's rounding (the walked line
 # leaves the segment by under 1e-5 m at the grid's corners), so a ray that misses them crosses
 # no pasted voxel.
@@ -674,23 +712,32 @@ def _lane_block(ox, oy, oz, sx, sy, sz, qx, qy, qz, n, res, inv_res, lx, ly, lz,
 
 
 @nb.njit(**JIT)
-def _walk_each(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses):
+def _walk_each(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses,
+               blocker, blocked):
     """:func:`walk_rays` by :func:`walk`, ray by ray (a call, not inlined: the kernels that inline
     walk_rays compile faster without a second copy of the walk)."""
     total = 0
     for k in range(start, stop):
         i = k if rays is None else rays[k]
-        total += walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims, marks, occ_mark,
-                      free_mark, misses, None, None)
+        n = walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims, marks, occ_mark,
+                 free_mark, misses, blocker, None)
+        if blocker is not None and n < 0:
+            blocked[k] = True
+            continue
+        total += n
     return total
 
 
 @nb.njit(**JIT, inline="always")
-def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses):
+def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses,
+              blocker, blocked):
     """:func:`walk` of the rays from the origin o (float32) to points[rays[k]] for k in [start,
     stop) (rays None: to points[k]), for the marking visits only (marks and free_mark, with occ_mark
     given or None; or the stamp free_mark into misses), which are idempotent and commute: the same
-    voxels are marked as by walk, ray by ray. Returns the number of visits (the sum of walk's).
+    voxels are marked as by walk, ray by ray. Returns the number of visits (the sum of walk's, less
+    the blocked rays'). With blocker (an array; occ_mark and misses None), a ray stops at the first
+    voxel whose blocker entry is set, marking nothing there or after, and blocked[k] is set (as walk
+    returns -1 for it); the other rays' entries are left as they are.
 
     Four rays are walked at once, one per lane of a vector (:mod:`wysiwyg.pipeline.lanes`), by
     OctoMap's rule on every step without a branch: each lane takes the axis of the smallest tMax
@@ -707,16 +754,19 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     axes' crossings the CPU mispredicts."""
     if not lanes_fit(dims) or end_voxel(ox, oy, oz, inv_res, lo, dims) == NO_VOXEL:
         return _walk_each(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark,
-                          misses)
+                          misses, blocker, blocked)
     lx, ly, lz, nx, ny, nz = lo[0], lo[1], lo[2], dims[0], dims[1], dims[2]
     sx, sy, sz = key(ox, inv_res), key(oy, inv_res), key(oz, inv_res)
     t_block = np.empty((7, LANE_BLOCK), np.float64)
     w_block = np.empty((6, LANE_BLOCK), np.int64)
     qx, qy, qz = np.empty(LANE_BLOCK, np.float32), np.empty(LANE_BLOCK, np.float32), np.empty(LANE_BLOCK, np.float32)
     n_block = pos = 0
+    block_start = start
     t_rows = np.empty((7, LANES), np.float64)  # tx ty tz, ddx ddy ddz, the length: a lane a column
     w_rows = np.empty((6, LANES), np.int64)  # the word, its steps on x y z, the end voxel, stopped
     visit = np.empty((1, LANES), np.int64)
+    kill = np.zeros((1, LANES), np.int64)  # -1 where the lane's ray met a blocker
+    ray_of = np.zeros(LANES, np.int64)  # the lane's ray, as its k
     live_lane = np.ones(LANES, np.bool_)
     w_rows[5, :] = 1  # every lane stopped: the first pass fills them
     signs = lanes.splat(LANE_SIGNS)
@@ -734,6 +784,7 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
                     if k >= stop:
                         break
                     n_block = min(LANE_BLOCK, stop - k)
+                    block_start = k
                     for j in range(n_block):
                         i = k + j if rays is None else rays[k + j]
                         qx[j], qy[j], qz[j] = points[i, 0], points[i, 1], points[i, 2]
@@ -749,6 +800,7 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
                     t_rows[r, lane] = t_block[r, j]
                 for r in range(5):
                     w_rows[r, lane] = w_block[r, j]
+                ray_of[lane] = block_start + j
                 loaded = True
                 break
             if not loaded:
@@ -764,6 +816,7 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
                 if not live_lane[lane]:
                     t_rows[:, lane] = t_rows[:, src]
                     w_rows[:5, lane] = w_rows[:5, src]
+                    ray_of[lane] = ray_of[src]
         TX, TY, TZ = lanes.load(t_rows, 0), lanes.load(t_rows, 1), lanes.load(t_rows, 2)
         DX, DY, DZ, LENGTH = lanes.load(t_rows, 3), lanes.load(t_rows, 4), lanes.load(t_rows, 5), lanes.load(t_rows, 6)
         W, SX, SY, SZ, END = (lanes.load(w_rows, 0), lanes.load(w_rows, 1), lanes.load(w_rows, 2),
@@ -771,8 +824,14 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
         while True:
             # the voxel each lane is in (a new ray's: its start voxel), then one step by OctoMap's rule
             lanes.store(visit, 0, lanes.shift_right(W, LANE_INDEX_SHIFT))
-            for lane in range(LANES):
-                _visit(visit[0, lane], 0, marks, occ_mark, free_mark, misses, None, None)
+            if blocker is None:
+                for lane in range(LANES):
+                    _visit(visit[0, lane], 0, marks, occ_mark, free_mark, misses, None, None)
+            else:
+                for lane in range(LANES):
+                    if _visit(visit[0, lane], 0, marks, occ_mark, free_mark, misses, blocker, None):
+                        kill[0, lane] = -1  # stopped here: marks nothing more
+                        blocked[ray_of[lane]] = True
             total += live
             x_before_y = lanes.less(TX, TY)
             on_x = lanes.both(x_before_y, lanes.less(TX, TZ))
@@ -785,6 +844,8 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
             at_end = lanes.equal(lanes.shift_right(W, LANE_INDEX_SHIFT), END)
             past_end = lanes.less(LENGTH, lanes.minimum(lanes.minimum(TX, TY), TZ))
             stopped = lanes.either(lanes.either(lanes.both(W, signs), at_end), past_end)
+            if blocker is not None:
+                stopped = lanes.either(stopped, lanes.load(kill, 0))
             if lanes.any_set(stopped):
                 break
         lanes.store(t_rows, 0, TX)
@@ -792,6 +853,7 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
         lanes.store(t_rows, 2, TZ)
         lanes.store(w_rows, 0, W)
         lanes.store(w_rows, 5, stopped)
+        kill[0, :] = 0  # the killed lanes stopped: they take new rays
 
 
 @nb.njit(**JIT, inline="always")

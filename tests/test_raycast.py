@@ -207,7 +207,7 @@ def _lanes_against_each_ray(points, rays, origin, res, lo, dims, lane_marks, ray
     inv_res = 1.0 / res
     ox, oy, oz = origin[0], origin[1], origin[2]
     n_lanes = traversal.walk_rays(ox, oy, oz, points, rays, 0, rays.shape[0], res, inv_res, lo, dims, lane_marks,
-                                  None, np.uint8(2), None)
+                                  None, np.uint8(2), None, None, None)
     n_each = 0
     for i in rays:
         n_each += traversal.walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims,
@@ -221,12 +221,47 @@ def _stamps_against_each_ray(points, origin, res, lo, dims, lane_stamps, ray_sta
     inv_res = 1.0 / res
     ox, oy, oz = origin[0], origin[1], origin[2]
     n_lanes = traversal.walk_rays(ox, oy, oz, points, None, 0, points.shape[0], res, inv_res, lo, dims, None, None,
-                                  np.uint16(7), lane_stamps)
+                                  np.uint16(7), lane_stamps, None, None)
     n_each = 0
     for i in range(points.shape[0]):
         n_each += traversal.walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims,
                                  None, None, np.uint16(7), ray_stamps, None, None)
     return n_lanes, n_each
+
+
+@_jit
+def _blocked_against_each_ray(points, rays, origin, res, lo, dims, blocker, lane_marks, ray_marks, lane_blocked,
+                              ray_blocked):
+    """Bit 2 set by the lane walk of points[rays] that stops at blockers and by the walk of each ray
+    alone; which rays each found blocked."""
+    inv_res = 1.0 / res
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    traversal.walk_rays(ox, oy, oz, points, rays, 0, rays.shape[0], res, inv_res, lo, dims, lane_marks, None,
+                        np.uint8(2), None, blocker, lane_blocked)
+    for k in range(rays.shape[0]):
+        i = rays[k]
+        ray_blocked[k] = traversal.walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims,
+                                        ray_marks, None, np.uint8(2), None, blocker, None) < 0
+
+
+def _check_blocked_walks(pts, rays, o, grid, picks) -> None:
+    """The lane walk with blockers against the walk of each ray: blockers on voxels the rays cross
+    (picks: (ray, fraction of its voxels) pairs) and at some endpoints."""
+    res, lo, dims = traversal.grid_args(grid)
+    n_vox = int(np.prod(grid.shape))
+    blocker = np.zeros(n_vox, np.int16)
+    for k, fraction in picks:
+        if len(rays):
+            crossed = kernel_ray(o, pts[rays[k % len(rays)]], grid)
+            if crossed:
+                blocker[crossed[int(fraction * (len(crossed) - 1))]] = 1
+    blocker[_linear([key_of(p, grid.voxel) for p in pts[::3]], grid)] = -1
+    lane_marks, ray_marks = np.zeros(n_vox, np.uint8), np.zeros(n_vox, np.uint8)
+    lane_blocked, ray_blocked = np.zeros(len(rays), bool), np.zeros(len(rays), bool)
+    _blocked_against_each_ray(pts, rays, o, res, lo, dims, blocker, lane_marks, ray_marks, lane_blocked, ray_blocked)
+    np.testing.assert_array_equal(lane_marks, ray_marks)
+    np.testing.assert_array_equal(lane_blocked, ray_blocked)
+    assert not (blocker[lane_marks != 0]).any()
 
 
 far3 = st.tuples(st.floats(-1e4, 1e4, width=32), st.floats(-1e4, 1e4, width=32), st.floats(-1e3, 1e3, width=32))
@@ -242,14 +277,19 @@ def lane_helpers() -> None:
     _lanes_against_each_ray(pts, np.zeros(1, np.int64), o, res, lo, dims, np.zeros(n_vox, np.uint8),
                             np.zeros(n_vox, np.uint8))
     _stamps_against_each_ray(pts, o, res, lo, dims, np.zeros(n_vox, np.uint16), np.zeros(n_vox, np.uint16))
+    one = np.zeros(1, bool)
+    _blocked_against_each_ray(pts, np.zeros(1, np.int64), o, res, lo, dims, np.zeros(n_vox, np.int16),
+                              np.zeros(n_vox, np.uint8), np.zeros(n_vox, np.uint8), one, one.copy())
 
 
 @PROPERTY
-@given(origin3, st.lists(st.one_of(point3, far3, origin3), max_size=14), st.randoms(use_true_random=False))
-def test_the_lane_walk_marks_what_the_walk_of_each_ray_marks(lane_helpers, origin, points, random) -> None:
+@given(origin3, st.lists(st.one_of(point3, far3, origin3), max_size=14), st.randoms(use_true_random=False),
+       st.lists(st.tuples(st.integers(0, 40), st.floats(0, 1)), max_size=6))
+def test_the_lane_walk_marks_what_the_walk_of_each_ray_marks(lane_helpers, origin, points, random, picks) -> None:
     """Four rays a vector, a lane taking the next ray as its ray stops: the same voxels marked and
     visited as by the walk of each ray, whatever the rays (from outside the grid, ending in the
-    origin's voxel, far beyond the grid, fewer than the lanes) and in whatever order, repeated."""
+    origin's voxel, far beyond the grid, fewer than the lanes) and in whatever order, repeated; and
+    with blockers, the same rays stopped, each at the same voxel."""
     pts = np.asarray(points, np.float32).reshape(-1, 3)
     rays = np.asarray([random.randrange(len(pts)) for _ in range(random.randrange(2 * len(pts) + 1))] if len(pts)
                       else [], np.int64)
@@ -264,6 +304,7 @@ def test_the_lane_walk_marks_what_the_walk_of_each_ray_marks(lane_helpers, origi
     n_lanes, n_each = _stamps_against_each_ray(pts, o, res, lo, dims, lane_stamps, ray_stamps)
     np.testing.assert_array_equal(lane_stamps, ray_stamps)
     assert n_lanes == n_each
+    _check_blocked_walks(pts, rays, o, GRID, picks)
 
 
 @pytest.mark.parametrize(("nx", "fits"), [(4096, True), (4097, False)])
@@ -281,6 +322,7 @@ def test_the_lane_walk_of_a_grid_its_state_word_cannot_hold(lane_helpers, nx, fi
     n_lanes, n_each = _lanes_against_each_ray(pts, np.arange(40), o, res, lo, dims, lane_marks, ray_marks)
     np.testing.assert_array_equal(lane_marks, ray_marks)
     assert n_lanes == n_each > 40 * nx // 8
+    _check_blocked_walks(pts, np.arange(40), o, grid, [(k, 0.5) for k in range(0, 40, 3)])
 
 
 def test_threads_give_the_same_volume() -> None:
@@ -518,22 +560,43 @@ def _compact(objects) -> tuple[np.ndarray, np.ndarray]:
 @given(compact_objects, clouds, origin3)
 def test_a_ray_that_meets_a_pasted_voxel_is_never_walked_as_a_plain_one(objects, cloud, origin) -> None:
     """The fused kernel's test of which rays can meet a pasted voxel (the boxes of each object's
-    voxels, their azimuth bins) keeps every ray that crosses one or ends in one."""
+    voxels) keeps every ray that crosses one or ends in one, and every ray whose segment the slab
+    test of one ray at a time finds meeting a box."""
     q, obj = _compact(objects)
     res = float(GRID.voxel)
     o = np.asarray(origin, np.float32)
     boxes = np.empty((obj.max() + 1, 6))
     traversal.object_boxes(q, obj, 0, len(q), res, 1.0 / res, traversal.BOX_MARGIN, boxes)
-    columns = np.zeros(raycast.N_AZ, np.uint8)
-    raycast._box_columns(boxes, o, columns)
     pasted_voxels = set(_linear([key_of(x, GRID.voxel) for x in q]))
-    # rays to the pasted points themselves, to the random cloud and just past the objects
-    rays = np.concatenate([q, np.asarray(cloud, np.float32).reshape(-1, 3), o + 1.5 * (q - o)]).astype(np.float32)
-    azimuths = traversal.ray_azimuths(rays, o)
+    # rays to the pasted points themselves, to the random cloud, just past the objects, and along
+    # the axes through the objects' centres (a direction with zero components)
+    axial = [np.where(np.arange(3) == a, x, o) for x in q[:4] for a in range(3)]
+    rays = np.concatenate([q, np.asarray(cloud, np.float32).reshape(-1, 3), o + 1.5 * (q - o),
+                           np.asarray(axial, np.float32).reshape(-1, 3)]).astype(np.float32)
+    meets = np.zeros(len(rays), bool)
+    traversal.rays_meet_boxes(rays, 0, len(rays), o, boxes, meets)
     for i, p in enumerate(rays):
+        assert meets[i] or not traversal.segment_meets_boxes(o, rays, i, boxes)
         reached = set(kernel_ray(o, p)) | set(_linear([key_of(p, GRID.voxel)]))
         if reached & pasted_voxels:
-            assert raycast._meets_pasted(rays, i, o, azimuths[i], columns, boxes)
+            assert meets[i]
+
+
+def test_the_rays_slab_test_equals_the_one_ray_test_on_random_rays() -> None:
+    """Away from exact tangents the two slab tests agree ray for ray (segments from inside, across
+    and short of the boxes; one box empty)."""
+    rng = np.random.default_rng(3)
+    lo = rng.uniform(-12, 6, (6, 3))
+    boxes = np.concatenate([lo, lo + rng.uniform(1, 8, (6, 3))], axis=1)
+    boxes[2, 3] = boxes[2, 0] - 1  # an object with no points in these rows
+    o = np.float32([0.5, -0.25, 1.0])
+    rays = rng.uniform(-40, 40, (20_000, 3)).astype(np.float32)
+    rays[:500, 2] = o[2]  # flat rays
+    meets = np.zeros(len(rays), bool)
+    traversal.rays_meet_boxes(rays, 0, len(rays), o, boxes, meets)
+    one = np.array([traversal.segment_meets_boxes(o, rays, i, boxes) for i in range(len(rays))])
+    assert one.mean() > 0.1
+    np.testing.assert_array_equal(meets, one)
 
 
 @PROPERTY
