@@ -134,22 +134,27 @@ def split_pasted(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, mode: str
     return removed, np.split(q_all[order], cuts), np.split(q_obj[order], cuts)
 
 
+@ngjit
+def _nearest_sweeps(dt, dts, out):
+    """out[i] = the first s minimising |dt[i] - dts[s]| (numpy's argmin of the distances)."""
+    for i in range(dt.shape[0]):
+        best, best_d = 0, abs(dt[i] - dts[0])
+        for s in range(1, dts.shape[0]):
+            d = abs(dt[i] - dts[s])
+            if d < best_d:
+                best, best_d = s, d
+        out[i] = best
+
+
 def nearest_sweep(dt: np.ndarray, dts: np.ndarray) -> np.ndarray:
-    """The sweep whose dt is nearest each dt (the earlier sweep on a tie), for dts ascending as a
-    sample's are (keyframe 0, then older sweeps): |dt - dts|.argmin(axis=1) in O(log S) a point."""
-    dt = np.asarray(dt, np.float64)
-    if len(dts) == 1 or not len(dt):
-        return np.zeros(len(dt), np.int64)
-    if (np.diff(dts) <= 0).any():
-        return np.abs(dt[:, None] - dts[None, :]).argmin(axis=1)
-    after = np.clip(np.searchsorted(dts, dt), 1, len(dts) - 1)
-    before = after - 1
-    nearest = np.where(np.abs(dt - dts[before]) <= np.abs(dt - dts[after]), before, after)
-    # a tie with a sweep further back (only where rounding makes distinct dts equally far)
-    tied = (nearest > 0) & (np.abs(dt - dts[np.maximum(nearest - 1, 0)]) == np.abs(dt - dts[nearest]))
-    if tied.any():
-        nearest[tied] = np.abs(dt[tied, None] - dts[None, :]).argmin(axis=1)
-    return nearest
+    """The sweep whose dt is nearest each dt (the earlier sweep on a tie): |dt - dts|.argmin(axis=1),
+    in one loop (a sample's 11 sweeps, tens of thousands of pasted points: numpy's searchsorted and
+    its fix-ups took 3.4 ms an item)."""
+    dt = np.ascontiguousarray(dt, np.float64).reshape(-1)
+    out = np.zeros(len(dt), np.int64)
+    if len(dts) and len(dt):
+        _nearest_sweeps(dt, np.ascontiguousarray(dts, np.float64), out)
+    return out
 
 
 class PasteScratch:

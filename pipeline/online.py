@@ -45,6 +45,7 @@ from wysiwyg.pipeline.traversal import (
     as_origin,
     as_points,
     atan2_approx,
+    atan2_approx_inlined,
     azimuth_bin_32,
     azimuth_range,
     end_voxel,
@@ -109,6 +110,58 @@ def _voxel_bins(v, origin, res, lo, dims):
     if a_hi - a_lo >= N_AZ:
         a_lo, a_hi = 0, N_AZ - 1
     return e0, e1, a_lo, a_hi
+
+
+@ngjit
+def _voxels_bins(vs, n, origin, res, lo, dims, out):
+    """:func:`_voxel_bins` of the voxels vs[:n] into out (4, n): e0, e1, a0, a1. The same values, in
+    loops without a branch that run in lanes (118 -> 20 ns a voxel): the extreme directions into a
+    box that holds neither the origin nor its vertical are those of two of its four (x, y) corners,
+    so the azimuths are the least and the greatest of the four (seen from the other side of the y
+    axis, turned by pi, where the box lies left of the origin: no wrap between them)."""
+    nx, nxy = dims[0], dims[0] * dims[1]
+    ox, oy, oz = np.float64(origin[0]), np.float64(origin[1]), np.float64(origin[2])
+    pad = 1e-6
+    g = np.empty((3, n), np.float64)
+    inv_nxy, inv_nx = 1.0 / nxy, 1.0 / nx
+    for j in range(n):  # the voxel's keys: floor(v / nxy) as a product and a fix-up, exact below 2^52
+        v = np.float64(vs[j])
+        gz = math.floor(v * inv_nxy)
+        gz = gz - 1.0 if gz * nxy > v else (gz + 1.0 if (gz + 1.0) * nxy <= v else gz)
+        r = v - gz * nxy
+        gy = math.floor(r * inv_nx)
+        gy = gy - 1.0 if gy * nx > r else (gy + 1.0 if (gy + 1.0) * nx <= r else gy)
+        g[0, j] = r - gy * nx
+        g[1, j] = gy
+        g[2, j] = gz
+    half_pi = 0.5 * math.pi
+    for j in range(n):
+        x0 = (g[0, j] + lo[0]) * res - ox
+        y0 = (g[1, j] + lo[1]) * res - oy
+        z0 = (g[2, j] + lo[2]) * res - oz
+        x1, y1, z1 = x0 + res, y0 + res, z0 + res
+        vertical = (x0 - pad <= 0.0) & (0.0 <= x1 + pad) & (y0 - pad <= 0.0) & (0.0 <= y1 + pad)
+        at_origin = vertical & (z0 - pad <= 0.0) & (0.0 <= z1 + pad)
+        turned = x1 < 0.0
+        u0, v0 = (-x1 if turned else x0), (-y1 if turned else y0)
+        u1, v1 = (-x0 if turned else x1), (-y0 if turned else y1)
+        c00, c01 = atan2_approx_inlined(v0, u0), atan2_approx_inlined(v0, u1)
+        c10, c11 = atan2_approx_inlined(v1, u0), atan2_approx_inlined(v1, u1)
+        shift = math.pi if turned else 0.0
+        a_lo = math.floor((min(min(c00, c01), min(c10, c11)) + shift + math.pi) / BIN) - 1
+        a_hi = math.floor((max(max(c00, c01), max(c10, c11)) + shift + math.pi) / BIN) + 1
+        every = vertical | (a_hi - a_lo >= N_AZ)
+        nxp, nyp = min(max(0.0, x0), x1), min(max(0.0, y0), y1)
+        d_min = 0.0 if vertical else math.sqrt(nxp * nxp + nyp * nyp)
+        d_max = math.sqrt(max(x0 * x0, x1 * x1) + max(y0 * y0, y1 * y1))
+        e_hi = atan2_approx_inlined(z1, d_min if z1 >= 0.0 else d_max)
+        e_lo = atan2_approx_inlined(z0, d_max if z0 >= 0.0 else d_min)
+        e0 = max(0.0, math.floor((e_lo + half_pi) / BIN) - 1)
+        e1 = min(N_EL - 1.0, math.floor((e_hi + half_pi) / BIN) + 1)
+        out[0, j] = 0 if at_origin else np.int64(e0)
+        out[1, j] = N_EL - 1 if at_origin else np.int64(e1)
+        out[2, j] = 0 if every else np.int64(a_lo)
+        out[3, j] = N_AZ - 1 if every else np.int64(a_hi)
 
 
 @ngjit
@@ -534,6 +587,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     # and marks it free in both). The others wait for those rays, in ``later``.
     later = np.empty(n_u, np.int32)
     n_later = 0
+    undecided = np.empty(n_u, np.int64)  # those whose own bins are covered
+    n_undecided = 0
     for j in range(n_u):
         v = touched[j]
         u = np.uint64(v)
@@ -557,12 +612,18 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             later[n_later] = v  # covered by its ray's disc
             n_later += 1
         elif undecided_old or undecided_new:
-            _cover_bins(_voxel_bins(v, origin, res, lo, dims), cover, cover_rows)
-            stats[8] += 1
+            undecided[n_undecided] = v  # its bins covered below
+            n_undecided += 1
             later[n_later] = v
             n_later += 1
         else:
             codes[u] += _count_change(f, e, hit_step, miss_step)  # (modulo 256, and the result is in range)
+    stats[8] += n_undecided
+    undecided_bins = np.empty((4, n_undecided), np.int64)
+    _voxels_bins(undecided, n_undecided, origin, res, lo, dims, undecided_bins)
+    for j in range(n_undecided):
+        _cover_bins((undecided_bins[0, j], undecided_bins[1, j], undecided_bins[2, j], undecided_bins[3, j]), cover,
+                    cover_rows)
     need = n_later > 0
     _resolve_cover(cover, cover_rows, bin_mark, columns, 2)
     if need:  # (the order of these rays does not matter: they only add a flag)

@@ -17,6 +17,8 @@ from wysiwyg.pipeline.online import (
     N_AZ,
     OnlineScratch,
     _may_end_in_reach,
+    _voxel_bins,
+    _voxels_bins,
     atan2_approx,
     online_pass,
 )
@@ -276,3 +278,23 @@ def test_a_point_in_a_voxel_is_near_the_azimuth_of_every_ray_into_it(o, azimuth,
     a_p, a_x = azimuth_bin(p[0], p[1]), azimuth_bin(x[0], x[1])
     distance = min(abs(a_p - a_x), N_AZ - abs(a_p - a_x))
     assert _may_end_in_reach(p[0], p[1], p[2], distance, h)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.tuples(st.one_of(st.floats(-1.5, 1.5, width=32), st.integers(-6, 6).map(lambda i: i * 0.25)),
+                 st.one_of(st.floats(-1.5, 1.5, width=32), st.integers(-6, 6).map(lambda i: i * 0.25)),
+                 st.one_of(st.floats(-1, 1, width=32), st.integers(-4, 4).map(lambda i: i * 0.25))),
+       st.lists(st.integers(0, 16 * 16 * 8 - 1), min_size=1, max_size=40), st.sampled_from([0.25, 0.5]))
+def test_the_voxels_bins_in_lanes_are_each_voxels_bins(o, voxels, res) -> None:
+    """The undecided voxels' bins, computed in lanes, equal the one-voxel computation (origins on
+    voxel faces and corners, inside a voxel, below and above one; every kind of voxel: the
+    origin's, its column, either side of the y axis)."""
+    grid = Grid(x_min=-8 * res, x_max=8 * res, y_min=-8 * res, y_max=8 * res, z_min=-4 * res, z_max=4 * res, voxel=res)
+    lo, dims = np.asarray(grid.lower_key, np.int64), np.asarray(grid.dims_xyz, np.int64)
+    origin = np.asarray(o, np.float32)
+    vs = np.asarray(voxels + [int(np.ravel_multi_index((4, 8, 8), (8, 16, 16)))], np.int64)  # one near the origin
+    out = np.empty((4, len(vs)), np.int64)
+    _voxels_bins(vs, len(vs), origin, float(res), lo, dims, out)
+    for j, v in enumerate(vs):
+        assert tuple(out[:, j]) == _voxel_bins(v, origin, float(res), lo, dims)
+
