@@ -21,15 +21,17 @@ from wysiwyg.pipeline.sweeps import DT, SAMPLE_COLUMNS, SampleSweeps
 from wysiwyg.pipeline.traversal import ngjit
 
 # Both paths are exact. The online pass re-traces the rays in the pasted objects' angular
-# footprint, so its cost follows that footprint, not the object count: measured on the paper grid
-# (bench/loader_bench.py --samples 120, 0 to 6 objects; the full recompute 1.1-1.4x a plain
-# raycast), it is 0.22-0.76x of the full recompute while the objects' summed azimuth span stays
-# under 1 rad (median 0.35x), 0.47-1.19x up to 1.5 rad, 0.69-1.44x up to 2.5 (median 0.88x), and
-# 1.2x-1.6x beyond; a box within 2 m of the sensor puts every direction in its window. Thresholds
-# refitted on those samples (1.0-2.5 rad, 2-4 m) did no better than these by more than 0.5 % of
-# the overhead. At the tiny grid the full recompute is cheaper whatever the count.
-ONLINE_MAX_SPAN = 2.5  # rad, the pasted boxes' azimuth spans summed, seen from the keyframe sensor
-ONLINE_MIN_DISTANCE = 2.0  # m, the nearest pasted box corner from the keyframe sensor (BEV)
+# footprint, so its cost follows that footprint, not the object count; the full recompute costs
+# about a plain raycast plus the pasted rays whatever the footprint (1.2-1.7x of one at the paper
+# grid). Measured on the paper grid (bench/loader_bench.py --samples 80, 0 to 6 objects, Intel
+# Xeon Ice Lake VM): the online pass is 0.3-0.7x of the full recompute while the objects' summed
+# azimuth span stays under 1 rad, 0.5-1.2x up to 1.3 rad, and 0.7-2.2x beyond; a box within 3 m
+# of the sensor puts most directions in its window. These thresholds, fitted on either half of
+# those samples, did best on the other half too (0.52-0.66x of a raycast against 0.58-0.72x with
+# the 2.5 rad and 2 m fitted earlier on a Zen 3 VM, where the one-ray walks were cheaper). At the
+# tiny grid the full recompute is cheaper whatever the count.
+ONLINE_MAX_SPAN = 1.3  # rad, the pasted boxes' azimuth spans summed, seen from the keyframe sensor
+ONLINE_MIN_DISTANCE = 3.0  # m, the nearest pasted box corner from the keyframe sensor (BEV)
 ONLINE_MIN_VOXELS = 2_000_000
 
 

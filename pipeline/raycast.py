@@ -347,9 +347,9 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
 class AugmentScratch:
     """The per-voxel stamps, blockers and label planes of :func:`augmented_counts`, kept between
     calls (one per loader process): stamps grow by the sweeps of each call, and the rest is left
-    cleared, so nothing is zeroed per call. Small dtypes, as the walks touch them at random (56 MB
-    at the paper grid, and the list of a sweep's drilled voxels, touched only as far as it is
-    used)."""
+    cleared, so nothing is zeroed per call. Small dtypes, as the walks touch them at random (45 MB
+    at the paper grid, and 20 MB for the list of a sweep's drilled voxels, touched only as far as
+    it is used)."""
 
     MAX_MARK = np.iinfo(np.uint16).max - 1
 
