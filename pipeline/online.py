@@ -115,7 +115,7 @@ def _voxel_bins(v, origin, res, lo, dims):
 @ngjit
 def _voxels_bins(vs, n, origin, res, lo, dims, out):
     """:func:`_voxel_bins` of the voxels vs[:n] into out (4, n): e0, e1, a0, a1. The same values, in
-    loops without a branch that run in lanes (118 -> 20 ns a voxel): the extreme directions into a
+    loops without a branch that run in lanes (118 -> 27 ns a voxel): the extreme directions into a
     box that holds neither the origin nor its vertical are those of two of its four (x, y) corners,
     so the azimuths are the least and the greatest of the four (seen from the other side of the y
     axis, turned by pi, where the box lies left of the origin: no wrap between them)."""

@@ -734,10 +734,11 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     """:func:`walk` of the rays from the origin o (float32) to points[rays[k]] for k in [start,
     stop) (rays None: to points[k]), for the marking visits only (marks and free_mark, with occ_mark
     given or None; or the stamp free_mark into misses), which are idempotent and commute: the same
-    voxels are marked as by walk, ray by ray. Returns the number of visits (the sum of walk's, less
-    the blocked rays'). With blocker (an array; occ_mark and misses None), a ray stops at the first
-    voxel whose blocker entry is set, marking nothing there or after, and blocked[k] is set (as walk
-    returns -1 for it); the other rays' entries are left as they are.
+    voxels are marked as by walk, ray by ray. Returns the number of visits (the sum of walk's; not
+    defined with a blocker, which no caller counts). With blocker (an array; occ_mark and misses
+    None), a ray stops at the first voxel whose blocker entry is set, marking nothing there or
+    after, and blocked[k] is set (as walk returns -1 for it); the other rays' entries are left as
+    they are.
 
     Four rays are walked at once, one per lane of a vector (:mod:`wysiwyg.pipeline.lanes`), by
     OctoMap's rule on every step without a branch: each lane takes the axis of the smallest tMax
