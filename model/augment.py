@@ -16,7 +16,7 @@ from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Augment, AugmentConfig, Grid
 from wysiwyg.pipeline.objects import ObjectDatabase, points_in_box
 from wysiwyg.pipeline.online import OnlineScratch, online_codes
-from wysiwyg.pipeline.store import decode_counts, encode_counts
+from wysiwyg.pipeline.store import COUNT_BITS, HIT_STEP, MISS_STEP, decode_counts, encode_counts
 from wysiwyg.pipeline.sweeps import DT, SAMPLE_COLUMNS, SampleSweeps
 from wysiwyg.pipeline.traversal import ngjit
 
@@ -204,9 +204,12 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
         keep_p, keep_q = online_codes(codes, scene.sample.points, removed, pasted, objects, scene.sample.origins,
                                       grid, mode, scratch.online)
     else:
-        out = raycast.augmented_counts(scene.sample.points, removed, pasted, objects, scene.sample.origins, grid,
-                                       mode, scratch.full)
-        codes, keep_p, keep_q = encode_counts(out.counts), out.keep_points, out.keep_pasted
+        args = (scene.sample.points, removed, pasted, objects, scene.sample.origins, grid)
+        if len(scene.sample) < 1 << COUNT_BITS:  # the counts fit the codes whatever the labels
+            codes, keep_p, keep_q = raycast.augmented_codes(*args, HIT_STEP, MISS_STEP, mode, scratch.full)
+        else:  # (encode_counts refuses counts that do not fit)
+            out = raycast.augmented_counts(*args, mode, scratch.full)
+            codes, keep_p, keep_q = encode_counts(out.counts), out.keep_points, out.keep_pasted
     keyframe = decode_counts(codes).labels() if len(scene.sample) == 1 else None  # one sweep: the keyframe's volume
     kept_pasted = np.concatenate([scene.pasted] + [np.compress(kq, q, axis=0) for q, kq in zip(pasted, keep_q,
                                                                                               strict=True)])

@@ -63,7 +63,7 @@ from wysiwyg.pipeline.traversal import (
 )
 
 __all__ = ["FREE", "MODES", "OCCUPIED", "UNKNOWN", "Mode", "AugmentScratch", "AugmentedCounts", "AugmentedSweep",
-           "TemporalCounts", "augmented_counts", "augmented_visibility",
+           "TemporalCounts", "augmented_codes", "augmented_counts", "augmented_visibility",
            "instantaneous_visibility", "temporal_counts", "temporal_logodds", "trace_ray", "voxel_steps"]
 
 MAX_SWEEPS = 63  # per-sweep stamps 2s + 1 and 2s + 2 fit an int8
@@ -213,9 +213,20 @@ def _flush_planes(plane, occ, hits, misses):
 
 
 @ngjit
+def _flush_codes(plane, occ, codes, hit_step, miss_step):
+    """codes = hits * hit_step + misses * miss_step of the planes' bits (as :func:`_flush_planes`
+    counts them), written over codes' contents; both planes are zeroed."""
+    for v in range(plane.shape[0]):
+        o = occ[v]
+        codes[v] = np.uint8(popcount(o) * hit_step + popcount(plane[v] & ~o) * miss_step)
+        plane[v] = 0
+        occ[v] = 0
+
+
+@ngjit
 def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, origins, res, lo, dims, mode,
                              base, blocker_q, p_stamp, drilled, drilled_list, plane, occ, hits, misses,
-                             keep_p, keep_q):
+                             codes, hit_step, miss_step, keep_p, keep_q):
     """Alg. 1 over every sweep at once, summed into hits and misses. Per sweep s: the pasted
     endpoints' voxels block (blocker_q: object + 1, -1 for several objects; zero on entry, and
     cleared after each sweep), the real endpoints' voxels are marked (p_stamp: base + s + 1); rays
@@ -229,7 +240,10 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
     pasted ray drilled a real endpoint's voxel (never a pasted endpoint's, which blocks it): it is
     free, its occ bit cleared at the sweep's end. So a ray that cannot meet a pasted voxel (its
     segment misses the boxes of every object's pasted voxels), most of them, costs what it costs
-    the temporal raycast: its walk and one bit at its endpoint."""
+    the temporal raycast: its walk and one bit at its endpoint.
+
+    With codes non-empty (at most PLANE_SWEEPS sweeps: one flush), the labels go to codes instead
+    (written over, hits * hit_step + misses * miss_step), and hits and misses are not touched."""
     inv_res = 1.0 / res
     buf = ray_buffer(dims)
     n_obj = pasted_object.max() + 1 if pasted_object.shape[0] else 0
@@ -340,7 +354,10 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             if v != NO_VOXEL:
                 keep_q[i] = (occ[v] & bit) != 0
                 blocker_q[v] = 0  # (for the next sweep)
-        if s % PLANE_SWEEPS == PLANE_SWEEPS - 1 or s == n_sweeps - 1:
+        if codes.shape[0]:
+            if s == n_sweeps - 1:
+                _flush_codes(plane, occ, codes, hit_step, miss_step)
+        elif s % PLANE_SWEEPS == PLANE_SWEEPS - 1 or s == n_sweeps - 1:
             _flush_planes(plane, occ, hits, misses)
 
 
@@ -390,6 +407,37 @@ def augmented_counts(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray]
     points pasted[s] (M_s, >=3) of objects pasted_objects[s]; the labels summed as hits and misses
     and, per sweep, which points survive. One pass that touches only the voxels the rays visit;
     ``scratch`` is kept between calls (a new one costs a full-grid allocation)."""
+    n_vox = int(np.prod(grid.shape))
+    hits = np.zeros(n_vox, np.uint8)
+    misses = np.zeros(n_vox, np.uint8)
+    keep_p, keep_q = _augmented(sweeps, removed, pasted, pasted_objects, origins, grid, mode, scratch, hits, misses,
+                                np.zeros(0, np.uint8), 0, 0)
+    return AugmentedCounts(TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape)), keep_p, keep_q)
+
+
+def augmented_codes(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray], pasted: Sequence[np.ndarray],
+                    pasted_objects: Sequence[np.ndarray], origins: np.ndarray, grid: Grid, hit_step: int,
+                    miss_step: int, mode: str = "drilling", scratch: AugmentScratch | None = None
+                    ) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+    """:func:`augmented_counts` as one uint8 code a voxel, hits * hit_step + misses * miss_step
+    (the caller's encoding, which must hold counts up to the number of sweeps), written once from
+    the label planes: no count volumes, no zeroing and no encoding pass (5 ms of a loader item at
+    the paper grid). At most PLANE_SWEEPS sweeps. Returns the (Z, Y, X) codes and the keep masks
+    of the original and the pasted points, per sweep."""
+    if len(sweeps) > PLANE_SWEEPS:
+        raise ValueError(f"augmented_codes takes at most {PLANE_SWEEPS} sweeps, got {len(sweeps)}")
+    codes = np.empty(int(np.prod(grid.shape)), np.uint8)  # every voxel written by the flush
+    empty = np.zeros(0, np.uint8)
+    if len(sweeps) == 0:
+        codes[:] = 0
+    keep_p, keep_q = _augmented(sweeps, removed, pasted, pasted_objects, origins, grid, mode, scratch, empty, empty,
+                                codes, hit_step, miss_step)
+    return codes.reshape(grid.shape), keep_p, keep_q
+
+
+def _augmented(sweeps, removed, pasted, pasted_objects, origins, grid, mode, scratch, hits, misses, codes, hit_step,
+               miss_step) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The checks and the kernel call of both: the keep masks per sweep."""
     code = int(Mode.parse(mode))
     p, p_off, orig = _stack_sweeps(sweeps, origins)
     if len(pasted) != len(sweeps) or len(pasted_objects) != len(sweeps) or len(removed) != len(sweeps):
@@ -409,17 +457,13 @@ def augmented_counts(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray]
     if scratch is None or scratch.shape != grid.shape:
         scratch = AugmentScratch(grid)
     res, lo, dims = grid_args(grid)
-    n_vox = int(np.prod(grid.shape))
-    hits = np.zeros(n_vox, np.uint8)
-    misses = np.zeros(n_vox, np.uint8)
     keep_p = np.zeros(p.shape[0], np.bool_)
     keep_q = np.zeros(q.shape[0], np.bool_)
     _augmented_counts_kernel(p, p_off, skip, q, q_off, obj, orig, res, lo, dims, code, scratch.marks(len(sweeps)),
                              scratch.blocker_q, scratch.p_stamp, scratch.drilled, scratch.drilled_list,
-                             scratch.plane, scratch.occ, hits, misses, keep_p, keep_q)
-    return AugmentedCounts(TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape)),
-                           [keep_p[p_off[i]:p_off[i + 1]] for i in range(len(sweeps))],
-                           [keep_q[q_off[i]:q_off[i + 1]] for i in range(len(sweeps))])
+                             scratch.plane, scratch.occ, hits, misses, codes, hit_step, miss_step, keep_p, keep_q)
+    return ([keep_p[p_off[i]:p_off[i + 1]] for i in range(len(sweeps))],
+            [keep_q[q_off[i]:q_off[i + 1]] for i in range(len(sweeps))])
 
 
 def instantaneous_visibility(points: np.ndarray, origin: np.ndarray, grid: Grid,

@@ -17,6 +17,8 @@ from reference_raycast import (
 )
 from wysiwyg.pipeline import raycast, traversal
 from wysiwyg.pipeline.config import Grid, LogOddsConfig
+from wysiwyg.pipeline.raycast import TemporalCounts
+from wysiwyg.pipeline.store import HIT_STEP, MISS_STEP, encode_counts
 
 GRID = Grid(x_min=-4.0, x_max=4.0, y_min=-4.0, y_max=4.0, z_min=-2.0, z_max=2.0, voxel=0.5)
 PROPERTY = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -501,6 +503,14 @@ def test_alg1_equals_reference_and_invariants(scene) -> None:
                 assert v[0] not in kept_rays
 
 
+def test_the_codes_of_alg1_take_at_most_one_word_of_sweeps() -> None:
+    n = raycast.PLANE_SWEEPS + 1
+    empty = [np.zeros((0, 3), np.float32)] * n
+    with pytest.raises(ValueError, match="at most 16 sweeps"):
+        raycast.augmented_codes(empty, [np.zeros(0, bool)] * n, empty, [np.zeros(0, np.int64)] * n, np.zeros((n, 3)),
+                                GRID, HIT_STEP, MISS_STEP)
+
+
 def test_alg1_rejects_a_bad_mode() -> None:
     with pytest.raises(ValueError, match="mode"):
         raycast.augmented_visibility(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1), (0, 0, 0), GRID, "drill")
@@ -540,6 +550,11 @@ def test_fused_alg1_over_sweeps_equals_the_per_sweep_reference(scene) -> None:
         np.testing.assert_array_equal(out.counts.hits, hits)
         np.testing.assert_array_equal(out.counts.misses, misses)
         for ours, ref in zip(out.keep_points + out.keep_pasted, keep_p + keep_q, strict=True):
+            np.testing.assert_array_equal(ours, ref)
+        # the same labels written straight as the store's codes
+        codes, cp, cq = raycast.augmented_codes(p, removed, q, obj, origins, GRID, HIT_STEP, MISS_STEP, mode, scratch)
+        np.testing.assert_array_equal(codes, encode_counts(TemporalCounts(hits, misses)))
+        for ours, ref in zip(cp + cq, keep_p + keep_q, strict=True):
             np.testing.assert_array_equal(ours, ref)
 
 
