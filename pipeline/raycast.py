@@ -420,12 +420,17 @@ def augmented_codes(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray],
                     miss_step: int, mode: str = "drilling", scratch: AugmentScratch | None = None
                     ) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
     """:func:`augmented_counts` as one uint8 code a voxel, hits * hit_step + misses * miss_step
-    (the caller's encoding, which must hold counts up to the number of sweeps), written once from
-    the label planes: no count volumes, no zeroing and no encoding pass (5 ms of a loader item at
-    the paper grid). At most PLANE_SWEEPS sweeps. Returns the (Z, Y, X) codes and the keep masks
-    of the original and the pasted points, per sweep."""
-    if len(sweeps) > PLANE_SWEEPS:
-        raise ValueError(f"augmented_codes takes at most {PLANE_SWEEPS} sweeps, got {len(sweeps)}")
+    (the caller's encoding: hit_step > miss_step > 0), written once from the label planes: no
+    count volumes, no zeroing and no encoding pass (3-9 ms of a heavy loader item at the paper
+    grid). At most PLANE_SWEEPS sweeps, and no more than the codes can hold the counts of.
+    Returns the (Z, Y, X) codes and the keep masks of the original and the pasted points, per
+    sweep."""
+    n = len(sweeps)
+    if n > PLANE_SWEEPS:
+        raise ValueError(f"augmented_codes takes at most {PLANE_SWEEPS} sweeps, got {n}")
+    if not 0 < miss_step < hit_step or n * hit_step > 255 or n * miss_step >= hit_step:
+        raise ValueError(f"codes of hits * {hit_step} + misses * {miss_step} cannot hold the counts of {n} sweeps "
+                         "in a byte; use augmented_counts")
     codes = np.empty(int(np.prod(grid.shape)), np.uint8)  # every voxel written by the flush
     empty = np.zeros(0, np.uint8)
     if len(sweeps) == 0:

@@ -503,10 +503,13 @@ def test_alg1_equals_reference_and_invariants(scene) -> None:
                 assert v[0] not in kept_rays
 
 
-def test_the_codes_of_alg1_take_at_most_one_word_of_sweeps() -> None:
-    n = raycast.PLANE_SWEEPS + 1
+@pytest.mark.parametrize(("n", "message"), [(raycast.PLANE_SWEEPS + 1, "at most 16 sweeps"),
+                                            (16, "cannot hold the counts of 16 sweeps")])
+def test_the_codes_of_alg1_refuse_more_sweeps_than_they_hold(n, message) -> None:
+    """One word of label planes a voxel, and codes whose fields the counts cannot overflow: the
+    store's codes (hits * 16 + misses) hold 15 sweeps."""
     empty = [np.zeros((0, 3), np.float32)] * n
-    with pytest.raises(ValueError, match="at most 16 sweeps"):
+    with pytest.raises(ValueError, match=message):
         raycast.augmented_codes(empty, [np.zeros(0, bool)] * n, empty, [np.zeros(0, np.int64)] * n, np.zeros((n, 3)),
                                 GRID, HIT_STEP, MISS_STEP)
 
