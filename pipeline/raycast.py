@@ -431,10 +431,8 @@ def augmented_codes(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray],
     if not 0 < miss_step < hit_step or n * hit_step > 255 or n * miss_step >= hit_step:
         raise ValueError(f"codes of hits * {hit_step} + misses * {miss_step} cannot hold the counts of {n} sweeps "
                          "in a byte; use augmented_counts")
-    codes = np.empty(int(np.prod(grid.shape)), np.uint8)  # every voxel written by the flush
+    codes = np.empty(int(np.prod(grid.shape)), np.uint8)  # every voxel written by the flush (one sweep at least)
     empty = np.zeros(0, np.uint8)
-    if len(sweeps) == 0:
-        codes[:] = 0
     keep_p, keep_q = _augmented(sweeps, removed, pasted, pasted_objects, origins, grid, mode, scratch, empty, empty,
                                 codes, hit_step, miss_step)
     return codes.reshape(grid.shape), keep_p, keep_q
