@@ -711,6 +711,17 @@ def _lane_block(ox, oy, oz, sx, sy, sz, qx, qy, qz, n, res, inv_res, lx, ly, lz,
         w_out[5, j] = (ex != sx) | (ey != sy) | (ez != sz)
 
 
+def _ray_numbers(rays, stop):
+    """rays, or for None (the rays are the points) 0, 1, ..., stop - 1."""
+
+
+@overload(_ray_numbers, inline="always", jit_options={"error_model": "numpy"})
+def _ray_numbers_overload(rays, stop):
+    if isinstance(rays, types.NoneType):
+        return lambda rays, stop: np.arange(np.int64(stop))
+    return lambda rays, stop: rays
+
+
 @nb.njit(**JIT)
 def _walk_each(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses,
                blocker, blocked):
@@ -718,7 +729,7 @@ def _walk_each(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, ma
     walk_rays compile faster without a second copy of the walk)."""
     total = 0
     for k in range(start, stop):
-        i = k if rays is None else rays[k]
+        i = rays[k]
         n = walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims, marks, occ_mark,
                  free_mark, misses, blocker, None)
         if blocker is not None and n < 0:
@@ -754,8 +765,10 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     0.66 of the time of :func:`walk` ray by ray (3.8 against 5.7 ms), whose branches on the rarer
     axes' crossings the CPU mispredicts."""
     if not lanes_fit(dims) or end_voxel(ox, oy, oz, inv_res, lo, dims) == NO_VOXEL:
-        return _walk_each(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark,
-                          misses, blocker, blocked)
+        # the rays as an array and the bounds as int64 whatever the caller passes: one compile of
+        # the fallback (a whole walk, 5 s) per kind of visit, not one per caller
+        return _walk_each(ox, oy, oz, points, _ray_numbers(rays, stop), np.int64(start), np.int64(stop), res, inv_res,
+                          lo, dims, marks, occ_mark, free_mark, misses, blocker, blocked)
     lx, ly, lz, nx, ny, nz = lo[0], lo[1], lo[2], dims[0], dims[1], dims[2]
     sx, sy, sz = key(ox, inv_res), key(oy, inv_res), key(oz, inv_res)
     t_block = np.empty((7, LANE_BLOCK), np.float64)

@@ -199,7 +199,8 @@ def test_empty_and_bad_input() -> None:
 
 
 # IEEE division, as the kernels (the lane walk relies on it); not cached on disk, where a helper
-# would keep an inlined walk that has since changed (traversal's cache stamps cover its own modules)
+# would keep an inlined walk that has since changed (traversal's cache stamps cover its own modules).
+# The walk of each ray is traversal's own fallback (walk, ray by ray): compiled once for the kernels.
 _jit = nb.njit(error_model="numpy")
 
 
@@ -210,10 +211,8 @@ def _lanes_against_each_ray(points, rays, origin, res, lo, dims, lane_marks, ray
     ox, oy, oz = origin[0], origin[1], origin[2]
     n_lanes = traversal.walk_rays(ox, oy, oz, points, rays, 0, rays.shape[0], res, inv_res, lo, dims, lane_marks,
                                   None, np.uint8(2), None, None, None)
-    n_each = 0
-    for i in rays:
-        n_each += traversal.walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims,
-                                 ray_marks, None, np.uint8(2), None, None, None)
+    n_each = traversal._walk_each(ox, oy, oz, points, rays, np.int64(0), np.int64(rays.shape[0]), res, inv_res, lo,
+                                  dims, ray_marks, None, np.uint8(2), None, None, None)
     return n_lanes, n_each
 
 
@@ -222,12 +221,11 @@ def _stamps_against_each_ray(points, origin, res, lo, dims, lane_stamps, ray_sta
     """The stamp 7 stored by the lane walk of all points and by the walk of each ray alone."""
     inv_res = 1.0 / res
     ox, oy, oz = origin[0], origin[1], origin[2]
-    n_lanes = traversal.walk_rays(ox, oy, oz, points, None, 0, points.shape[0], res, inv_res, lo, dims, None, None,
+    n = np.int64(points.shape[0])
+    n_lanes = traversal.walk_rays(ox, oy, oz, points, None, 0, n, res, inv_res, lo, dims, None, None,
                                   np.uint16(7), lane_stamps, None, None)
-    n_each = 0
-    for i in range(points.shape[0]):
-        n_each += traversal.walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims,
-                                 None, None, np.uint16(7), ray_stamps, None, None)
+    n_each = traversal._walk_each(ox, oy, oz, points, np.arange(n), np.int64(0), n, res, inv_res, lo, dims, None,
+                                  None, np.uint16(7), ray_stamps, None, None)
     return n_lanes, n_each
 
 
@@ -240,10 +238,8 @@ def _blocked_against_each_ray(points, rays, origin, res, lo, dims, blocker, lane
     ox, oy, oz = origin[0], origin[1], origin[2]
     traversal.walk_rays(ox, oy, oz, points, rays, 0, rays.shape[0], res, inv_res, lo, dims, lane_marks, None,
                         np.uint8(2), None, blocker, lane_blocked)
-    for k in range(rays.shape[0]):
-        i = rays[k]
-        ray_blocked[k] = traversal.walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims,
-                                        ray_marks, None, np.uint8(2), None, blocker, None) < 0
+    traversal._walk_each(ox, oy, oz, points, rays, np.int64(0), np.int64(rays.shape[0]), res, inv_res, lo, dims,
+                         ray_marks, None, np.uint8(2), None, blocker, ray_blocked)
 
 
 def _check_blocked_walks(pts, rays, o, grid, picks) -> None:
