@@ -7,7 +7,7 @@ crosses equal OctoMap's voxel for voxel. A point's voxel is OctoMap's key, floor
 (1 / voxel)) on the float32 coordinate less the grid's lower key: the rule of
 :meth:`~wysiwyg.pipeline.config.Grid.voxel_index`.
 
-Everything here is a numba function inlined into the kernels, or a validating wrapper helper;
+Everything here is a numba function the kernels inline or call, or a validating wrapper helper;
 nothing holds state.
 """
 
@@ -870,9 +870,12 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
         kill[0, :] = 0  # the killed lanes stopped: they take new rays
 
 
-@nb.njit(**JIT, inline="always")
+@nb.njit(**JIT)
 def trace(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, buf):
-    """The voxels a ray marks free, in order from the sensor, written to buf; returns their count."""
+    """The voxels a ray marks free, in order from the sensor, written to buf; returns their count.
+    A call, not inlined: a copy of the walk in each of the six callers made their cold compile
+    about 60 s longer (the full recompute 65 -> 45 s, the online pass 94 -> 49 s), and the loader's
+    items timed the same either way (bench/loader_bench.py, three alternating runs)."""
     return walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, None, 0, 0, None, None, buf)
 
 
