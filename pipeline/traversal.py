@@ -725,8 +725,9 @@ def _ray_numbers_overload(rays, stop):
 @nb.njit(**JIT)
 def _walk_each(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses,
                blocker, blocked):
-    """:func:`walk_rays` by :func:`walk`, ray by ray (a call, not inlined: the kernels that inline
-    walk_rays compile faster without a second copy of the walk)."""
+    """:func:`walk_rays` by :func:`walk`, ray by ray, to points[rays[k]] for k in [start, stop)
+    (rays an array here, the bounds int64: see walk_rays). A call, not inlined: the kernels that
+    inline walk_rays compile faster without a second copy of the walk."""
     total = 0
     for k in range(start, stop):
         i = rays[k]
