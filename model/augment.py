@@ -16,7 +16,7 @@ from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Augment, AugmentConfig, Grid
 from wysiwyg.pipeline.objects import ObjectDatabase, points_in_box
 from wysiwyg.pipeline.online import OnlineScratch, online_codes
-from wysiwyg.pipeline.store import COUNT_BITS, HIT_STEP, MISS_STEP, decode_counts, encode_counts
+from wysiwyg.pipeline.store import HIT_STEP, MISS_STEP, decode_counts, encode_counts
 from wysiwyg.pipeline.sweeps import DT, SAMPLE_COLUMNS, SampleSweeps
 from wysiwyg.pipeline.traversal import ngjit
 
@@ -205,7 +205,7 @@ def paste(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, grid: Grid, mode
                                       grid, mode, scratch.online)
     else:
         args = (scene.sample.points, removed, pasted, objects, scene.sample.origins, grid)
-        if len(scene.sample) < 1 << COUNT_BITS:  # the counts fit the codes whatever the labels
+        if raycast.codes_hold(len(scene.sample), HIT_STEP, MISS_STEP):  # the counts fit whatever the labels
             codes, keep_p, keep_q = raycast.augmented_codes(*args, HIT_STEP, MISS_STEP, mode, scratch.full)
         else:  # (encode_counts refuses counts that do not fit)
             out = raycast.augmented_counts(*args, mode, scratch.full)

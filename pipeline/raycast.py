@@ -63,7 +63,7 @@ from wysiwyg.pipeline.traversal import (
 )
 
 __all__ = ["FREE", "MODES", "OCCUPIED", "UNKNOWN", "Mode", "AugmentScratch", "AugmentedCounts", "AugmentedSweep",
-           "TemporalCounts", "augmented_codes", "augmented_counts", "augmented_visibility",
+           "TemporalCounts", "augmented_codes", "augmented_counts", "augmented_visibility", "codes_hold",
            "instantaneous_visibility", "temporal_counts", "temporal_logodds", "trace_ray", "voxel_steps"]
 
 MAX_SWEEPS = 63  # per-sweep stamps 2s + 1 and 2s + 2 fit an int8
@@ -415,6 +415,14 @@ def augmented_counts(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray]
     return AugmentedCounts(TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape)), keep_p, keep_q)
 
 
+def codes_hold(n_sweeps: int, hit_step: int, miss_step: int) -> bool:
+    """Whether :func:`augmented_codes` takes n_sweeps for codes hits * hit_step + misses *
+    miss_step: one word of label planes, and fields the counts cannot overflow (a byte, misses
+    below one hit step)."""
+    return (n_sweeps <= PLANE_SWEEPS and 0 < miss_step < hit_step and n_sweeps * hit_step <= 255
+            and n_sweeps * miss_step < hit_step)
+
+
 def augmented_codes(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray], pasted: Sequence[np.ndarray],
                     pasted_objects: Sequence[np.ndarray], origins: np.ndarray, grid: Grid, hit_step: int,
                     miss_step: int, mode: str = "drilling", scratch: AugmentScratch | None = None
@@ -428,7 +436,7 @@ def augmented_codes(sweeps: Sequence[np.ndarray], removed: Sequence[np.ndarray],
     n = len(sweeps)
     if n > PLANE_SWEEPS:
         raise ValueError(f"augmented_codes takes at most {PLANE_SWEEPS} sweeps, got {n}")
-    if not 0 < miss_step < hit_step or n * hit_step > 255 or n * miss_step >= hit_step:
+    if not codes_hold(n, hit_step, miss_step):
         raise ValueError(f"codes of hits * {hit_step} + misses * {miss_step} cannot hold the counts of {n} sweeps "
                          "in a byte; use augmented_counts")
     codes = np.empty(int(np.prod(grid.shape)), np.uint8)  # every voxel written by the flush (one sweep at least)

@@ -503,7 +503,8 @@ def test_alg1_equals_reference_and_invariants(scene) -> None:
                                             (16, "cannot hold the counts of 16 sweeps")])
 def test_the_codes_of_alg1_refuse_more_sweeps_than_they_hold(n, message) -> None:
     """One word of label planes a voxel, and codes whose fields the counts cannot overflow: the
-    store's codes (hits * 16 + misses) hold 15 sweeps."""
+    store's codes (hits * 16 + misses) hold 15 sweeps, as codes_hold (the loader's choice) says."""
+    assert raycast.codes_hold(15, HIT_STEP, MISS_STEP) and not raycast.codes_hold(n, HIT_STEP, MISS_STEP)
     empty = [np.zeros((0, 3), np.float32)] * n
     with pytest.raises(ValueError, match=message):
         raycast.augmented_codes(empty, [np.zeros(0, bool)] * n, empty, [np.zeros(0, np.int64)] * n, np.zeros((n, 3)),
