@@ -373,14 +373,25 @@ def _scan_points(points, origin, reach, h, az, need):
     """Every ray's azimuth bin into az (as :func:`ray_azimuths`), and into need whether its point may
     end in a voxel of U or of a pasted ray (:func:`_may_end_in_reach`, reach: the distances to the
     reach columns): in float32, over contiguous copies of the directions, so that each loop runs in
-    eight lanes (with the filter's table look-up in a loop of its own: 2.3 -> 0.9 ms a sample)."""
+    eight lanes (with the filter's table look-up in a loop of its own: 2.3 -> 0.9 ms a sample).
+
+    Returns how many directions are not finite, and writes nothing when there are any: the bins of
+    such a ray are no index. The check rides on the copy (d - d is 0 for a finite d and NaN
+    otherwise), so the points need no check of their own before the pass."""
     n = points.shape[0]
     ox, oy, oz = np.float32(origin[0]), np.float32(origin[1]), np.float32(origin[2])
     dx, dy, dz = np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.float32)
+    nan_sum = np.float32(0.0)
     for i in range(n):
         dx[i] = np.float32(points[i, 0]) - ox
         dy[i] = np.float32(points[i, 1]) - oy
         dz[i] = np.float32(points[i, 2]) - oz
+        nan_sum += (dx[i] - dx[i]) + (dy[i] - dy[i]) + (dz[i] - dz[i])
+    if nan_sum != 0.0:  # NaN: some direction is not finite (counted only then)
+        bad = 0
+        for i in range(n):
+            bad += not (math.isfinite(dx[i]) and math.isfinite(dy[i]) and math.isfinite(dz[i]))
+        return bad
     for i in range(n):
         az[i] = azimuth_bin_32(dx[i], dy[i])
     scale = np.empty(N_AZ, np.float32)
@@ -392,20 +403,34 @@ def _scan_points(points, origin, reach, h, az, need):
     limits = _reach_limits(h)
     for i in range(n):
         need[i] = _reach_test(dx[i], dy[i], dz[i], column_scale[i], limits)
+    return 0
 
 
 @ngjit
-def _real_endpoints(points, removed, any_removed, need, res, lo, dims, end_p, ends, holds_p, ended):
-    """The real points' end voxels (NO_VOXEL for those that cannot end in a voxel of U or of a pasted
-    ray, need false, with no points removed) into end_p, their counts into ends, and holds_p where
-    points are removed; the points with an end voxel are listed in ended, and their count returned
-    (the keep masks and the clearing visit only them)."""
+def _listed_points(need, any_removed, listed):
+    """The points the endpoint tables and the window read, in order, into listed: those that may end
+    in a voxel of U or of a pasted ray (every point where points are removed); returns their count.
+    The others (four in five on the synthetic mini_train) are kept, in no window and in no
+    table, and the passes after the scan never visit them but to find the rays outside W."""
+    n = 0
+    if any_removed:
+        for i in range(need.shape[0]):
+            listed[i] = i
+        return need.shape[0]
+    for i in range(need.shape[0]):
+        listed[n] = i  # branch-free: the slot is taken only where need[i]
+        n += need[i]
+    return n
+
+
+@ngjit
+def _real_endpoints(points, removed, any_removed, listed, res, lo, dims, end_p, ends, holds_p, ended):
+    """The listed points' end voxels into end_p (only theirs: no pass reads another point's), their
+    counts into ends, and holds_p where points are removed; the points with an end voxel are listed
+    in ended, and their count returned (the keep masks and the clearing visit only them)."""
     inv_res = 1.0 / res
     n_ended = 0
-    for i in range(points.shape[0]):
-        if not any_removed and not need[i]:
-            end_p[i] = NO_VOXEL
-            continue
+    for i in listed:
         v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
         end_p[i] = v
         if v != NO_VOXEL:
@@ -421,7 +446,8 @@ def _real_endpoints(points, removed, any_removed, need, res, lo, dims, end_p, en
 def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, mode, codes, hit_step, miss_step,
                 n_sweeps, stamp, keep_p, keep_q, scratch, buf):
     """One sweep: updates the codes (a hit adds hit_step, a miss miss_step) in place from the original
-    to the augmented labels."""
+    to the augmented labels. Returns 0, or the count of the real points that are not finite (then
+    it changes nothing; the pasted points are checked before the call)."""
     inv_res = 1.0 / res
     blocker_q = scratch.blocker_q
     holds_p = scratch.holds_p
@@ -458,20 +484,31 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         _fill_bins(_voxel_bins(touched[j], origin, res, lo, dims), bin_mark, columns, 1)
     # holds_p (a kept real point ends here) is written only where points are removed; otherwise
     # it is ends' low half being nonzero, which the passes read anyway. Only the points that may
-    # end in a voxel of U or of a pasted ray enter the tables (the others' end_p is NO_VOXEL: they
-    # are kept, as their voxel is not in U)
+    # end in a voxel of U or of a pasted ray are listed and enter the tables (the others' end_p is
+    # never written nor read: they are kept, as their voxel is not in U)
     any_removed = removed.any()
     az = np.empty(n_p, np.int32)
     need = np.empty(n_p, np.bool_)
-    _scan_points(points, origin, _reach_distances(columns, ray_azimuths(pasted, origin), scratch.reach),
-                 _HALF_DIAGONAL * res, az, need)
+    bad = _scan_points(points, origin, _reach_distances(columns, ray_azimuths(pasted, origin), scratch.reach),
+                       _HALF_DIAGONAL * res, az, need)
+    if bad:  # nothing walked yet: leave the scratch cleared, and say how many
+        for j in range(n_touched):
+            flags[np.uint64(touched[j])] = 0
+        for i in range(n_q):
+            if end_q[i] != NO_VOXEL:
+                blocker_q[end_q[i]] = 0
+        bin_mark[:] = 0
+        columns[:] = 0
+        return bad
+    listed = np.empty(n_p, np.int64)
+    listed = listed[:_listed_points(need, any_removed, listed)]
     ended = np.empty(n_p, np.int64)
-    n_ended = _real_endpoints(points, removed, any_removed, need, res, lo, dims, end_p, ends, holds_p, ended)
+    n_ended = _real_endpoints(points, removed, any_removed, listed, res, lo, dims, end_p, ends, holds_p, ended)
     bins = np.full(n_p, -1, np.int32)  # computed where a column is marked
-    in_w = np.empty(n_p, np.bool_)
+    in_w = np.zeros(n_p, np.bool_)
     w_rays = np.empty(n_p, np.int64)
     n_w = 0
-    for i in range(n_p):
+    for i in listed:  # W's rays are among them: a marked column is a reach column, where need holds
         in_w[i] = removed[i]
         if columns[az[i]] & 1:
             bins[i] = _ray_bin(points, i, origin, az[i])
@@ -667,6 +704,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             blocker_q[v] = 0
     bin_mark[:] = 0
     columns[:] = 0
+    return 0
 
 
 _Scratch = namedtuple("_Scratch", "blocker_q holds_p ends flags touched "
@@ -745,14 +783,16 @@ def online_codes(codes: np.ndarray, sweeps: list[np.ndarray], removed: list[np.n
     keep_p, keep_q = [], []
     for s, origin in enumerate(np.asarray(origins)):
         stamp = scratch.next_stamp()
-        p = as_points(sweeps[s], f"sweep {s}")
+        p = as_points(sweeps[s], f"sweep {s}", check_finite=False)  # the pass checks them, in its scan
         q = as_points(pasted[s], f"pasted points of sweep {s}")
         kp = np.zeros(len(p), np.bool_)
         kq = np.zeros(len(q), np.bool_)
-        _sweep_pass(p, np.ascontiguousarray(removed[s], np.bool_), q,
-                    np.ascontiguousarray(pasted_object[s], np.int64), as_origin(origin),
-                    res, lo, dims, int(mode_code), flat, HIT_STEP, MISS_STEP, len(origins), stamp, kp, kq,
-                    scratch.arrays, buf)
+        bad = _sweep_pass(p, np.ascontiguousarray(removed[s], np.bool_), q,
+                          np.ascontiguousarray(pasted_object[s], np.int64), as_origin(origin),
+                          res, lo, dims, int(mode_code), flat, HIT_STEP, MISS_STEP, len(origins), stamp, kp, kq,
+                          scratch.arrays, buf)
+        if bad:
+            raise ValueError(f"sweep {s} holds {bad} non-finite points; drop them before casting")
         keep_p.append(kp)
         keep_q.append(kq)
     return keep_p, keep_q

@@ -896,15 +896,18 @@ def _count_non_finite(points):
     return bad
 
 
-def as_points(points: np.ndarray, what: str) -> np.ndarray:
+def as_points(points: np.ndarray, what: str, check_finite: bool = True) -> np.ndarray:
     """Points (N, >=3) as the kernels read them: float32, C-contiguous, x y z finite. The kernels
     read only the first three columns, so an array that is already float32 and C-contiguous is
-    passed on as it is (no copy: sweeps are read as float32 (N, 5))."""
+    passed on as it is (no copy: sweeps are read as float32 (N, 5)). ``check_finite=False`` leaves the
+    finiteness to a kernel that checks it in a pass it makes anyway (and raises as this does)."""
     arr = np.asarray(points)
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise ValueError(f"{what} must be an (N, >=3) array, got shape {arr.shape}")
     if arr.dtype != np.float32 or not arr.flags.c_contiguous:
         arr = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
+    if not check_finite:
+        return arr
     bad = int(_count_non_finite(arr))
     if bad:
         raise ValueError(f"{what} holds {bad} non-finite points; drop them before casting")

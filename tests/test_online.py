@@ -205,6 +205,27 @@ def test_the_scratch_is_the_callers_and_reusable() -> None:
         online_pass(cached, sweeps, removed, pasted, objects, origins, GRID, "drilling", scratch)
 
 
+def test_a_sweep_with_non_finite_points_is_refused_by_name_and_leaves_the_scratch_cleared() -> None:
+    """The pass checks the real points in its own scan (no check of its own before it): it names the
+    sweep and the count, and a later call on the same scratch is exact."""
+    sweeps, pasted, objects, origins = _wall_scene(np.random.default_rng(4))
+    grid = Grid(x_min=-8, x_max=8, y_min=-8, y_max=8, z_min=-2, z_max=2, voxel=0.25)
+    cached = raycast.temporal_counts(sweeps, origins, grid)
+    removed = [np.zeros(len(p), bool) for p in sweeps]
+    scratch = OnlineScratch(grid)
+    broken = [p.copy() for p in sweeps]
+    broken[1][3, 0] = np.nan
+    broken[1][7, 2] = np.inf
+    with pytest.raises(ValueError, match="sweep 1 holds 2 non-finite points"):
+        online_pass(cached, broken, removed, pasted, objects, origins, grid, "drilling", scratch)
+    for name in ("blocker_q", "holds_p", "ends", "flags", "bin_mark", "cover", "columns"):
+        assert not getattr(scratch.arrays, name).any(), name
+    reused = online_pass(cached, sweeps, removed, pasted, objects, origins, grid, "drilling", scratch)
+    fresh = online_pass(cached, sweeps, removed, pasted, objects, origins, grid, "drilling")
+    np.testing.assert_array_equal(reused.counts.hits, fresh.counts.hits)
+    np.testing.assert_array_equal(reused.counts.misses, fresh.counts.misses)
+
+
 def test_the_cost_model_takes_the_online_pass_for_narrow_far_objects() -> None:
     from wysiwyg.model.augment import online_pays
 
