@@ -714,6 +714,9 @@ STATS = ("rays", "window rays", "window steps", "pasted rays", "pasted steps", "
          "changed voxels", "undecided voxels")
 
 
+_STAMP_MAX = int(np.iinfo(np.uint16).max)  # the prefix stamps' dtype (np.iinfo is dear, once a sweep)
+
+
 class OnlineScratch:
     """The online pass's working arrays for one grid, owned by the caller (one per thread or
     process) and reused between calls: the kernel leaves them cleared, so a call touches only the
@@ -734,7 +737,7 @@ class OnlineScratch:
 
     def next_stamp(self) -> int:
         self.stamp += 1
-        if self.stamp > np.iinfo(np.uint16).max:  # wrapped: start again on a cleared array
+        if self.stamp > _STAMP_MAX:  # wrapped: start again on a cleared array
             self.arrays.prefix[:] = 0
             self.stamp = 1
         return self.stamp

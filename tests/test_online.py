@@ -205,6 +205,25 @@ def test_the_scratch_is_the_callers_and_reusable() -> None:
         online_pass(cached, sweeps, removed, pasted, objects, origins, GRID, "drilling", scratch)
 
 
+def test_the_prefix_stamps_wrap_onto_a_cleared_array() -> None:
+    """The stamps number the sweeps passed (uint16, never cleared between sweeps): a pass across
+    their wrap is exact, and starts again from 1 on a cleared array."""
+    sweeps, pasted, objects, origins = _wall_scene(np.random.default_rng(4))
+    grid = Grid(x_min=-8, x_max=8, y_min=-8, y_max=8, z_min=-2, z_max=2, voxel=0.25)
+    cached = raycast.temporal_counts(sweeps, origins, grid)
+    removed = [np.zeros(len(p), bool) for p in sweeps]
+    scratch = OnlineScratch(grid)
+    online_pass(cached, sweeps, removed, pasted, objects, origins, grid, "drilling", scratch)
+    scratch.stamp = np.iinfo(np.uint16).max - 1  # the next call's second sweep wraps
+    wrapped = online_pass(cached, sweeps, removed, pasted, objects, origins, grid, "drilling", scratch)
+    assert scratch.stamp == len(sweeps) - 1  # sweeps 1, 2, ... took 1, 2, ...
+    fresh = online_pass(cached, sweeps, removed, pasted, objects, origins, grid, "drilling")
+    np.testing.assert_array_equal(wrapped.counts.hits, fresh.counts.hits)
+    np.testing.assert_array_equal(wrapped.counts.misses, fresh.counts.misses)
+    for a, b in zip(wrapped.keep_points, fresh.keep_points, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_a_sweep_with_non_finite_points_is_refused_by_name_and_leaves_the_scratch_cleared() -> None:
     """The pass checks the real points in its own scan (no check of its own before it): it names the
     sweep and the count, and a later call on the same scratch is exact."""
