@@ -368,6 +368,9 @@ def _may_end_in_reach(dx, dy, dz, distance, h):
                        _reach_limits(h))
 
 
+_FLOAT32_MAX = np.float32(np.finfo(np.float32).max)
+
+
 @ngjit
 def _scan_points(points, origin, reach, h, az, need):
     """Every ray's azimuth bin into az (as :func:`ray_azimuths`), and into need whether its point may
@@ -376,18 +379,18 @@ def _scan_points(points, origin, reach, h, az, need):
     eight lanes (with the filter's table look-up in a loop of its own: 2.3 -> 0.9 ms a sample).
 
     Returns how many directions are not finite, and writes nothing when there are any: the bins of
-    such a ray are no index. The check rides on the copy (d - d is 0 for a finite d and NaN
-    otherwise), so the points need no check of their own before the pass."""
+    such a ray are no index. The check rides on the copy (|d| <= the largest float32 fails for inf
+    and NaN; an and of booleans, which lanes can reduce, unlike a float sum: 8 against 18 us a
+    sweep on top of the copy's 31), so the points need no check of their own before the pass."""
     n = points.shape[0]
     ox, oy, oz = np.float32(origin[0]), np.float32(origin[1]), np.float32(origin[2])
     dx, dy, dz = np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.float32)
-    nan_sum = np.float32(0.0)
+    finite = True
     for i in range(n):
-        dx[i] = np.float32(points[i, 0]) - ox
-        dy[i] = np.float32(points[i, 1]) - oy
-        dz[i] = np.float32(points[i, 2]) - oz
-        nan_sum += (dx[i] - dx[i]) + (dy[i] - dy[i]) + (dz[i] - dz[i])
-    if nan_sum != 0.0:  # NaN: some direction is not finite (counted only then)
+        x, y, z = np.float32(points[i, 0]) - ox, np.float32(points[i, 1]) - oy, np.float32(points[i, 2]) - oz
+        dx[i], dy[i], dz[i] = x, y, z
+        finite &= (abs(x) <= _FLOAT32_MAX) & (abs(y) <= _FLOAT32_MAX) & (abs(z) <= _FLOAT32_MAX)
+    if not finite:  # counted only then
         bad = 0
         for i in range(n):
             bad += not (math.isfinite(dx[i]) and math.isfinite(dy[i]) and math.isfinite(dz[i]))
