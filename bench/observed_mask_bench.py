@@ -7,7 +7,7 @@ voxel of the sweeps that observed it, so that a voxel's original label in sweep 
 outside the window. The store holds the counts only (hits * 16 + misses, one byte a voxel). This
 recomputes, for samples spread over the store, each sweep's labels from its points (checked
 against the stored codes), builds the mask, and writes the codes and three forms of the mask as
-one-sample zarr chunks with the store's codec (zstd, level 3): the whole mask (uint16); the mask
+one-sample zarr chunks with the store's codec (store.COMPRESSOR): the whole mask (uint16); the mask
 only where the codes leave the sweeps undecided (observed in some sweeps, not all); and that, less
 the voxels with a hit (the pass reads the mask only where no endpoint decides a label). Prints KB
 per sample of each, and what the store would weigh with the smallest, against its goal of 300 KB.
@@ -23,9 +23,8 @@ import numpy as np
 import zarr
 from common import machine, table
 from wysiwyg.pipeline import raycast
-from wysiwyg.pipeline.store import COMPLETE, VisibilityStore, encode_counts
+from wysiwyg.pipeline.store import COMPLETE, COMPRESSOR, VisibilityStore, encode_counts
 from wysiwyg.pipeline.sweeps import read_sample
-from zarr.codecs import ZstdCodec
 
 STORE_GOAL_KB = 300
 
@@ -33,7 +32,7 @@ STORE_GOAL_KB = 300
 def compressed_kb(volume: np.ndarray, where: Path) -> float:
     """KB of one volume written as a single zarr chunk with the store's codec."""
     arr = zarr.create_array(str(where), shape=volume.shape, dtype=volume.dtype, chunks=volume.shape,
-                            compressors=ZstdCodec(level=3), fill_value=0)
+                            compressors=COMPRESSOR, fill_value=0)
     arr[...] = volume
     return sum(p.stat().st_size for p in where.rglob("*") if p.is_file() and p.name != "zarr.json") / 1024
 

@@ -48,6 +48,7 @@ from wysiwyg.pipeline.traversal import (
     atan2_approx_inlined,
     azimuth_bin_32,
     azimuth_range,
+    count_non_finite,
     end_voxel,
     grid_args,
     ngjit,
@@ -390,11 +391,8 @@ def _scan_points(points, origin, reach, h, az, need):
         x, y, z = np.float32(points[i, 0]) - ox, np.float32(points[i, 1]) - oy, np.float32(points[i, 2]) - oz
         dx[i], dy[i], dz[i] = x, y, z
         finite &= (abs(x) <= _FLOAT32_MAX) & (abs(y) <= _FLOAT32_MAX) & (abs(z) <= _FLOAT32_MAX)
-    if not finite:  # counted only then
-        bad = 0
-        for i in range(n):
-            bad += not (math.isfinite(dx[i]) and math.isfinite(dy[i]) and math.isfinite(dz[i]))
-        return bad
+    if not finite:  # counted only then (at least one: a finite point this far from the origin is no direction)
+        return max(1, count_non_finite(points))
     for i in range(n):
         az[i] = azimuth_bin_32(dx[i], dy[i])
     scale = np.empty(N_AZ, np.float32)
@@ -443,6 +441,19 @@ def _real_endpoints(points, removed, any_removed, listed, res, lo, dims, end_p, 
             if any_removed and not removed[i]:
                 holds_p[v] = True
     return n_ended
+
+
+@ngjit
+def _clear_pasted_tables(flags, touched, n_touched, blocker_q, end_q, bin_mark, columns):
+    """Clears what a sweep's pass wrote before its scan, and U's flags: the flags where U is, the
+    pasted endpoints' blockers, the window's bins and columns."""
+    for j in range(n_touched):
+        flags[np.uint64(touched[j])] = 0
+    for v in end_q:
+        if v != NO_VOXEL:
+            blocker_q[v] = 0
+    bin_mark[:] = 0
+    columns[:] = 0
 
 
 @ngjit
@@ -495,13 +506,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     bad = _scan_points(points, origin, _reach_distances(columns, ray_azimuths(pasted, origin), scratch.reach),
                        _HALF_DIAGONAL * res, az, need)
     if bad:  # nothing walked yet: leave the scratch cleared, and say how many
-        for j in range(n_touched):
-            flags[np.uint64(touched[j])] = 0
-        for i in range(n_q):
-            if end_q[i] != NO_VOXEL:
-                blocker_q[end_q[i]] = 0
-        bin_mark[:] = 0
-        columns[:] = 0
+        _clear_pasted_tables(flags, touched, n_touched, blocker_q, end_q, bin_mark, columns)
         return bad
     listed = np.empty(n_p, np.int64)
     listed = listed[:_listed_points(need, any_removed, listed)]
@@ -694,19 +699,12 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             keep_q[i] = _occupied_after(flags[v], ends[v])
     # clear the scratch for the next sweep: the flags where U is, the endpoint tables where they
     # were written (the endpoints' voxels only)
-    for j in range(n_u):
-        flags[np.uint64(touched[j])] = 0
     for i in ended[:n_ended]:
         v = end_p[i]
         ends[v] = 0
         if any_removed:
             holds_p[v] = False
-    for i in range(n_q):
-        v = end_q[i]
-        if v != NO_VOXEL:
-            blocker_q[v] = 0
-    bin_mark[:] = 0
-    columns[:] = 0
+    _clear_pasted_tables(flags, touched, n_u, blocker_q, end_q, bin_mark, columns)
     return 0
 
 

@@ -39,7 +39,7 @@ from zarr.codecs import ZstdCodec
 
 STORE_FORMAT = 2  # 2: the object database written per sample, no join
 PENDING, COMPLETE, BAD = 0, 1, -1
-_COMPRESSOR = ZstdCodec(level=3)
+COMPRESSOR = ZstdCodec(level=3)
 COUNT_BITS = 4  # hits and misses, one nibble each: at most 15 sweeps
 
 
@@ -161,7 +161,7 @@ def _write_array(group: zarr.Group, name: str, data: np.ndarray) -> None:
             arr[...] = data.astype(object)
     else:
         arr = group.create_array(name, shape=data.shape, dtype=data.dtype,
-                                 chunks=tuple(max(1, s) for s in data.shape), compressors=_COMPRESSOR)
+                                 chunks=tuple(max(1, s) for s in data.shape), compressors=COMPRESSOR)
         if data.size:
             arr[...] = data
 
@@ -184,9 +184,9 @@ class VisibilityStore:
         n = len(index)
         shape = (n, *spec.grid.shape)
         group.create_array("instantaneous", shape=shape, dtype="int8", chunks=(1, *spec.grid.shape),
-                           compressors=_COMPRESSOR, fill_value=0)
+                           compressors=COMPRESSOR, fill_value=0)
         group.create_array("temporal", shape=shape, dtype="uint8", chunks=(1, *spec.grid.shape),
-                           compressors=_COMPRESSOR, fill_value=0)
+                           compressors=COMPRESSOR, fill_value=0)
         group.create_array("status", shape=(n,), dtype="int8", chunks=(1,), fill_value=PENDING)
         group.create_array("nonfinite", shape=(n,), dtype="int32", chunks=(1,), fill_value=0)
         if spec.objects:

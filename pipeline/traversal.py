@@ -888,7 +888,8 @@ def ray_buffer(dims):
 
 
 @ngjit
-def _count_non_finite(points):
+def count_non_finite(points):
+    """How many of the points (N, >=3) have an x, y or z that is not finite."""
     bad = 0
     for i in range(points.shape[0]):
         if not (math.isfinite(points[i, 0]) and math.isfinite(points[i, 1]) and math.isfinite(points[i, 2])):
@@ -908,7 +909,7 @@ def as_points(points: np.ndarray, what: str, check_finite: bool = True) -> np.nd
         arr = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
     if not check_finite:
         return arr
-    bad = int(_count_non_finite(arr))
+    bad = int(count_non_finite(arr))
     if bad:
         raise ValueError(f"{what} holds {bad} non-finite points; drop them before casting")
     return arr
