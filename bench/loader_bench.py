@@ -4,10 +4,13 @@ and a plain temporal raycast of the same sweeps.
     .venv/bin/python bench/loader_bench.py --store cache/v1.0-mini-mini_train-paper.zarr \\
         [--config paper] [--samples 20] [--mode drilling] [--repeat 3] [--json PATH]
 
-For the same samples and the same pasted objects (the config's sampling, seed 0): ms per item with
+For the same samples (spread evenly over the dataset: its scenes differ in what can be pasted, so
+the first N samples are not the dataset's mean) and the same pasted objects (the config's
+sampling, seed 0): ms per item with
 augmentation none, the loader's choice of path, the full recompute and the online pass; the
 objects pasted; the raycast of the sample's own sweeps (what the store saves); the overhead ratio
-(item with pasting minus item without, over the raycast). Every timed item of the loader's choice
+(item with pasting minus item without, over the raycast), and per path the loader took its
+samples' own overhead and their share of the mean. Every timed item of the loader's choice
 and of the online pass is checked against the full recompute (points and volume); a difference
 exits non-zero. One thread. Each time is the best of --repeat runs of the same item (the VM's
 neighbours add tens of percent to single runs); the object database's opened arrays are
@@ -46,11 +49,32 @@ def timed(ds: StoreDataset, k: int, repeat: int):
     return item, best
 
 
+def spread(n_items: int, n: int) -> np.ndarray:
+    """n item numbers spread evenly over n_items (all of them when n >= n_items)."""
+    return np.unique(np.linspace(0, n_items - 1, min(n, n_items)).round().astype(np.int64))
+
+
+def by_path(per_sample: list[dict], raycast_ms: float) -> list[tuple]:
+    """Where the overhead comes from: per path the loader took, its samples, their mean overhead
+    over their own raycast, and their share of the mean overhead ratio."""
+    rows = []
+    for path in ("online", "full"):
+        taken = [s for s in per_sample if s["path"] == path]
+        if not taken:
+            continue
+        own = np.mean([(s["drilling_ms"] - s["none_ms"]) / s["raycast_ms"] for s in taken])
+        share = sum(s["drilling_ms"] - s["none_ms"] for s in taken) / len(per_sample) / raycast_ms
+        objects = np.mean([s["objects"] for s in taken])
+        rows.append((path, len(taken), f"{objects:.1f}", f"{own:.2f}x", f"{share:.2f}x"))
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--store", type=Path, required=True)
     parser.add_argument("--config", default="paper")
-    parser.add_argument("--samples", type=int, default=20)
+    parser.add_argument("--samples", type=int, default=20,
+                        help="samples timed, spread evenly over the dataset (all of them at its size or more)")
     parser.add_argument("--mode", default="drilling", choices=["naive", "culling", "drilling"])
     parser.add_argument("--repeat", type=int, default=3, help="runs of each item and raycast; the best is kept")
     parser.add_argument("--json", type=Path, default=None)
@@ -65,14 +89,14 @@ def main() -> None:
         paths[path] = StoreDataset(args.store, cfg, train=True, augment_mode=args.mode)
         paths[path].path = path
     spec = plain.store.spec
-    n = min(args.samples, len(plain))
     for ds in (plain, *paths.values()):
         ds[0]  # compile and warm the caches
     warm = read_sample(plain.index, int(plain.samples[0]), spec.dataroot, spec.sweeps.near_radius)
     raycast.temporal_counts(warm.points, warm.origins, cfg.grid, 1)
     rows, per_sample, exact = [], [], True
-    for k in range(1, n + 1):
-        k %= len(plain)
+    # spread over the whole dataset: its scenes differ in what the sampler can paste (the first 80
+    # samples of the synthetic mini_train take 2.6 objects on average, the next 80 3.4)
+    for k in spread(len(plain), args.samples):
         i = int(plain.samples[k])
         _, t_none = timed(plain, k, args.repeat)
         items, times = {}, {}
@@ -100,7 +124,8 @@ def main() -> None:
             ("none_ms", "drilling_ms", "full_ms", "online_ms", "raycast_ms", "objects")}
     overhead = (mean["drilling_ms"] - mean["none_ms"]) / mean["raycast_ms"]
     print(f"machine: {machine()}; one thread; best of {args.repeat} runs per item")
-    print(f"store: {args.store}, config {args.config} (grid {cfg.grid.shape}), {args.mode}, {n} samples, "
+    print(f"store: {args.store}, config {args.config} (grid {cfg.grid.shape}), {args.mode}, "
+          f"{len(per_sample)} of {len(plain)} samples (spread evenly), "
           f"objects per sample {mean['objects']:.2f} (min {min(s['objects'] for s in per_sample)}, "
           f"max {max(s['objects'] for s in per_sample)}); loader's path: "
           f"{sum(s['path'] == 'online' for s in per_sample)} online, {sum(s['path'] == 'full' for s in per_sample)} "
@@ -113,6 +138,9 @@ def main() -> None:
             ("temporal raycast of the sample's sweeps", f"{mean['raycast_ms']:.0f}"),
             ("overhead: (with - without) / raycast", f"{overhead:.2f}x")]
     print(table(rows, ("", "ms (mean)")))
+    print()
+    print(table(by_path(per_sample, mean["raycast_ms"]),
+                ("loader's path", "samples", "objects (mean)", "overhead / own raycast", "share of the overhead")))
     print(f"\nexact against the full recompute on every timed item: {'yes' if exact else 'NO'}")
     if args.json:
         args.json.write_text(json.dumps({**mean, "overhead": overhead, "exact": exact, "samples": per_sample},
