@@ -4,8 +4,9 @@
 
 Prints ms per instantaneous sweep and per 11-sweep temporal occupancy with 1 and 2 threads (timed
 in alternation; the speed-up as the median of the call-by-call ratios and as the ratio of the best
-times, which a spell of the VM's second core moves less), voxel steps per sweep and
-ns per step, and OctoMap's insertPointCloud (pyoctomap) for the same input, at the paper grid
+times, which a spell of the VM's second core moves less); on one thread the 11 sweeps also as the
+store's codes, which preprocess writes, against the counts and their encoding, alternating; voxel
+steps per sweep and ns per step, and OctoMap's insertPointCloud (pyoctomap) for the same input, at the paper grid
 (400 x 400 x 32, 0.25 m). bench/cores_bench.py gives what two processes get in the same minutes.
 """
 
@@ -19,6 +20,7 @@ import numpy as np
 from common import REAL_SWEEP, machine, median_ms, paired_ms, table
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import LogOddsConfig, load_config
+from wysiwyg.pipeline.store import HIT_STEP, MISS_STEP, encode_counts
 from wysiwyg.pipeline.sweeps import drop_near_sensor, load_sweep, moved_copies
 
 SEQUENCE = 11
@@ -66,6 +68,12 @@ def main() -> None:
     def sequence(t: int) -> None:
         raycast.temporal_counts(sweeps, origins, grid, threads=t)
 
+    def sequence_codes(t: int) -> None:  # the store's form, as preprocess writes it
+        raycast.temporal_codes(sweeps, origins, grid, HIT_STEP, MISS_STEP, threads=t)
+
+    def sequence_encoded(t: int) -> None:  # what preprocess wrote before: the counts, then their encoding
+        encode_counts(raycast.temporal_counts(sweeps, origins, grid, threads=t))
+
     inst = paired_ms(threads(1, one_sweep), threads(2, one_sweep), args.repeat)
     temp = paired_ms(threads(1, sequence), threads(2, sequence), max(5, args.repeat // 2))
     rows = []
@@ -75,6 +83,11 @@ def main() -> None:
     numba.set_num_threads(1)
     rows.append(("two threads / one (median, call by call)", f"{inst[2]:.2f}x", f"{temp[2]:.2f}x", "", ""))
     rows.append(("two threads / one (best of each)", f"{inst[3]:.2f}x", f"{temp[3]:.2f}x", "", ""))
+    codes = paired_ms(threads(1, sequence_codes), threads(1, sequence_encoded), max(5, args.repeat // 2))
+    rows.append(("wysiwyg, 1 thread, as the store's codes", "", f"{codes[0]:.0f}", "",
+                 f"{1e6 * codes[0] / steps_seq:.2f}"))
+    rows.append(("  the counts, then encoded (alternating)", "", f"{codes[1]:.0f}", "",
+                 f"{1e6 * codes[1] / steps_seq:.2f}"))
     clamped = median_ms(lambda: raycast.temporal_logodds(sweeps, origins, grid, LogOddsConfig(clamp=True)),
                         max(3, args.repeat // 3))
     rows.append(("wysiwyg, clamped (serial)", "", f"{clamped:.0f}", "", f"{1e6 * clamped / steps_seq:.2f}"))

@@ -25,11 +25,12 @@ from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex, as_text, load_in
 from wysiwyg.pipeline.store import (
     BAD,
     COMPLETE,
+    HIT_STEP,
+    MISS_STEP,
     StoreError,
     StoreSpec,
     VisibilityStore,
     encode_clamped,
-    encode_counts,
 )
 from wysiwyg.pipeline.sweeps import SweepError, load_sample_sweeps
 
@@ -93,7 +94,7 @@ def compute_volumes(sweeps: list[np.ndarray], origins: np.ndarray, grid: Grid, l
     if logodds.clamp:
         values, known = raycast.temporal_logodds(*oldest_first, grid, logodds, threads)
         return inst, encode_clamped(values, known, logodds)
-    return inst, encode_counts(raycast.temporal_counts(*oldest_first, grid, threads))
+    return inst, raycast.temporal_codes(*oldest_first, grid, HIT_STEP, MISS_STEP, threads)
 
 
 def run_job(job: Job, settings: JobSettings) -> JobResult:

@@ -64,7 +64,8 @@ from wysiwyg.pipeline.traversal import (
 
 __all__ = ["FREE", "MODES", "OCCUPIED", "UNKNOWN", "Mode", "AugmentScratch", "AugmentedCounts", "AugmentedSweep",
            "TemporalCounts", "augmented_codes", "augmented_counts", "augmented_visibility", "codes_hold",
-           "instantaneous_visibility", "temporal_counts", "temporal_logodds", "trace_ray", "voxel_steps"]
+           "instantaneous_visibility", "temporal_codes", "temporal_counts", "temporal_logodds", "trace_ray",
+           "voxel_steps"]
 
 MAX_SWEEPS = 63  # per-sweep stamps 2s + 1 and 2s + 2 fit an int8
 
@@ -143,11 +144,22 @@ def _add_counts(free, occ, hits, misses):
         misses[v] += popcount(free[v] & ~o)
 
 
+@ngjit
+def _add_codes(free, occ, codes, hit_step, miss_step):
+    """codes += hit_step a bit of occ and miss_step a bit of free that occ lacks (as
+    :func:`_add_counts` counts them; a loop LLVM vectorises)."""
+    for v in range(free.shape[0]):
+        o = occ[v]
+        codes[v] += np.uint8(popcount(o) * hit_step + popcount(free[v] & ~o) * miss_step)
+
+
 @ngjit_parallel
-def _temporal_counts_kernel(points, offsets, origins, res, lo, dims, free, occ, hits, misses):
+def _temporal_counts_kernel(points, offsets, origins, res, lo, dims, free, occ, hits, misses, codes, hit_step,
+                            miss_step):
     """Sweep s goes to chunk s % C, as bit s // C of that chunk's rows of free and occ (zero on
     entry, and again on return; at most as many sweeps a chunk as their words have bits); each
-    voxel's hits and misses over the sweeps are added to hits and misses."""
+    voxel's hits and misses over the sweeps are added to hits and misses, or with codes non-empty
+    hits * hit_step + misses * miss_step to codes."""
     n_chunks = free.shape[0]
     n_sweeps = offsets.shape[0] - 1
     n_vox = free.shape[1]
@@ -159,7 +171,10 @@ def _temporal_counts_kernel(points, offsets, origins, res, lo, dims, free, occ, 
     for b in nb.prange((n_vox + step - 1) // step):
         start, stop = b * step, min(n_vox, (b + 1) * step)
         for c in range(n_chunks):
-            _add_counts(free[c, start:stop], occ[c, start:stop], hits[start:stop], misses[start:stop])
+            if codes.shape[0]:
+                _add_codes(free[c, start:stop], occ[c, start:stop], codes[start:stop], hit_step, miss_step)
+            else:
+                _add_counts(free[c, start:stop], occ[c, start:stop], hits[start:stop], misses[start:stop])
             free[c, start:stop] = 0  # zero again for the next call
             occ[c, start:stop] = 0
 
@@ -564,12 +579,35 @@ def temporal_counts(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Gri
     The unclamped log-odds are a function of the counts, so they are exact and independent of
     the sweeps' order. With more than one thread, the sweeps are shared among the threads.
     """
+    n_vox = int(np.prod(grid.shape))
+    hits = np.zeros(n_vox, dtype=np.uint8)
+    misses = np.zeros(n_vox, dtype=np.uint8)
+    _temporal(sweeps, origins, grid, threads, hits, misses, np.zeros(0, np.uint8), 0, 0)
+    return TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape))
+
+
+def temporal_codes(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Grid, hit_step: int, miss_step: int,
+                   threads: int | None = None) -> np.ndarray:
+    """:func:`temporal_counts` as one uint8 code a voxel, hits * hit_step + misses * miss_step (the
+    store's form), summed straight from the sweeps' bit planes: one volume, and no encoding pass
+    (the real sweep x 11, one thread, 30 calls alternating: 48.6 / 51.6 ms best / median against
+    50.9 / 53.3 for the counts and their encoding). At most as many sweeps as the codes hold
+    (:func:`codes_hold`)."""
+    if not codes_hold(len(sweeps), hit_step, miss_step):
+        raise ValueError(f"codes of hits * {hit_step} + misses * {miss_step} cannot hold the counts of {len(sweeps)} "
+                         "sweeps in a byte; use temporal_counts")
+    codes = np.zeros(int(np.prod(grid.shape)), dtype=np.uint8)
+    empty = np.zeros(0, np.uint8)
+    _temporal(sweeps, origins, grid, threads, empty, empty, codes, hit_step, miss_step)
+    return codes.reshape(grid.shape)
+
+
+def _temporal(sweeps, origins, grid, threads, hits, misses, codes, hit_step, miss_step) -> None:
+    """The temporal kernel's passes over the sweeps, into hits and misses or codes."""
     pts, offsets, orig = _stack_sweeps(sweeps, origins)
     res, lo, dims = grid_args(grid)
     n_chunks = max(1, min(threads or nb.get_num_threads(), len(sweeps)))
     n_vox = int(np.prod(grid.shape))
-    hits = np.zeros(n_vox, dtype=np.uint8)
-    misses = np.zeros(n_vox, dtype=np.uint8)
     # a sweep a bit: bytes where a chunk's sweeps fit (half the memory the walks touch at random;
     # two threads on 11 sweeps: 1.67x -> 1.74-1.77x of one), else uint16 words, in passes of as
     # many sweeps as the words hold
@@ -579,8 +617,7 @@ def temporal_counts(sweeps: Sequence[np.ndarray], origins: np.ndarray, grid: Gri
     for first in range(0, len(sweeps), per_pass):
         last = min(len(sweeps), first + per_pass)
         _temporal_counts_kernel(pts[offsets[first]:offsets[last]], offsets[first:last + 1] - offsets[first],
-                                orig[first:last], res, lo, dims, free, occ, hits, misses)
-    return TemporalCounts(hits.reshape(grid.shape), misses.reshape(grid.shape))
+                                orig[first:last], res, lo, dims, free, occ, hits, misses, codes, hit_step, miss_step)
 
 
 def _bit_planes(n_chunks: int, n_vox: int, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:

@@ -341,6 +341,9 @@ def test_temporal_counts_on_two_threads_equal_one(n_sweeps) -> None:
     two = raycast.temporal_counts(sweeps, origins, GRID, threads=2)
     np.testing.assert_array_equal(one.hits, two.hits)
     np.testing.assert_array_equal(one.misses, two.misses)
+    for threads in (1, 2):  # and the store's codes, summed from the same planes
+        np.testing.assert_array_equal(raycast.temporal_codes(sweeps, origins, GRID, HIT_STEP, MISS_STEP, threads),
+                                      encode_counts(one))
 
 
 @pytest.mark.parametrize(("n_sweeps", "threads"), [(17, 1), (40, 2)])
@@ -395,6 +398,9 @@ def test_temporal_equals_octomap_port(sweeps) -> None:
         labels = [raycast.instantaneous_visibility(c, o, GRID) for c, o in zip(clouds_, origins, strict=True)]
         np.testing.assert_array_equal(counts.hits, sum((lab == 1).astype(np.uint8) for lab in labels))
         np.testing.assert_array_equal(counts.misses, sum((lab == -1).astype(np.uint8) for lab in labels))
+        # and the store's codes, as preprocess writes them, their encoding
+        np.testing.assert_array_equal(raycast.temporal_codes(clouds_, origins, GRID, HIT_STEP, MISS_STEP, threads),
+                                      encode_counts(counts))
     ref, ref_known = reference_temporal(clouds_, origins, GRID, cfg.hit, cfg.miss, clamp=None)
     ours, known = raycast.temporal_logodds(clouds_, origins, GRID, cfg)
     np.testing.assert_array_equal(known, ref_known)
@@ -509,6 +515,13 @@ def test_the_codes_of_alg1_refuse_more_sweeps_than_they_hold(n, message) -> None
     with pytest.raises(ValueError, match=message):
         raycast.augmented_codes(empty, [np.zeros(0, bool)] * n, empty, [np.zeros(0, np.int64)] * n, np.zeros((n, 3)),
                                 GRID, HIT_STEP, MISS_STEP)
+
+
+def test_the_temporal_codes_refuse_more_sweeps_than_they_hold() -> None:
+    """The store's codes hold 15 sweeps' counts: 16 are refused (the counts path takes them)."""
+    sweeps = [np.zeros((1, 3), np.float32)] * 16
+    with pytest.raises(ValueError, match="cannot hold the counts of 16 sweeps"):
+        raycast.temporal_codes(sweeps, np.zeros((16, 3)), GRID, HIT_STEP, MISS_STEP)
 
 
 def test_alg1_rejects_a_bad_mode() -> None:
