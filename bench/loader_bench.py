@@ -34,6 +34,7 @@ from wysiwyg.model.augment import online_pays, pasted_footprint
 from wysiwyg.model.dataset import StoreDataset
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import load_config
+from wysiwyg.pipeline.store import HIT_STEP, MISS_STEP
 from wysiwyg.pipeline.sweeps import read_sample
 
 
@@ -92,7 +93,7 @@ def main() -> None:
     for ds in (plain, *paths.values()):
         ds[0]  # compile and warm the caches
     warm = read_sample(plain.index, int(plain.samples[0]), spec.dataroot, spec.sweeps.near_radius)
-    raycast.temporal_counts(warm.points, warm.origins, cfg.grid, 1)
+    raycast.temporal_codes(warm.points, warm.origins, cfg.grid, HIT_STEP, MISS_STEP, 1)
     rows, per_sample, exact = [], [], True
     # spread over the whole dataset: its scenes differ in what the sampler can paste (the first 80
     # samples of the synthetic mini_train take 2.6 objects on average, the next 80 3.4)
@@ -106,7 +107,8 @@ def main() -> None:
         t_ray = float("inf")
         for _ in range(args.repeat):
             start = time.perf_counter()
-            raycast.temporal_counts(sample.points[::-1], sample.origins[::-1], cfg.grid, 1)
+            # what the store saves: the temporal codes as preprocess writes them
+            raycast.temporal_codes(sample.points[::-1], sample.origins[::-1], cfg.grid, HIT_STEP, MISS_STEP, 1)
             t_ray = min(t_ray, 1e3 * (time.perf_counter() - start))
         objects = len(items["full"].boxes) - len(plain[k].boxes)
         same = {name: bool(np.array_equal(items[name].points, items["full"].points)
