@@ -43,6 +43,7 @@ from wysiwyg.pipeline.config import Grid, LogOddsConfig
 from wysiwyg.pipeline.traversal import (
     BOX_MARGIN,
     FREE,
+    JIT,
     MODES,
     NO_VOXEL,
     OCCUPIED,
@@ -144,13 +145,18 @@ def _add_counts(free, occ, hits, misses):
         misses[v] += popcount(free[v] & ~o)
 
 
+@nb.njit(**JIT, inline="always")
+def _labels_code(free, occ, hit_step, miss_step):
+    """A voxel's code of its words of label bits, a bit a sweep: hit_step a bit of occ (occupied),
+    miss_step a bit of free that occ lacks (free)."""
+    return np.uint8(popcount(occ) * hit_step + popcount(free & ~occ) * miss_step)
+
+
 @ngjit
 def _add_codes(free, occ, codes, hit_step, miss_step):
-    """codes += hit_step a bit of occ and miss_step a bit of free that occ lacks (as
-    :func:`_add_counts` counts them; a loop LLVM vectorises)."""
+    """codes += the code of each voxel's words of free and occ (a loop LLVM vectorises)."""
     for v in range(free.shape[0]):
-        o = occ[v]
-        codes[v] += np.uint8(popcount(o) * hit_step + popcount(free[v] & ~o) * miss_step)
+        codes[v] += _labels_code(free[v], occ[v], hit_step, miss_step)
 
 
 @ngjit_parallel
@@ -232,8 +238,7 @@ def _flush_codes(plane, occ, codes, hit_step, miss_step):
     """codes = hits * hit_step + misses * miss_step of the planes' bits (as :func:`_flush_planes`
     counts them), written over codes' contents; both planes are zeroed."""
     for v in range(plane.shape[0]):
-        o = occ[v]
-        codes[v] = np.uint8(popcount(o) * hit_step + popcount(plane[v] & ~o) * miss_step)
+        codes[v] = _labels_code(plane[v], occ[v], hit_step, miss_step)
         plane[v] = 0
         occ[v] = 0
 
