@@ -12,7 +12,9 @@ rerun or a kill:
 - ``object_points`` int32 (N, M), one-sample chunks: per box of the sample (in the index's box
   order, M the most boxes of any sample), how many of its points the database holds (0: none);
 - ``objects/<i>`` float32 (P_i, 5): sample i's objects' points, box after box in that order,
-  chunked by rows so that one object is read without the rest of its sample.
+  chunked by rows and stored uncompressed, so that one object is read without the rest of its
+  sample: its rows are a byte range of one or two chunk files (zstd saves a third of the bytes,
+  but decoding a whole chunk for an object's rows cost the loader 1.5 ms an item).
 
 An object is named by (sample, box number); its box, velocity, label and token are the index's.
 Reading the database (:class:`ObjectDatabase`) keeps that small index in memory and reads the
@@ -39,9 +41,11 @@ MOVING_SPEED = 0.5  # m/s: above it an object is cropped per sweep
 COUNTS_ARRAY = "object_points"
 POINTS_GROUP = "objects"
 ROWS_PER_CHUNK = 4096  # points per chunk of a sample's object points (80 KB)
+ROW_BYTES = 5 * 4
 OPEN_ARRAYS = 1024  # sample arrays the database keeps open
-# The layout write_sample gives a sample's array, in the Zarr v3 format's own terms: the chunk files
-# of such an array are read directly (see ObjectDatabase.points_of)
+# The layout write_sample gives a sample's array, in the Zarr v3 format's own terms, less its codecs:
+# the chunk files of such an array are read directly (see ObjectDatabase.points_of), uncompressed
+# (as write_sample writes them) or zstd-compressed (as stores written before it did)
 DIRECT_LAYOUT = {
     "data_type": "float32",
     "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": [ROWS_PER_CHUNK, 5]}},
@@ -148,7 +152,7 @@ def write_sample(root: zarr.Group, i: int, part: SampleObjects) -> None:
     """Worker side: sample i's objects (points first, then the counts that point at them)."""
     if len(part.points):
         arr = root[POINTS_GROUP].create_array(str(i), shape=part.points.shape, dtype="float32",
-                                              chunks=(ROWS_PER_CHUNK, 5), overwrite=True)
+                                              chunks=(ROWS_PER_CHUNK, 5), compressors=None, overwrite=True)
         arr[...] = part.points
     root[COUNTS_ARRAY][i, :len(part.num_points)] = part.num_points
 
@@ -193,7 +197,7 @@ class ObjectDatabase:
         self._open: dict = {}  # opened sample arrays (zarr AsyncArray)
         store = root.store
         self._folder = (Path(store.root) / self._group.path) if isinstance(store, zarr.storage.LocalStore) else None
-        self._direct: dict[int, bool] = {}  # per sample: whether its chunk files are read directly
+        self._direct: dict[int, str | None] = {}  # per sample: how its chunk files are read directly
         self._zstd = numcodecs.Zstd()
         self._classes: dict[tuple[int, int], np.ndarray] = {}
 
@@ -237,54 +241,93 @@ class ObjectDatabase:
         self._open.clear()
         self._direct.clear()
 
-    def _reads_directly(self, i: int) -> bool:
-        """Whether sample i's array has the layout of DIRECT_LAYOUT, read from its metadata file
-        (a plain JSON read, a tenth of zarr's open); anything else is read through zarr."""
+    def _direct_codec(self, i: int) -> str | None:
+        """How sample i's chunk files are read directly: "raw" (uncompressed) or "zstd" where its
+        array has DIRECT_LAYOUT with those codecs (read from its metadata file: a plain JSON read,
+        a tenth of zarr's open); None (through zarr) for anything else."""
         if i not in self._direct:
             if len(self._direct) >= OPEN_ARRAYS:
                 self._direct.clear()
-            ok = False
+            codec = None
             if self._folder is not None:
                 try:
                     meta = json.loads((self._folder / str(i) / "zarr.json").read_text())
                     codecs = meta.get("codecs", [])
-                    ok = (meta.get("zarr_format") == 3 and meta.get("node_type") == "array"
-                          and len(meta.get("shape", ())) == 2 and meta["shape"][1] == 5
-                          and all(meta.get(name) == value for name, value in DIRECT_LAYOUT.items())
-                          and len(codecs) == 2 and codecs[0] == {"name": "bytes", "configuration": {"endian": "little"}}
-                          and codecs[1].get("name") == "zstd")
+                    if (meta.get("zarr_format") == 3 and meta.get("node_type") == "array"
+                            and len(meta.get("shape", ())) == 2 and meta["shape"][1] == 5
+                            and all(meta.get(name) == value for name, value in DIRECT_LAYOUT.items())
+                            and codecs[:1] == [{"name": "bytes", "configuration": {"endian": "little"}}]):
+                        if len(codecs) == 1:
+                            codec = "raw"
+                        elif len(codecs) == 2 and codecs[1].get("name") == "zstd":
+                            codec = "zstd"
                 except (OSError, ValueError, KeyError, TypeError):
-                    ok = False
-            self._direct[i] = ok
+                    codec = None
+            self._direct[i] = codec
         return self._direct[i]
 
+    def _damaged(self, path: Path, size: int) -> ObjectDatabaseError:
+        return ObjectDatabaseError(f"{path}: a chunk of {size} bytes where the array's metadata says "
+                                   f"{ROWS_PER_CHUNK * ROW_BYTES}; the store is damaged, rebuild its object database")
+
     def _chunk(self, i: int, c: int) -> np.ndarray:
-        """Chunk c of sample i's array (ROWS_PER_CHUNK, 5), decoded as the Zarr v3 codecs bytes
-        (little endian) and zstd say; a chunk that was never written holds the fill value."""
+        """Chunk c of sample i's zstd-compressed array (ROWS_PER_CHUNK, 5), decoded as the Zarr v3
+        codecs bytes (little endian) and zstd say; a chunk that was never written holds the fill value."""
         path = self._folder / str(i) / "c" / str(c) / "0"
         try:
             raw = path.read_bytes()
         except FileNotFoundError:
             return np.zeros((ROWS_PER_CHUNK, 5), np.float32)
         data = self._zstd.decode(raw)
-        if len(data) != ROWS_PER_CHUNK * 5 * 4:
-            raise ObjectDatabaseError(f"{path}: a chunk of {len(data)} bytes where the array's metadata says "
-                                      f"{ROWS_PER_CHUNK * 5 * 4}; the store is damaged, rebuild its object database")
+        if len(data) != ROWS_PER_CHUNK * ROW_BYTES:
+            raise self._damaged(path, len(data))
         return np.frombuffer(data, dtype="<f4").reshape(ROWS_PER_CHUNK, 5)
 
+    def _raw_rows(self, i: int, start: int, n: int) -> np.ndarray:
+        """Rows start:start + n of sample i's uncompressed array: of each chunk file they span,
+        the bytes that hold them (a chunk that was never written holds the fill value)."""
+        out = np.zeros((n, 5), "<f4")  # the format's byte order
+        flat = out.reshape(-1).view(np.uint8)
+        row = start
+        while row < start + n:
+            c, offset = divmod(row, ROWS_PER_CHUNK)
+            take = min(start + n - row, ROWS_PER_CHUNK - offset)
+            path = self._folder / str(i) / "c" / str(c) / "0"
+            try:
+                fd = os.open(path, os.O_RDONLY)
+            except FileNotFoundError:
+                row += take
+                continue
+            try:
+                size = os.fstat(fd).st_size
+                if size != ROWS_PER_CHUNK * ROW_BYTES:
+                    raise self._damaged(path, size)
+                at = (row - start) * ROW_BYTES
+                os.preadv(fd, [memoryview(flat[at:at + take * ROW_BYTES])], offset * ROW_BYTES)
+            finally:
+                os.close(fd)
+            row += take
+        return out.astype(np.float32, copy=False)
+
     def points_of(self, ks) -> list[np.ndarray]:
-        """(n, 5) float32 points of each object in ks, reading only the chunks that hold them.
+        """(n, 5) float32 points of each object in ks, reading only the bytes that hold them.
         Through zarr a read costs about 1.5 ms an object, most of it zarr's own asynchronous
         machinery (a sync round trip, a thread per file read and per decode); so a sample's array
-        of the layout write_sample gives it (checked on its metadata) has its chunk files read and
-        decoded here as the Zarr v3 format defines them (0.3 ms a chunk), and any other through
-        zarr, the opens and reads going out together (40 bus objects, 3.8 -> 0.9 ms an object)."""
+        of the layout write_sample gives it (checked on its metadata) has its chunk files read
+        here as the Zarr v3 format defines them: of an uncompressed one the object's byte range
+        (20 us an object), of a zstd one (stores written before) whole chunks decoded (0.3 ms a
+        chunk); any other goes through zarr, the opens and reads going out together (40 bus
+        objects, 3.8 -> 0.9 ms an object)."""
         parts = [(int(self.sample[k]), int(self.start[k]), int(self.num_points[k])) for k in ks]
         out: list[np.ndarray | None] = [None] * len(parts)
         chunks: dict[tuple[int, int], np.ndarray] = {}
         through_zarr = []
         for j, (i, start, n) in enumerate(parts):
-            if not self._reads_directly(i):
+            codec = self._direct_codec(i)
+            if codec == "raw":
+                out[j] = self._raw_rows(i, start, n)
+                continue
+            if codec != "zstd":
                 through_zarr.append(j)
                 continue
             first, last = start // ROWS_PER_CHUNK, (start + n - 1) // ROWS_PER_CHUNK

@@ -286,16 +286,20 @@ def test_object_database(train_store: Path) -> None:
 
 
 def test_object_points_read_from_the_chunk_files_equal_zarrs_reads(train_store: Path, tmp_path: Path) -> None:
-    """The database reads the chunk files of the arrays in write_sample's layout itself: every
-    object equals zarr's read of its rows, across chunk boundaries too; an array in another
-    layout (here one sample's, rewritten with other chunks and no compressor) is read through zarr."""
+    """The database reads the chunk files of the arrays in write_sample's layout itself (their
+    byte ranges, uncompressed) and those of stores written before it (zstd chunks, decoded):
+    every object equals zarr's read of its rows, across chunk boundaries too; an array in another
+    layout (here one sample's, rewritten with other chunks) is read through zarr."""
     copy = tmp_path / "copy.zarr"
     shutil.copytree(train_store, copy)
     group = zarr.open_group(str(copy), mode="r+")
-    other = int(np.flatnonzero(group["object_points"][...].sum(axis=1) > 0)[3])
-    points = group["objects"][str(other)][...]
-    group["objects"].create_array(str(other), shape=points.shape, dtype="float32", chunks=(1000, 5),
-                                  compressors=None, overwrite=True)[...] = points
+    with_points = np.flatnonzero(group["object_points"][...].sum(axis=1) > 0)
+    other, older = int(with_points[3]), int(with_points[1])
+    for i, chunks, compressors in ((other, (1000, 5), None), (older, (ROWS_PER_CHUNK, 5), "auto")):
+        points = group["objects"][str(i)][...]
+        group["objects"].create_array(str(i), shape=points.shape, dtype="float32", chunks=chunks,
+                                      compressors=compressors, overwrite=True)[...] = points
+    assert zarr.open_array(str(copy / "objects" / str(older)), mode="r").compressors[0].to_dict()["name"] == "zstd"
     store = VisibilityStore.open(copy)
     db = open_objects(store.group, store.index, np.arange(len(store)), copy, "x")
     ks = np.flatnonzero(db.sample <= other)
@@ -304,10 +308,16 @@ def test_object_points_read_from_the_chunk_files_equal_zarrs_reads(train_store: 
     for k, got in zip(ks, db.points_of(ks), strict=True):
         i, start, n = int(db.sample[k]), int(db.start[k]), int(db.num_points[k])
         arrays.setdefault(i, zarr.open_array(str(copy / "objects" / str(i)), mode="r"))
+        assert got.dtype == np.float32 and got.flags.c_contiguous
         np.testing.assert_array_equal(got, arrays[i][start:start + n])
         crossing += start // ROWS_PER_CHUNK != (start + n - 1) // ROWS_PER_CHUNK
     assert crossing > 0
-    assert db._direct[other] is False and sum(db._direct.values()) == len(arrays) - 1
+    assert db._direct[other] is None and db._direct[older] == "zstd"
+    assert [db._direct[i] for i in arrays].count("raw") == len(arrays) - 2
+    (copy / "objects" / str(int(with_points[0])) / "c" / "0" / "0").write_bytes(b"short")
+    db.forget_open_arrays()
+    with pytest.raises(ObjectDatabaseError, match="damaged"):
+        db.points_of(np.flatnonzero(db.sample == with_points[0])[:1])
 
 
 def test_inspect_writes_pictures_and_refuses_bad_tokens(train_store: Path, tmp_path: Path) -> None:
