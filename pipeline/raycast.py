@@ -274,6 +274,11 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
     meeting = np.empty(points.shape[0], np.int64)  # those that can
     blocked = np.empty(points.shape[0], np.bool_)  # a meeting ray stopped by a pasted voxel
     stopped_rays = np.empty(points.shape[0], np.int64)  # the rays of P that a pasted voxel stopped
+    q_rays = np.empty(pasted.shape[0], np.int64)  # a sweep's rays of Q, object by object
+    q_start = np.empty(n_obj + 1, np.int64)  # where each object's start in q_rays
+    q_fill = np.empty(n_obj + 1, np.int64)
+    q_blocked = np.empty(pasted.shape[0], np.bool_)  # one stopped at another object's voxel
+    own = np.empty(pasted.shape[0], np.int64)  # the voxels an object's walk clears from blocker_q
     n_sweeps = p_off.shape[0] - 1
     for s in range(n_sweeps):
         mark = base + s + 1
@@ -287,15 +292,60 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                     blocker_q[v] = k
                 elif blocker_q[v] != k:
                     blocker_q[v] = -1
+        # rays of Q first, four at a time, object by object, each until the first voxel that blocks
+        # it: another object's pasted voxel (its object's own are cleared from blocker_q during its
+        # walk, and a voxel of several objects', -1, blocks all). The voxels before it are free, and
+        # a real endpoint's voxel among them is drilled (found below, with the real endpoints: this
+        # sweep's free bits are the pasted rays' alone until then). Culling stops them at real
+        # endpoints too: there the rays of Q are traced one by one, below.
+        n_q = q_off[s + 1] - q_off[s]
+        if mode != _CULLING and n_q:
+            q_start[:n_obj + 1] = 0  # the sweep's rays of Q by object (a counting sort)
+            for i in range(q_off[s], q_off[s + 1]):
+                q_start[pasted_object[i] + 1] += 1
+            for j in range(n_obj):
+                q_start[j + 1] += q_start[j]
+            q_fill[:n_obj] = q_start[:n_obj]
+            for i in range(q_off[s], q_off[s + 1]):
+                q_rays[q_fill[pasted_object[i]]] = i
+                q_fill[pasted_object[i]] += 1
+            q_blocked[:n_q] = False
+            for j in range(n_obj):
+                if q_start[j + 1] == q_start[j]:
+                    continue
+                n_own = 0
+                for t in range(q_start[j], q_start[j + 1]):
+                    i = q_rays[t]
+                    v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+                    if v != NO_VOXEL and blocker_q[v] == j + 1:
+                        blocker_q[v] = 0
+                        own[n_own] = v
+                        n_own += 1
+                walk_rays(o[0], o[1], o[2], pasted, q_rays, q_start[j], q_start[j + 1], res, inv_res, lo, dims,
+                          plane, None, bit, None, blocker_q, q_blocked)
+                for t in range(n_own):
+                    blocker_q[own[t]] = j + 1
+            for t in range(n_q):
+                i = q_rays[t]
+                keep_q[i] = not q_blocked[t]
+                v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+                if keep_q[i] and v != NO_VOXEL:
+                    occ[v] |= bit
         object_boxes(pasted, pasted_object, q_off[s], q_off[s + 1], res, inv_res, BOX_MARGIN, boxes)
         any_box = (boxes[:, 3] >= boxes[:, 0]).any()
         if any_box:
             rays_meet_boxes(points, p_off[s], p_off[s + 1], o, boxes, meets)
+        n_drilled = 0
         for i in range(p_off[s], p_off[s + 1]):  # real endpoints (the pasted rays drill or stop there)
             v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
             end_p[i] = v
             if not skip[i] and v != NO_VOXEL:
                 p_stamp[v] = mark
+                u = np.uint64(v)
+                if mode == _DRILLING and plane[u] & bit and blocker_q[u] == 0 and not drilled[u]:
+                    drilled[u] = True  # a pasted ray crossed it
+                    drilled_list[n_drilled] = u
+                    n_drilled += 1
         n_plain = 0
         n_meet = 0
         for i in range(p_off[s], p_off[s + 1]):  # rays of P: those that can meet a pasted voxel apart
@@ -328,30 +378,25 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                 n_stopped += 1
             elif v != NO_VOXEL:
                 occ[v] |= bit
-        n_drilled = 0
-        for i in range(q_off[s], q_off[s + 1]):  # rays of Q: stopped by other objects; P's voxels per mode
-            k = pasted_object[i] + 1
-            m = trace(o[0], o[1], o[2], pasted[i, 0], pasted[i, 1], pasted[i, 2], res, inv_res, lo, dims, buf)
-            stopped = False
-            for j in range(m):
-                u = np.uint64(buf[j])
-                b = blocker_q[u]
-                if b != 0 and b != k:
-                    stopped = True
-                    break
-                if p_stamp[u] == mark and b == 0:  # a real endpoint's voxel
-                    if mode == _CULLING:
+        if mode == _CULLING:  # the rays of Q one by one: stopped by other objects' voxels and by P's
+            for i in range(q_off[s], q_off[s + 1]):
+                k = pasted_object[i] + 1
+                m = trace(o[0], o[1], o[2], pasted[i, 0], pasted[i, 1], pasted[i, 2], res, inv_res, lo, dims, buf)
+                stopped = False
+                for j in range(m):
+                    u = np.uint64(buf[j])
+                    b = blocker_q[u]
+                    if b != 0 and b != k:
+                        stopped = True
+                        break
+                    if p_stamp[u] == mark and b == 0:  # a real endpoint's voxel
                         stopped = True  # the voxel it stops at keeps what the other rays made it
                         break
-                    if mode == _DRILLING and not drilled[u]:
-                        drilled[u] = True
-                        drilled_list[n_drilled] = u
-                        n_drilled += 1
-                plane[u] |= bit
-            v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
-            if not stopped and v != NO_VOXEL:
-                occ[v] |= bit
-            keep_q[i] = not stopped
+                    plane[u] |= bit
+                v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+                if not stopped and v != NO_VOXEL:
+                    occ[v] |= bit
+                keep_q[i] = not stopped
         for t in range(n_drilled):  # drilled: free (the pasted ray marked it), not occupied
             u = np.uint64(drilled_list[t])
             occ[u] &= ~bit
