@@ -336,29 +336,29 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
         if any_box:
             rays_meet_boxes(points, p_off[s], p_off[s + 1], o, boxes, meets)
         n_drilled = 0
-        for i in range(p_off[s], p_off[s + 1]):  # real endpoints (the pasted rays drill or stop there)
-            v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
-            end_p[i] = v
-            if not skip[i] and v != NO_VOXEL:
-                p_stamp[v] = mark
-                u = np.uint64(v)
-                if mode == _DRILLING and plane[u] & bit and blocker_q[u] == 0 and not drilled[u]:
-                    drilled[u] = True  # a pasted ray crossed it
-                    drilled_list[n_drilled] = u
-                    n_drilled += 1
         n_plain = 0
         n_meet = 0
-        for i in range(p_off[s], p_off[s + 1]):  # rays of P: those that can meet a pasted voxel apart
+        for i in range(p_off[s], p_off[s + 1]):  # real endpoints, and the rays of P that can meet a pasted voxel
+            v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
+            end_p[i] = v
             keep_p[i] = not skip[i]
             if skip[i]:
                 continue
+            if v != NO_VOXEL:
+                p_stamp[v] = mark  # (culling's pasted rays stop there)
+                u = np.uint64(v)
+                if mode == _DRILLING and plane[u] & bit and blocker_q[u] == 0:
+                    keep_p[i] = False  # a pasted ray crossed its voxel: drilled, free
+                    if not drilled[u]:
+                        drilled[u] = True
+                        drilled_list[n_drilled] = u
+                        n_drilled += 1
             if any_box and meets[i - p_off[s]]:
                 meeting[n_meet] = i
                 n_meet += 1
                 continue
             plain[n_plain] = i
             n_plain += 1
-            v = end_p[i]
             if v != NO_VOXEL:
                 occ[v] |= bit
         # both four at a time; the meeting rays mark free up to the first pasted voxel, where they stop
@@ -401,19 +401,13 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             u = np.uint64(drilled_list[t])
             occ[u] &= ~bit
             drilled[u] = False
-        # a point survives where its voxel ends occupied: the rays kept above unless drilled, the
-        # stopped ones where another ray's endpoint keeps their voxel occupied
-        if n_drilled:
-            for i in range(p_off[s], p_off[s + 1]):
-                v = end_p[i]
-                if not skip[i] and v != NO_VOXEL:
-                    keep_p[i] = (occ[v] & bit) != 0
-        else:
-            for t in range(n_stopped):
-                i = stopped_rays[t]
-                v = end_p[i]
-                if v != NO_VOXEL:
-                    keep_p[i] = (occ[v] & bit) != 0
+        # a point survives where its voxel ends occupied: the rays kept above unless drilled (known
+        # with the endpoints), the stopped ones where another ray's endpoint keeps their voxel occupied
+        for t in range(n_stopped):
+            i = stopped_rays[t]
+            v = end_p[i]
+            if v != NO_VOXEL:
+                keep_p[i] = (occ[v] & bit) != 0
         for i in range(q_off[s], q_off[s + 1]):
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
             if v != NO_VOXEL:
