@@ -18,8 +18,9 @@ overlaps. Per sweep:
 4. old and new labels of U give the change of the counts; the keep masks follow from the new
    labels, as in Alg. 1.
 
-Every ray is walked by the same code as the full recompute (``traversal.trace``), so ties break
-the same way, and the counts are integers, so cached - old + new is exact: the result equals
+Every ray is walked by the full recompute's walk (``traversal.walk``, or its four-lane form, which
+visits the same voxels: the tests compare them), so ties break the same way, and the counts are
+integers, so cached - old + new is exact: the result equals
 :func:`wysiwyg.pipeline.raycast.augmented_visibility` summed over the sweeps, voxel for voxel.
 """
 
@@ -54,9 +55,9 @@ from wysiwyg.pipeline.traversal import (
     ngjit,
     object_boxes,
     ray_azimuths,
-    ray_buffer,
+    ray_rows,
     segment_meets_boxes,
-    trace,
+    trace_rays,
     walk_rays,
 )
 
@@ -458,7 +459,7 @@ def _clear_pasted_tables(flags, touched, n_touched, blocker_q, end_q, bin_mark, 
 
 @ngjit
 def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, mode, codes, hit_step, miss_step,
-                n_sweeps, stamp, keep_p, keep_q, scratch, buf):
+                n_sweeps, stamp, keep_p, keep_q, scratch):
     """One sweep: updates the codes (a hit adds hit_step, a miss miss_step) in place from the original
     to the augmented labels. Returns 0, or the count of the real points that are not finite (then
     it changes nothing; the pasted points are checked before the call)."""
@@ -532,18 +533,28 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     n_objects = pasted_object.max() + 1 if n_q else 0
     boxes = np.empty((n_objects, 6), np.float64)
     object_boxes(pasted, pasted_object, 0, n_q, res, inv_res, BOX_MARGIN, boxes)
+    traced = np.empty(n_w, np.int64)  # W's rays that may meet a pasted voxel
+    n_traced = 0
     for i in w_rays[:n_w]:
+        stats[1] += 1
         if not removed[i] and not segment_meets_boxes(origin, points, i, boxes):
             # it crosses no pasted voxel and ends in none: it marks its voxels free before and after
             # pasting, and its endpoint stays (its voxel changes only where a pasted ray reaches it)
-            stats[1] += 1
             plain[n_plain] = i  # walked below, four at a time (no ray here reads their stamps)
             n_plain += 1
             continue
-        m = trace(origin[0], origin[1], origin[2], points[i, 0], points[i, 1], points[i, 2],
-                   res, inv_res, lo, dims, buf)
-        stats[1] += 1
-        stats[2] += m
+        traced[n_traced] = i
+        n_traced += 1
+    rows = scratch.rows
+    for t in range(n_traced):
+        # listed four at a time, a block of rows at once; each ray's voxels then read in order
+        r = t % rows.shape[0]
+        if r == 0:
+            stats[2] += trace_rays(origin[0], origin[1], origin[2], points, traced, t,
+                                   min(n_traced, t + rows.shape[0]), res, inv_res, lo, dims, rows)
+        i = traced[t]
+        m = rows[r, 0]
+        buf = rows[r, 1:]
         alive = not removed[i]
         stop_at = -1
         cut = 0
@@ -592,13 +603,17 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             # never inside another bin's rays
     stats[2] += walk_rays(origin[0], origin[1], origin[2], points, plain, 0, n_plain, res, inv_res, lo, dims, None,
                           None, np.uint16(stamp), prefix, None, None)
-    # the pasted rays
+    # the pasted rays (listed as W's)
+    q_rays = np.arange(n_q)
     for i in range(n_q):
+        r = i % rows.shape[0]
+        if r == 0:
+            stats[4] += trace_rays(origin[0], origin[1], origin[2], pasted, q_rays, i, min(n_q, i + rows.shape[0]),
+                                   res, inv_res, lo, dims, rows)
         k = np.int16(pasted_object[i] + 1)
-        m = trace(origin[0], origin[1], origin[2], pasted[i, 0], pasted[i, 1], pasted[i, 2],
-                   res, inv_res, lo, dims, buf)
+        m = rows[r, 0]
+        buf = rows[r, 1:]
         stats[3] += 1
-        stats[4] += m
         alive = True
         for j in range(m):
             v = buf[j]
@@ -709,7 +724,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
 
 
 _Scratch = namedtuple("_Scratch", "blocker_q holds_p ends flags touched "
-                                  "bin_mark prefix stats cover cover_rows columns reach")
+                                  "bin_mark prefix stats cover cover_rows columns reach rows")
+_TRACED_ROWS = 128  # rays listed at once (trace_rays): 0.9 MB of rows at the paper grid
 # what the passes made of a scratch traced, summed over its calls (benchmarks read it)
 STATS = ("rays", "window rays", "window steps", "pasted rays", "pasted steps", "outside rays", "outside steps",
          "changed voxels", "undecided voxels")
@@ -733,7 +749,7 @@ class OnlineScratch:
                                np.zeros(N_EL * N_AZ, np.uint8), np.zeros(n, np.uint16),
                                np.zeros(len(STATS), np.int64), np.zeros((N_EL + 1) * _COVER_W, np.int32),
                                np.array([N_EL + 1, -1], np.int64), np.zeros(N_AZ, np.uint8),
-                               np.empty(N_AZ, np.int64))
+                               np.empty(N_AZ, np.int64), ray_rows(_TRACED_ROWS, grid.dims_xyz))
         self.stamp = 0
 
     def next_stamp(self) -> int:
@@ -783,7 +799,6 @@ def online_codes(codes: np.ndarray, sweeps: list[np.ndarray], removed: list[np.n
     if codes.dtype != np.uint8 or codes.size != n_vox or not codes.flags.c_contiguous:
         raise ValueError(f"codes must be a C-contiguous uint8 volume of {n_vox} voxels")
     flat = codes.reshape(-1)
-    buf = ray_buffer(dims)
     keep_p, keep_q = [], []
     for s, origin in enumerate(np.asarray(origins)):
         stamp = scratch.next_stamp()
@@ -794,7 +809,7 @@ def online_codes(codes: np.ndarray, sweeps: list[np.ndarray], removed: list[np.n
         bad = _sweep_pass(p, np.ascontiguousarray(removed[s], np.bool_), q,
                           np.ascontiguousarray(pasted_object[s], np.int64), as_origin(origin),
                           res, lo, dims, int(mode_code), flat, HIT_STEP, MISS_STEP, len(origins), stamp, kp, kq,
-                          scratch.arrays, buf)
+                          scratch.arrays)
         if bad:
             raise ValueError(f"sweep {s} holds {bad} non-finite points; drop them before casting")
         keep_p.append(kp)

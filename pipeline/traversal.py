@@ -381,8 +381,9 @@ def _visit(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
     """One voxel a ray marks free: into buf; as the stamp free_mark stored into misses when marks
     and buf are None; as bits (free_mark) or'ed onto marks when occ_mark is None, or onto the
     marks that have one of occ_mark's bits when misses and blocker are None; or, with blocker (an
-    array), as bits onto marks unless the voxel's blocker entry is set. Returns whether the walk
-    stops there (only the last kind ever does, at a blocked voxel).
+    array), as bits onto marks unless the voxel's blocker entry is set; or not at all, when marks,
+    misses and buf are None (walk_rays then lists the voxels in its rows). Returns whether the
+    walk stops there (only the blocker's kind ever does, at a blocked voxel).
 
     Specialised at compile time on which of marks / occ_mark / blocker / buf are None (see the
     overload). All but buf are idempotent: a voxel visited twice by one ray is marked once.
@@ -392,6 +393,10 @@ def _visit(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
 @overload(_visit, inline="always", jit_options={"error_model": "numpy"})
 def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
     if isinstance(marks, types.NoneType):
+        if isinstance(buf, types.NoneType) and isinstance(misses, types.NoneType):
+            def nothing(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
+                return False  # nothing to mark (walk_rays' rows list the voxels instead)
+            return nothing
         if isinstance(buf, types.NoneType):
             def stamp(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
                 misses[np.uint64(idx)] = free_mark  # (a plain store, idempotent)
@@ -722,15 +727,32 @@ def _ray_numbers_overload(rays, stop):
     return lambda rays, stop: rays
 
 
+def _flat_rows(rows):
+    """rows as one flat array and its row width, or an empty array and 0 for None."""
+
+
+@overload(_flat_rows, inline="always", jit_options={"error_model": "numpy"})
+def _flat_rows_overload(rows):
+    if isinstance(rows, types.NoneType):
+        return lambda rows: (np.zeros(0, np.int64), 0)
+    return lambda rows: (rows.reshape(-1), rows.shape[1])
+
+
 @nb.njit(**JIT)
 def _walk_each(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses,
-               blocker, blocked):
+               blocker, blocked, rows):
     """:func:`walk_rays` by :func:`walk`, ray by ray, to points[rays[k]] for k in [start, stop)
     (rays an array here, the bounds int64: see walk_rays). A call, not inlined: the kernels that
     inline walk_rays compile faster without a second copy of the walk."""
     total = 0
     for k in range(start, stop):
         i = rays[k]
+        if rows is not None:
+            n = walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims, None, 0, 0, None,
+                     None, rows[k - start, 1:])
+            rows[k - start, 0] = n
+            total += n
+            continue
         n = walk(ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], res, inv_res, lo, dims, marks, occ_mark,
                  free_mark, misses, blocker, None)
         if blocker is not None and n < 0:
@@ -742,7 +764,7 @@ def _walk_each(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, ma
 
 @nb.njit(**JIT, inline="always")
 def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses,
-              blocker, blocked):
+              blocker, blocked, rows=None):
     """:func:`walk` of the rays from the origin o (float32) to points[rays[k]] for k in [start,
     stop) (rays None: to points[k]), for the marking visits only (marks and free_mark, with occ_mark
     given or None; or the stamp free_mark into misses), which are idempotent and commute: the same
@@ -750,7 +772,9 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     defined with a blocker, which no caller counts). With blocker (an array; occ_mark and misses
     None), a ray stops at the first voxel whose blocker entry is set, marking nothing there or
     after, and blocked[k] is set (as walk returns -1 for it); the other rays' entries are left as
-    they are.
+    they are. With rows (int64 (stop - start, >= nx + ny + nz + 4); marks, misses and blocker
+    None), nothing is marked: ray k's voxels are listed in rows[k - start, 1:] in order, as
+    :func:`trace` lists them, and their count is rows[k - start, 0] (see :func:`trace_rays`).
 
     Four rays are walked at once, one per lane of a vector (:mod:`wysiwyg.pipeline.lanes`), by
     OctoMap's rule on every step without a branch: each lane takes the axis of the smallest tMax
@@ -769,7 +793,11 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
         # the rays as an array and the bounds as int64 whatever the caller passes: one compile of
         # the fallback (a whole walk, 5 s) per kind of visit, not one per caller
         return _walk_each(ox, oy, oz, points, _ray_numbers(rays, stop), np.int64(start), np.int64(stop), res, inv_res,
-                          lo, dims, marks, occ_mark, free_mark, misses, blocker, blocked)
+                          lo, dims, marks, occ_mark, free_mark, misses, blocker, blocked, rows)
+    if rows is not None:
+        rows[:stop - start, 0] = 0  # (a ray that ends in its start voxel, or never enters the grid, lists none)
+    listed, width = _flat_rows(rows)
+    at = np.zeros(LANES, np.uint64)  # with rows: where in listed each lane's next voxel goes
     lx, ly, lz, nx, ny, nz = lo[0], lo[1], lo[2], dims[0], dims[1], dims[2]
     sx, sy, sz = key(ox, inv_res), key(oy, inv_res), key(oz, inv_res)
     t_block = np.empty((7, LANE_BLOCK), np.float64)
@@ -781,7 +809,7 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     w_rows = np.empty((6, LANES), np.int64)  # the word, its steps on x y z, the end voxel, stopped
     visit = np.empty((1, LANES), np.int64)
     kill = np.zeros((1, LANES), np.int64)  # -1 where the lane's ray met a blocker
-    ray_of = np.zeros(LANES, np.int64)  # the lane's ray, as its k
+    ray_of = np.full(LANES, -1, np.int64)  # the lane's ray, as its k (-1: none yet)
     live_lane = np.ones(LANES, np.bool_)
     w_rows[5, :] = 1  # every lane stopped: the first pass fills them
     signs = lanes.splat(LANE_SIGNS)
@@ -793,6 +821,9 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
         for lane in range(LANES):
             if w_rows[5, lane] == 0 or not live_lane[lane]:
                 continue
+            if rows is not None and ray_of[lane] >= 0:  # the count of the ray it listed
+                row = np.uint64((ray_of[lane] - start) * width)
+                listed[row] = np.int64(at[lane] - row) - 1
             loaded = False
             while True:
                 if pos == n_block:
@@ -816,6 +847,8 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
                 for r in range(5):
                     w_rows[r, lane] = w_block[r, j]
                 ray_of[lane] = block_start + j
+                if rows is not None:
+                    at[lane] = np.uint64((ray_of[lane] - start) * width + 1)
                 loaded = True
                 break
             if not loaded:
@@ -832,6 +865,7 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
                     t_rows[:, lane] = t_rows[:, src]
                     w_rows[:5, lane] = w_rows[:5, src]
                     ray_of[lane] = ray_of[src]
+                    at[lane] = at[src]
         TX, TY, TZ = lanes.load(t_rows, 0), lanes.load(t_rows, 1), lanes.load(t_rows, 2)
         DX, DY, DZ, LENGTH = lanes.load(t_rows, 3), lanes.load(t_rows, 4), lanes.load(t_rows, 5), lanes.load(t_rows, 6)
         W, SX, SY, SZ, END = (lanes.load(w_rows, 0), lanes.load(w_rows, 1), lanes.load(w_rows, 2),
@@ -839,7 +873,11 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
         while True:
             # the voxel each lane is in (a new ray's: its start voxel), then one step by OctoMap's rule
             lanes.store(visit, 0, lanes.shift_right(W, LANE_INDEX_SHIFT))
-            if blocker is None:
+            if rows is not None:  # listed (a lane that repeats another's ray writes the same slots)
+                for lane in range(LANES):
+                    listed[at[lane]] = visit[0, lane]
+                    at[lane] += np.uint64(1)
+            elif blocker is None:
                 for lane in range(LANES):
                     _visit(visit[0, lane], 0, marks, occ_mark, free_mark, misses, None, None)
             else:
@@ -879,6 +917,23 @@ def trace(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, buf):
     items timed the same either way (bench/loader_bench.py, three alternating runs)."""
     return walk(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, None, 0, 0, None, None, buf)
 
+
+
+@nb.njit(**JIT)
+def trace_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, rows):
+    """:func:`trace` of the rays to points[rays[k]] for k in [start, stop), four at a time (as
+    :func:`walk_rays`): ray k's voxels into rows[k - start, 1:] (:func:`ray_rows`), their count
+    into rows[k - start, 0]; returns the total. A call, not inlined, as trace. Measured on the
+    synthetic mini_train's online items (the window's traced rays and the pasted ones): see
+    :mod:`wysiwyg.pipeline.online`."""
+    return walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, None, None, 0, None, None, None,
+                     rows)
+
+
+@nb.njit(**JIT)
+def ray_rows(n_rays, dims):
+    """Scratch for :func:`trace_rays` of n_rays rays: a count and up to nx + ny + nz + 3 voxels each."""
+    return np.empty((n_rays, dims[0] + dims[1] + dims[2] + 4), dtype=np.int64)
 
 
 @nb.njit(**JIT)

@@ -212,7 +212,7 @@ def _lanes_against_each_ray(points, rays, origin, res, lo, dims, lane_marks, ray
     n_lanes = traversal.walk_rays(ox, oy, oz, points, rays, 0, rays.shape[0], res, inv_res, lo, dims, lane_marks,
                                   None, np.uint8(2), None, None, None)
     n_each = traversal._walk_each(ox, oy, oz, points, rays, np.int64(0), np.int64(rays.shape[0]), res, inv_res, lo,
-                                  dims, ray_marks, None, np.uint8(2), None, None, None)
+                                  dims, ray_marks, None, np.uint8(2), None, None, None, None)
     return n_lanes, n_each
 
 
@@ -225,7 +225,7 @@ def _stamps_against_each_ray(points, origin, res, lo, dims, lane_stamps, ray_sta
     n_lanes = traversal.walk_rays(ox, oy, oz, points, None, 0, n, res, inv_res, lo, dims, None, None,
                                   np.uint16(7), lane_stamps, None, None)
     n_each = traversal._walk_each(ox, oy, oz, points, np.arange(n), np.int64(0), n, res, inv_res, lo, dims, None,
-                                  None, np.uint16(7), ray_stamps, None, None)
+                                  None, np.uint16(7), ray_stamps, None, None, None)
     return n_lanes, n_each
 
 
@@ -239,7 +239,7 @@ def _blocked_against_each_ray(points, rays, origin, res, lo, dims, blocker, lane
     traversal.walk_rays(ox, oy, oz, points, rays, 0, rays.shape[0], res, inv_res, lo, dims, lane_marks, None,
                         np.uint8(2), None, blocker, lane_blocked)
     traversal._walk_each(ox, oy, oz, points, rays, np.int64(0), np.int64(rays.shape[0]), res, inv_res, lo, dims,
-                         ray_marks, None, np.uint8(2), None, blocker, ray_blocked)
+                         ray_marks, None, np.uint8(2), None, blocker, ray_blocked, None)
 
 
 def _check_blocked_walks(pts, rays, o, grid, picks) -> None:
@@ -262,6 +262,26 @@ def _check_blocked_walks(pts, rays, o, grid, picks) -> None:
     assert not (blocker[lane_marks != 0]).any()
 
 
+def _check_traced_rows(pts, rays, o, grid) -> None:
+    """The lane walk's lists of each ray's voxels (trace_rays, over rays[2:], and a row buffer with
+    stale contents) against trace of each ray alone."""
+    res, lo, dims = traversal.grid_args(grid)
+    inv_res = 1.0 / res
+    start = min(2, len(rays))
+    rows = np.full((max(1, len(rays) - start), int(dims.sum()) + 4), 99, np.int64)
+    total = traversal.trace_rays(o[0], o[1], o[2], pts, rays, start, len(rays), res, inv_res, lo, dims, rows)
+    buf = traversal.ray_buffer(dims)
+    counts = 0
+    for k in range(start, len(rays)):
+        p = pts[rays[k]]
+        m = traversal.trace(o[0], o[1], o[2], p[0], p[1], p[2], res, inv_res, lo, dims, buf)
+        row = rows[k - start]
+        assert row[0] == m
+        np.testing.assert_array_equal(row[1:1 + m], buf[:m])
+        counts += m
+    assert total == counts
+
+
 far3 = st.tuples(st.floats(-1e4, 1e4, width=32), st.floats(-1e4, 1e4, width=32), st.floats(-1e3, 1e3, width=32))
 
 
@@ -278,6 +298,7 @@ def lane_helpers() -> None:
     one = np.zeros(1, bool)
     _blocked_against_each_ray(pts, np.zeros(1, np.int64), o, res, lo, dims, np.zeros(n_vox, np.int16),
                               np.zeros(n_vox, np.uint8), np.zeros(n_vox, np.uint8), one, one.copy())
+    _check_traced_rows(pts, np.zeros(1, np.int64), o, GRID)
 
 
 @PROPERTY
@@ -286,8 +307,9 @@ def lane_helpers() -> None:
 def test_the_lane_walk_marks_what_the_walk_of_each_ray_marks(lane_helpers, origin, points, random, picks) -> None:
     """Four rays a vector, a lane taking the next ray as its ray stops: the same voxels marked and
     visited as by the walk of each ray, whatever the rays (from outside the grid, ending in the
-    origin's voxel, far beyond the grid, fewer than the lanes) and in whatever order, repeated; and
-    with blockers, the same rays stopped, each at the same voxel."""
+    origin's voxel, far beyond the grid, fewer than the lanes) and in whatever order, repeated;
+    with blockers, the same rays stopped, each at the same voxel; and listed, each ray's voxels in
+    trace's order."""
     pts = np.asarray(points, np.float32).reshape(-1, 3)
     rays = np.asarray([random.randrange(len(pts)) for _ in range(random.randrange(2 * len(pts) + 1))] if len(pts)
                       else [], np.int64)
@@ -303,6 +325,7 @@ def test_the_lane_walk_marks_what_the_walk_of_each_ray_marks(lane_helpers, origi
     np.testing.assert_array_equal(lane_stamps, ray_stamps)
     assert n_lanes == n_each
     _check_blocked_walks(pts, rays, o, GRID, picks)
+    _check_traced_rows(pts, rays, o, GRID)
 
 
 @pytest.mark.parametrize(("nx", "fits"), [(4096, True), (4097, False)])
@@ -321,6 +344,7 @@ def test_the_lane_walk_of_a_grid_its_state_word_cannot_hold(lane_helpers, nx, fi
     np.testing.assert_array_equal(lane_marks, ray_marks)
     assert n_lanes == n_each > 40 * nx // 8
     _check_blocked_walks(pts, np.arange(40), o, grid, [(k, 0.5) for k in range(0, 40, 3)])
+    _check_traced_rows(pts, np.arange(40), o, grid)
 
 
 def test_threads_give_the_same_volume() -> None:
