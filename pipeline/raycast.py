@@ -275,7 +275,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
     blocked = np.empty(points.shape[0], np.bool_)  # a meeting ray stopped by a pasted voxel
     stopped_rays = np.empty(points.shape[0], np.int64)  # the rays of P that a pasted voxel stopped
     q_rays = np.empty(pasted.shape[0], np.int64)  # a sweep's rays of Q, object by object
-    q_start = np.empty(n_obj + 1, np.int64)  # where each object's start in q_rays
+    q_start = np.empty(n_obj + 1, np.int64)  # where each object's rays start in q_rays
     q_fill = np.empty(n_obj + 1, np.int64)
     q_blocked = np.empty(pasted.shape[0], np.bool_)  # one stopped at another object's voxel
     own = np.empty(pasted.shape[0], np.int64)  # the voxels an object's walk clears from blocker_q
