@@ -249,9 +249,9 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                              codes, hit_step, miss_step, keep_p, keep_q):
     """Alg. 1 over every sweep at once, summed into hits and misses. Per sweep s: the pasted
     endpoints' voxels block (blocker_q: object + 1, -1 for several objects; zero on entry, and
-    cleared after each sweep), the real endpoints' voxels are marked (p_stamp: base + s + 1); rays
-    of P stop at a pasted voxel; rays of Q stop at another object's voxel and, per mode, at
-    (culling) or through (drilling) P's voxels.
+    cleared after each sweep), and when culling the real endpoints' voxels are marked (p_stamp:
+    base + s + 1); rays of P stop at a pasted voxel; rays of Q stop at another object's voxel and,
+    per mode, at (culling) or through (drilling) P's voxels.
 
     A sweep's labels are two bits of a word a voxel, as the temporal raycast's (bit s %
     PLANE_SWEEPS; both planes zero on entry and on return, added to the counts once per
@@ -345,8 +345,9 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             if skip[i]:
                 continue
             if v != NO_VOXEL:
-                p_stamp[v] = mark  # (culling's pasted rays stop there)
                 u = np.uint64(v)
+                if mode == _CULLING:
+                    p_stamp[u] = mark  # culling's pasted rays stop there (the others read no stamp)
                 if mode == _DRILLING and plane[u] & bit and blocker_q[u] == 0:
                     keep_p[i] = False  # a pasted ray crossed its voxel: drilled, free
                     if not drilled[u]:
