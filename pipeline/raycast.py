@@ -434,7 +434,7 @@ class AugmentScratch:
         n_vox = int(np.prod(grid.shape))
         self.shape = grid.shape
         self.blocker_q = np.zeros(n_vox, np.int16)  # object + 1, or -1 for a voxel of several objects
-        self.p_stamp = np.zeros(n_vox, np.uint16)  # a real endpoint of the stamped sweep lies here
+        self.p_stamp = np.zeros(n_vox, np.uint16)  # culling: a real endpoint of the stamped sweep lies here
         self.drilled = np.zeros(n_vox, np.bool_)
         self.drilled_list = np.empty(n_vox, np.int32)
         self.plane = np.zeros(n_vox, np.uint16)  # a bit a sweep: marked free by a ray
