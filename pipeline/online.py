@@ -71,11 +71,20 @@ def _ray_direction(points, i, origin):
 
 
 @ngjit
-def _ray_bin(points, i, origin, az):
-    """Ray i's direction bin, given its azimuth bin."""
-    dx, dy, dz = _ray_direction(points, i, origin)
-    el = atan2_approx(dz, math.sqrt(dx * dx + dy * dy)) + math.pi / 2
-    return min(int(el / BIN), N_EL - 1) * N_AZ + az
+def _rays_bins(points, rays, n, origin, az, bins):
+    """bins[i] = the direction bin of ray i (its elevation's row, then its azimuth bin az[i]) for i in
+    rays[:n]: the elevations in a loop of their own, without a call or a branch, so that it runs
+    in lanes (the scattered writes after it)."""
+    ox, oy, oz = np.float64(origin[0]), np.float64(origin[1]), np.float64(origin[2])
+    rows = np.empty(n, np.int32)
+    for j in range(n):
+        i = rays[j]
+        dx, dy, dz = np.float64(points[i, 0]) - ox, np.float64(points[i, 1]) - oy, np.float64(points[i, 2]) - oz
+        el = atan2_approx_inlined(dz, math.sqrt(dx * dx + dy * dy)) + math.pi / 2
+        rows[j] = min(np.int32(el / BIN), N_EL - 1)
+    for j in range(n):
+        i = rays[j]
+        bins[i] = rows[j] * N_AZ + az[i]
 
 
 _ALL = (0, N_EL - 1, 0, N_AZ - 1)  # a range of every bin
@@ -495,8 +504,10 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                 n_touched += 1
     # the window's bins: those of the pasted voxels (and the removed points' rays)
     columns = scratch.columns
+    window_bins = np.empty((4, n_touched), np.int64)
+    _voxels_bins(touched[:n_touched].astype(np.int64), n_touched, origin, res, lo, dims, window_bins)
     for j in range(n_touched):
-        _fill_bins(_voxel_bins(touched[j], origin, res, lo, dims), bin_mark, columns, 1)
+        _fill_bins((window_bins[0, j], window_bins[1, j], window_bins[2, j], window_bins[3, j]), bin_mark, columns, 1)
     # holds_p (a kept real point ends here) is written only where points are removed; otherwise
     # it is ends' low half being nonzero, which the passes read anyway. Only the points that may
     # end in a voxel of U or of a pasted ray are listed and enter the tables (the others' end_p is
@@ -517,11 +528,15 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     in_w = np.zeros(n_p, np.bool_)
     w_rays = np.empty(n_p, np.int64)
     n_w = 0
-    for i in listed:  # W's rays are among them: a marked column is a reach column, where need holds
-        in_w[i] = removed[i]
-        if columns[az[i]] & 1:
-            bins[i] = _ray_bin(points, i, origin, az[i])
-            in_w[i] |= bin_mark[bins[i]] == 1
+    marked = np.empty(len(listed), np.int64)  # W's rays are among them: a marked column is a reach
+    n_marked = 0  # column, where need holds
+    for i in listed:
+        marked[n_marked] = i
+        n_marked += (columns[az[i]] & 1) != 0
+    _rays_bins(points, marked, n_marked, origin, az, bins)
+    for i in listed:
+        b = bins[i]
+        in_w[i] = removed[i] or (b >= 0 and bin_mark[b] == 1)
         w_rays[n_w] = i
         n_w += in_w[i]
     # the keep masks: a point is kept unless removed, or stopped with no end voxel, or its end voxel is
@@ -688,16 +703,23 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     _resolve_cover(cover, cover_rows, bin_mark, columns, 2)
     if need:  # (the order of these rays does not matter: they only add a flag)
         n_plain = 0
-        for i in range(n_p):
+        unbinned = np.empty(n_p, np.int64)
+        n_unbinned = 0
+        for i in range(n_p):  # the rays in a covered column: their bins first
             if in_w[i] or not columns[az[i]] & 2:
                 continue
-            if bins[i] < 0:
-                bins[i] = _ray_bin(points, i, origin, az[i])
-            if bin_mark[bins[i]] != 2:
-                continue
-            stats[5] += 1
             plain[n_plain] = i
             n_plain += 1
+            unbinned[n_unbinned] = i
+            n_unbinned += bins[i] < 0
+        _rays_bins(points, unbinned, n_unbinned, origin, az, bins)
+        n_column = n_plain
+        n_plain = 0
+        for t in range(n_column):
+            i = plain[t]
+            plain[n_plain] = i
+            n_plain += bin_mark[bins[i]] == 2
+        stats[5] += n_plain
         stats[6] += walk_rays(origin[0], origin[1], origin[2], points, plain, 0, n_plain, res, inv_res, lo, dims,
                               flags, np.uint8(_IN_U), np.uint8(_FREED_OUTSIDE_W), None, None, None)
     # 4. the waiting voxels' old and new labels -> counts
