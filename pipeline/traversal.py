@@ -333,42 +333,52 @@ def segment_meets_boxes(origin, points, i, boxes):
     return False
 
 
-# A slab test's parameters, computed with the direction's reciprocal rather than divisions, differ
-# from :func:`segment_meets_box`'s by a few ulps in [0, 1]; this slack makes rays_meet_boxes say
-# "meets" wherever segment_meets_box does.
-_SLAB_SLACK = 1e-12
-_FLAT = 1e300  # the reciprocal of an axis the ray does not move on: (lo - o) * _FLAT is +-huge, or 0
+# rays_meet_boxes runs in float32 (eight lanes, against four in float64) on boxes grown by 1 mm
+# more: each slab parameter it computes is off by under 3e-7 of the box face's distance from the
+# origin over the ray's component on that axis (the face's, the direction's and the product's
+# roundings), so for boxes within a kilometre of the origin each slab's interval holds the exact
+# one, and the test says "meets" wherever segment_meets_box does (the tests check it on random
+# rays, on rays to the boxes' corners and along their faces).
+_SLAB_GROWTH = 1e-3  # m
+_FLAT = np.float32(1e30)  # the reciprocal of an axis the ray does not move on: (lo - o) * _FLAT is +-huge, or 0
+_FLAT_BELOW = np.float32(1e-30)  # a direction component smaller than this counts as none
 
 
 @nb.njit(**JIT)
 def rays_meet_boxes(points, start, stop, origin, boxes, meets):
-    """meets[j] = whether the segment from the origin to points[start + j] meets one of the boxes
+    """meets[j] = whether the segment from the origin to points[start + j] may meet one of the boxes
     (of :func:`object_boxes`), for j < stop - start: :func:`segment_meets_boxes` for a sweep's rays
     at once, in loops without a branch that run in lanes (a box a pass over the rays, their
-    directions' reciprocals computed once), never false where segment_meets_boxes is true."""
+    directions' reciprocals computed once), in float32 on boxes grown by _SLAB_GROWTH: never false
+    where segment_meets_boxes is true, and true beyond it only for rays within about a millimetre
+    of a box."""
     n = stop - start
-    ox, oy, oz = np.float64(origin[0]), np.float64(origin[1]), np.float64(origin[2])
-    inv = np.empty((3, n), np.float64)
+    ox, oy, oz = np.float32(origin[0]), np.float32(origin[1]), np.float32(origin[2])
+    one, zero = np.float32(1.0), np.float32(0.0)
+    inv = np.empty((3, n), np.float32)
     for j in range(n):
         i = start + j
-        dx, dy, dz = np.float64(points[i, 0]) - ox, np.float64(points[i, 1]) - oy, np.float64(points[i, 2]) - oz
-        inv[0, j] = 1.0 / dx if dx != 0.0 else _FLAT
-        inv[1, j] = 1.0 / dy if dy != 0.0 else _FLAT
-        inv[2, j] = 1.0 / dz if dz != 0.0 else _FLAT
+        dx, dy, dz = np.float32(points[i, 0]) - ox, np.float32(points[i, 1]) - oy, np.float32(points[i, 2]) - oz
+        inv[0, j] = one / dx if abs(dx) >= _FLAT_BELOW else _FLAT
+        inv[1, j] = one / dy if abs(dy) >= _FLAT_BELOW else _FLAT
+        inv[2, j] = one / dz if abs(dz) >= _FLAT_BELOW else _FLAT
     meets[:n] = False
+    o64 = (np.float64(ox), np.float64(oy), np.float64(oz))
     for k in range(boxes.shape[0]):
         if boxes[k, 3] < boxes[k, 0]:
             continue  # no points of this object in these rows
-        lx, ly, lz = boxes[k, 0] - ox, boxes[k, 1] - oy, boxes[k, 2] - oz
-        hx, hy, hz = boxes[k, 3] - ox, boxes[k, 4] - oy, boxes[k, 5] - oz
+        lx, ly, lz = (np.float32(boxes[k, 0] - _SLAB_GROWTH - o64[0]), np.float32(boxes[k, 1] - _SLAB_GROWTH - o64[1]),
+                      np.float32(boxes[k, 2] - _SLAB_GROWTH - o64[2]))
+        hx, hy, hz = (np.float32(boxes[k, 3] + _SLAB_GROWTH - o64[0]), np.float32(boxes[k, 4] + _SLAB_GROWTH - o64[1]),
+                      np.float32(boxes[k, 5] + _SLAB_GROWTH - o64[2]))
         ix, iy, iz = inv[0], inv[1], inv[2]
         for j in range(n):
             ax, bx = lx * ix[j], hx * ix[j]
             ay, by = ly * iy[j], hy * iy[j]
             az, bz = lz * iz[j], hz * iz[j]
-            t0 = max(max(0.0, min(ax, bx)), max(min(ay, by), min(az, bz)))
-            t1 = min(min(1.0, max(ax, bx)), min(max(ay, by), max(az, bz)))
-            meets[j] |= t0 <= t1 + _SLAB_SLACK
+            t0 = max(max(zero, min(ax, bx)), max(min(ay, by), min(az, bz)))
+            t1 = min(min(one, max(ax, bx)), min(max(ay, by), max(az, bz)))
+            meets[j] |= t0 <= t1
 
 
 # The boxes of the pasted voxels are grown by far more than the walk's rounding (the walked line

@@ -634,9 +634,11 @@ def test_a_ray_that_meets_a_pasted_voxel_is_never_walked_as_a_plain_one(objects,
             assert meets[i]
 
 
-def test_the_rays_slab_test_equals_the_one_ray_test_on_random_rays() -> None:
-    """Away from exact tangents the two slab tests agree ray for ray (segments from inside, across
-    and short of the boxes; one box empty)."""
+def test_the_rays_slab_test_holds_the_one_ray_test_and_little_more() -> None:
+    """The rays' slab test (float32, in lanes) says "meets" wherever the one-ray test (float64) does,
+    and beyond it only for segments within 2 mm of a box: on random segments from inside, across
+    and short of the boxes (one box empty), flat ones, and segments to the boxes' corners, to the
+    middles of their edges and along their faces, where the float64 test is decided at a tangent."""
     rng = np.random.default_rng(3)
     lo = rng.uniform(-12, 6, (6, 3))
     boxes = np.concatenate([lo, lo + rng.uniform(1, 8, (6, 3))], axis=1)
@@ -644,11 +646,23 @@ def test_the_rays_slab_test_equals_the_one_ray_test_on_random_rays() -> None:
     o = np.float32([0.5, -0.25, 1.0])
     rays = rng.uniform(-40, 40, (20_000, 3)).astype(np.float32)
     rays[:500, 2] = o[2]  # flat rays
+    live = boxes[boxes[:, 3] >= boxes[:, 0]]
+    corners = np.array([[b[3 * i], b[1 + 3 * j], b[2 + 3 * k]] for b in live for i in (0, 1) for j in (0, 1)
+                        for k in (0, 1)])
+    edges = np.array([[(b[0] + b[3]) / 2, b[1 + 3 * j], b[2 + 3 * k]] for b in live for j in (0, 1) for k in (0, 1)])
+    along = o + 3.0 * (corners - o)  # past a corner: the segment grazes the box there, or crosses it
+    face = corners.copy()
+    face[:, 2] = o[2]  # in the origin's plane: flat, along a face where a corner's z is the origin's
+    rays = np.concatenate([rays, corners, edges, along, face]).astype(np.float32)
     meets = np.zeros(len(rays), bool)
     traversal.rays_meet_boxes(rays, 0, len(rays), o, boxes, meets)
     one = np.array([traversal.segment_meets_boxes(o, rays, i, boxes) for i in range(len(rays))])
-    assert one.mean() > 0.1
-    np.testing.assert_array_equal(meets, one)
+    grown = boxes + np.array([-2e-3] * 3 + [2e-3] * 3)
+    near = np.array([traversal.segment_meets_boxes(o, rays, i, grown) for i in range(len(rays))])
+    assert one.mean() > 0.1 and one[20_000:].any()
+    assert not (one & ~meets).any()  # never false where the one-ray test is true
+    assert not (meets & ~near).any()  # true beyond it only within 2 mm of a box
+    assert (meets != one)[:20_000].mean() < 1e-3  # (the random segments; the tangents may differ)
 
 
 @PROPERTY
