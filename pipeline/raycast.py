@@ -269,6 +269,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
     n_obj = pasted_object.max() + 1 if pasted_object.shape[0] else 0
     boxes = np.empty((n_obj, 6), np.float64)
     end_p = np.empty(points.shape[0], np.int64)
+    end_q = np.empty(pasted.shape[0], np.int64)  # the pasted points' voxels, found once a sweep
     plain = np.empty(points.shape[0], np.int64)  # a sweep's rays that cannot meet a pasted voxel
     meets = np.empty(points.shape[0], np.bool_)  # whether a ray's segment meets a pasted object's box
     meeting = np.empty(points.shape[0], np.int64)  # those that can
@@ -286,6 +287,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
         o = origins[s]
         for i in range(q_off[s], q_off[s + 1]):  # pasted endpoints block other objects' rays
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+            end_q[i] = v
             if v != NO_VOXEL:
                 k = pasted_object[i] + 1
                 if blocker_q[v] == 0:
@@ -316,7 +318,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                 n_own = 0
                 for t in range(q_start[j], q_start[j + 1]):
                     i = q_rays[t]
-                    v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+                    v = end_q[i]
                     if v != NO_VOXEL and blocker_q[v] == j + 1:
                         blocker_q[v] = 0
                         own[n_own] = v
@@ -328,7 +330,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             for t in range(n_q):
                 i = q_rays[t]
                 keep_q[i] = not q_blocked[t]
-                v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+                v = end_q[i]
                 if keep_q[i] and v != NO_VOXEL:
                     occ[v] |= bit
         object_boxes(pasted, pasted_object, q_off[s], q_off[s + 1], res, inv_res, BOX_MARGIN, boxes)
@@ -394,7 +396,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                         stopped = True  # the voxel it stops at keeps what the other rays made it
                         break
                     plane[u] |= bit
-                v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+                v = end_q[i]
                 if not stopped and v != NO_VOXEL:
                     occ[v] |= bit
                 keep_q[i] = not stopped
@@ -410,7 +412,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             if v != NO_VOXEL:
                 keep_p[i] = (occ[v] & bit) != 0
         for i in range(q_off[s], q_off[s + 1]):
-            v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
+            v = end_q[i]
             if v != NO_VOXEL:
                 keep_q[i] = (occ[v] & bit) != 0
                 blocker_q[v] = 0  # (for the next sweep)
