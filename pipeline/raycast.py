@@ -246,7 +246,7 @@ def _flush_codes(plane, occ, codes, hit_step, miss_step):
 @ngjit
 def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, origins, res, lo, dims, mode,
                              base, blocker_q, p_stamp, drilled, drilled_list, plane, occ, hits, misses,
-                             codes, hit_step, miss_step, keep_p, keep_q):
+                             codes, hit_step, miss_step, keep_p, keep_q, ray_lists, ray_flags, q_lists, q_flags):
     """Alg. 1 over every sweep at once, summed into hits and misses. Per sweep s: the pasted
     endpoints' voxels block (blocker_q: object + 1, -1 for several objects; zero on entry, and
     cleared after each sweep), and when culling the real endpoints' voxels are marked (p_stamp:
@@ -263,31 +263,37 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
     the temporal raycast: its walk and one bit at its endpoint.
 
     With codes non-empty (at most PLANE_SWEEPS sweeps: one flush), the labels go to codes instead
-    (written over, hits * hit_step + misses * miss_step), and hits and misses are not touched."""
+    (written over, hits * hit_step + misses * miss_step), and hits and misses are not touched.
+
+    ray_lists (4, >= a sweep's points) int64, ray_flags (2, same) bool, q_lists (3, >= a sweep's
+    pasted points) int64 and q_flags (same) bool are a sweep's working lists, any contents on
+    entry (the caller's, kept between calls: fresh pages cost 4 us each on this project's VM)."""
     inv_res = 1.0 / res
     buf = ray_buffer(dims)
     n_obj = pasted_object.max() + 1 if pasted_object.shape[0] else 0
     boxes = np.empty((n_obj, 6), np.float64)
-    end_p = np.empty(points.shape[0], np.int64)
-    end_q = np.empty(pasted.shape[0], np.int64)  # the pasted points' voxels, found once a sweep
-    plain = np.empty(points.shape[0], np.int64)  # a sweep's rays that cannot meet a pasted voxel
-    meets = np.empty(points.shape[0], np.bool_)  # whether a ray's segment meets a pasted object's box
-    meeting = np.empty(points.shape[0], np.int64)  # those that can
-    blocked = np.empty(points.shape[0], np.bool_)  # a meeting ray stopped by a pasted voxel
-    stopped_rays = np.empty(points.shape[0], np.int64)  # the rays of P that a pasted voxel stopped
-    q_rays = np.empty(pasted.shape[0], np.int64)  # a sweep's rays of Q, object by object
+    # a sweep's lists, indexed from its first point (ray i of sweep s at i - p_off[s], as q_off for Q)
+    end_p = ray_lists[0]  # the real points' voxels
+    plain = ray_lists[1]  # the rays that cannot meet a pasted voxel
+    meeting = ray_lists[2]  # those that can
+    stopped_rays = ray_lists[3]  # the rays of P that a pasted voxel stopped
+    meets = ray_flags[0]  # whether a ray's segment meets a pasted object's box
+    blocked = ray_flags[1]  # a meeting ray stopped by a pasted voxel
+    end_q = q_lists[0]  # the pasted points' voxels, found once a sweep
+    q_rays = q_lists[1]  # the rays of Q, object by object
+    own = q_lists[2]  # the voxels an object's walk clears from blocker_q
+    q_blocked = q_flags  # one stopped at another object's voxel
     q_start = np.empty(n_obj + 1, np.int64)  # where each object's rays start in q_rays
     q_fill = np.empty(n_obj + 1, np.int64)
-    q_blocked = np.empty(pasted.shape[0], np.bool_)  # one stopped at another object's voxel
-    own = np.empty(pasted.shape[0], np.int64)  # the voxels an object's walk clears from blocker_q
     n_sweeps = p_off.shape[0] - 1
     for s in range(n_sweeps):
         mark = base + s + 1
         bit = plane.dtype.type(1 << (s % PLANE_SWEEPS))
         o = origins[s]
+        p0, q0 = p_off[s], q_off[s]
         for i in range(q_off[s], q_off[s + 1]):  # pasted endpoints block other objects' rays
             v = end_voxel(pasted[i, 0], pasted[i, 1], pasted[i, 2], inv_res, lo, dims)
-            end_q[i] = v
+            end_q[i - q0] = v
             if v != NO_VOXEL:
                 k = pasted_object[i] + 1
                 if blocker_q[v] == 0:
@@ -318,7 +324,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                 n_own = 0
                 for t in range(q_start[j], q_start[j + 1]):
                     i = q_rays[t]
-                    v = end_q[i]
+                    v = end_q[i - q0]
                     if v != NO_VOXEL and blocker_q[v] == j + 1:
                         blocker_q[v] = 0
                         own[n_own] = v
@@ -330,19 +336,19 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             for t in range(n_q):
                 i = q_rays[t]
                 keep_q[i] = not q_blocked[t]
-                v = end_q[i]
+                v = end_q[i - q0]
                 if keep_q[i] and v != NO_VOXEL:
                     occ[v] |= bit
         object_boxes(pasted, pasted_object, q_off[s], q_off[s + 1], res, inv_res, BOX_MARGIN, boxes)
         any_box = (boxes[:, 3] >= boxes[:, 0]).any()
         if any_box:
-            rays_meet_boxes(points, p_off[s], p_off[s + 1], o, boxes, meets)
+            rays_meet_boxes(points, p0, p_off[s + 1], o, boxes, meets)
         n_drilled = 0
         n_plain = 0
         n_meet = 0
         for i in range(p_off[s], p_off[s + 1]):  # real endpoints, and the rays of P that can meet a pasted voxel
             v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
-            end_p[i] = v
+            end_p[i - p0] = v
             keep_p[i] = not skip[i]
             if skip[i]:
                 continue
@@ -356,7 +362,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                         drilled[u] = True
                         drilled_list[n_drilled] = u
                         n_drilled += 1
-            if any_box and meets[i - p_off[s]]:
+            if any_box and meets[i - p0]:
                 meeting[n_meet] = i
                 n_meet += 1
                 continue
@@ -373,7 +379,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
         n_stopped = 0
         for t in range(n_meet):
             i = meeting[t]
-            v = end_p[i]
+            v = end_p[i - p0]
             stopped = blocked[t] or (v != NO_VOXEL and blocker_q[v] != 0)
             if stopped:
                 keep_p[i] = False
@@ -396,7 +402,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                         stopped = True  # the voxel it stops at keeps what the other rays made it
                         break
                     plane[u] |= bit
-                v = end_q[i]
+                v = end_q[i - q0]
                 if not stopped and v != NO_VOXEL:
                     occ[v] |= bit
                 keep_q[i] = not stopped
@@ -408,11 +414,11 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
         # with the endpoints), the stopped ones where another ray's endpoint keeps their voxel occupied
         for t in range(n_stopped):
             i = stopped_rays[t]
-            v = end_p[i]
+            v = end_p[i - p0]
             if v != NO_VOXEL:
                 keep_p[i] = (occ[v] & bit) != 0
         for i in range(q_off[s], q_off[s + 1]):
-            v = end_q[i]
+            v = end_q[i - q0]
             if v != NO_VOXEL:
                 keep_q[i] = (occ[v] & bit) != 0
                 blocker_q[v] = 0  # (for the next sweep)
@@ -442,6 +448,21 @@ class AugmentScratch:
         self.plane = np.zeros(n_vox, np.uint16)  # a bit a sweep: marked free by a ray
         self.occ = np.zeros(n_vox, np.uint16)  # a bit a sweep: occupied
         self.base = 0
+        self._lists = (np.empty((4, 0), np.int64), np.empty((2, 0), np.bool_), np.empty((3, 0), np.int64),
+                       np.empty(0, np.bool_))
+
+    def lists(self, n_points: int, n_pasted: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The kernel's per-sweep lists for sweeps of at most n_points real and n_pasted pasted points,
+        grown (by half again) when a sweep needs more: kept, so that a call touches no fresh page."""
+        ray_lists, ray_flags, q_lists, q_flags = self._lists
+        if ray_lists.shape[1] < n_points:
+            size = n_points + n_points // 2
+            ray_lists, ray_flags = np.empty((4, size), np.int64), np.empty((2, size), np.bool_)
+        if q_lists.shape[1] < n_pasted:
+            size = n_pasted + n_pasted // 2
+            q_lists, q_flags = np.empty((3, size), np.int64), np.empty(size, np.bool_)
+        self._lists = (ray_lists, ray_flags, q_lists, q_flags)
+        return self._lists
 
     def marks(self, n_sweeps: int) -> int:
         """The base of this call's stamps; the stamps are cleared when they would overflow."""
@@ -532,9 +553,11 @@ def _augmented(sweeps, removed, pasted, pasted_objects, origins, grid, mode, scr
     res, lo, dims = grid_args(grid)
     keep_p = np.zeros(p.shape[0], np.bool_)
     keep_q = np.zeros(q.shape[0], np.bool_)
+    lists = scratch.lists(int(np.diff(p_off).max()), int(np.diff(q_off).max()))
     _augmented_counts_kernel(p, p_off, skip, q, q_off, obj, orig, res, lo, dims, code, scratch.marks(len(sweeps)),
                              scratch.blocker_q, scratch.p_stamp, scratch.drilled, scratch.drilled_list,
-                             scratch.plane, scratch.occ, hits, misses, codes, hit_step, miss_step, keep_p, keep_q)
+                             scratch.plane, scratch.occ, hits, misses, codes, hit_step, miss_step, keep_p, keep_q,
+                             *lists)
     return ([keep_p[p_off[i]:p_off[i + 1]] for i in range(len(sweeps))],
             [keep_q[q_off[i]:q_off[i + 1]] for i in range(len(sweeps))])
 
