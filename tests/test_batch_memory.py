@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -97,3 +99,34 @@ def test_release_leaves_tensors_made_outside_a_worker_alone() -> None:
 def test_stacked_equals_torch_stack() -> None:
     parts = [torch.arange(6.0).reshape(2, 3) * k for k in range(3)]
     assert torch.equal(stacked(parts), torch.stack(parts)) and torch.equal(stacked(parts[:1]), parts[0][None])
+
+
+_REFAULT = """
+import resource, sys
+import numpy as np
+from wysiwyg.model.batch_memory import keep_freed_memory
+took = keep_freed_memory() if sys.argv[1] == "keep" else None
+def items():  # eight 5 MB arrays, as an item's volume and lists, touched and freed
+    arrays = [np.ones(5 << 20, np.uint8) for _ in range(8)]
+    del arrays
+items()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+items()
+print(took, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="glibc's allocator")
+def test_a_loader_process_keeps_the_memory_it_frees() -> None:
+    """After keep_freed_memory, arrays made again where others were freed fault no fresh pages in
+    (of the 10,240 pages of the 40 MB here, glibc's defaults fault in thousands again)."""
+    def faults(how: str) -> tuple[str, int]:
+        out = subprocess.run([sys.executable, "-c", _REFAULT, how], capture_output=True, text=True, check=True)
+        took, n = out.stdout.split()
+        return took, int(n)
+
+    took, kept = faults("keep")
+    _, given_back = faults("default")
+    assert took == "True"
+    assert kept < 200  # a few pages of numpy's and the interpreter's own
+    assert given_back > 2_000
