@@ -102,17 +102,20 @@ def test_stacked_equals_torch_stack() -> None:
 
 
 _REFAULT = """
-import resource, sys
+import resource
 import numpy as np
 from wysiwyg.model.batch_memory import keep_freed_memory
-took = keep_freed_memory() if sys.argv[1] == "keep" else None
 def items():  # eight 5 MB arrays, as an item's volume and lists, touched and freed
     arrays = [np.ones(5 << 20, np.uint8) for _ in range(8)]
     del arrays
-items()
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-items()
-print(took, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+def faulted():  # the pages the second of two rounds faults in
+    items()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    items()
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+given_back = faulted()
+took = keep_freed_memory()
+print(took, given_back, faulted())
 """
 
 
@@ -120,13 +123,8 @@ print(took, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 def test_a_loader_process_keeps_the_memory_it_frees() -> None:
     """After keep_freed_memory, arrays made again where others were freed fault no fresh pages in
     (of the 10,240 pages of the 40 MB here, glibc's defaults fault in thousands again)."""
-    def faults(how: str) -> tuple[str, int]:
-        out = subprocess.run([sys.executable, "-c", _REFAULT, how], capture_output=True, text=True, check=True)
-        took, n = out.stdout.split()
-        return took, int(n)
-
-    took, kept = faults("keep")
-    _, given_back = faults("default")
+    out = subprocess.run([sys.executable, "-c", _REFAULT], capture_output=True, text=True, check=True)
+    took, given_back, kept = out.stdout.split()
     assert took == "True"
-    assert kept < 200  # a few pages of numpy's and the interpreter's own
-    assert given_back > 2_000
+    assert int(given_back) > 2_000
+    assert int(kept) < 200  # a few pages of numpy's and the interpreter's own
