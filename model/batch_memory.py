@@ -43,10 +43,11 @@ _IDLE_TAKES = 36  # about three training batches' tensors (a worker has two or t
 
 
 # glibc's mallopt parameters, and what the loader sets them to: freed memory at the top of the heap
-# is given back only beyond 256 MB, and blocks up to 32 MB (its most) come from the heap, not from
-# a mapping of their own that free unmaps
+# is given back only beyond 64 MB (an item frees 20-40 MB; 256 MB kept a paper-config worker's peak
+# 1,254 MB resident, against 1,035 MB here and 1,064 MB with the defaults), and blocks up to 32 MB
+# (its most) come from the heap, not from a mapping of their own that free unmaps
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
-KEPT_FREE_BYTES, HEAP_BLOCK_BYTES = 256 << 20, 32 << 20
+KEPT_FREE_BYTES, HEAP_BLOCK_BYTES = 64 << 20, 32 << 20
 
 
 def keep_freed_memory() -> bool:
