@@ -48,7 +48,6 @@ from wysiwyg.pipeline.traversal import (
     atan2_approx,
     atan2_approx_inlined,
     azimuth_bin_32,
-    azimuth_range,
     count_non_finite,
     end_voxel,
     grid_args,
@@ -91,42 +90,10 @@ _ALL = (0, N_EL - 1, 0, N_AZ - 1)  # a range of every bin
 
 
 @ngjit
-def _voxel_bins(v, origin, res, lo, dims):
-    """The direction bins (e0, e1, a0, a1; a may run past N_AZ and wraps) a voxel's box can be
-    seen in from the origin (conservatively)."""
-    nx, ny = dims[0], dims[1]
-    gx = v % nx
-    gy = (v // nx) % ny
-    gz = v // (nx * ny)
-    x0 = (gx + lo[0]) * res - np.float64(origin[0])  # origin: float32, as the rays are walked
-    y0 = (gy + lo[1]) * res - np.float64(origin[1])
-    z0 = (gz + lo[2]) * res - np.float64(origin[2])
-    x1, y1, z1 = x0 + res, y0 + res, z0 + res
-    pad = 1e-6
-    if x0 - pad <= 0.0 <= x1 + pad and y0 - pad <= 0.0 <= y1 + pad and z0 - pad <= 0.0 <= z1 + pad:
-        return _ALL  # the origin's own voxel (or one it touches): every ray starts there
-    if x0 - pad <= 0.0 <= x1 + pad and y0 - pad <= 0.0 <= y1 + pad:
-        a_lo, a_hi = 0, N_AZ - 1  # above or below the origin: every azimuth
-        d_min = 0.0
-    else:
-        a_lo, a_hi = azimuth_range(x0, y0, x1, y1)
-        nxp = min(max(0.0, x0), x1) if not (x0 <= 0.0 <= x1) else 0.0
-        nyp = min(max(0.0, y0), y1) if not (y0 <= 0.0 <= y1) else 0.0
-        d_min = math.sqrt(nxp * nxp + nyp * nyp)
-    d_max = math.sqrt(max(x0 * x0, x1 * x1) + max(y0 * y0, y1 * y1))
-    e_hi = atan2_approx(z1, d_min if z1 >= 0 else d_max)
-    e_lo = atan2_approx(z0, d_max if z0 >= 0 else d_min)
-    e0 = max(0, int(math.floor((e_lo + math.pi / 2) / BIN)) - 1)
-    e1 = min(N_EL - 1, int(math.floor((e_hi + math.pi / 2) / BIN)) + 1)
-    if a_hi - a_lo >= N_AZ:
-        a_lo, a_hi = 0, N_AZ - 1
-    return e0, e1, a_lo, a_hi
-
-
-@ngjit
 def _voxels_bins(vs, n, origin, res, lo, dims, out):
-    """:func:`_voxel_bins` of the voxels vs[:n] into out (4, n): e0, e1, a0, a1. The same values, in
-    loops without a branch that run in lanes (118 -> 27 ns a voxel): the extreme directions into a
+    """The direction bins (e0, e1, a0, a1; a may run past N_AZ and wraps) each voxel of vs[:n]'s box
+    can be seen in from the origin (conservatively), into out (4, n). In loops without a branch
+    that run in lanes (118 -> 27 ns a voxel against the tests' one-voxel reference): the extreme directions into a
     box that holds neither the origin nor its vertical are those of two of its four (x, y) corners,
     so the azimuths are the least and the greatest of the four (seen from the other side of the y
     axis, turned by pi, where the box lies left of the origin: no wrap between them)."""
@@ -178,7 +145,7 @@ def _voxels_bins(vs, n, origin, res, lo, dims, out):
 @ngjit
 def _ray_disc_bins(dx, dy, dz, d_min, half_diag):
     """The bins within 2 asin(h / d_min) of a ray's direction: every voxel beyond distance d_min
-    that the ray crosses lies inside (h: a voxel's half diagonal). As :func:`_voxel_bins`.
+    that the ray crosses lies inside (h: a voxel's half diagonal). As :func:`_voxels_bins`.
 
     Bounded without libm's asin and atan2 (a call a cut ray, 66 -> 35 ns): asin(x) <= (pi / 3) x
     on [0, 1/2] (asin is convex there and asin(1/2) = pi / 6), and atan2_approx's error (2e-5 rad)

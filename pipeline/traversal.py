@@ -188,9 +188,8 @@ def atan2_approx_inlined(y, x):
 @nb.njit(**JIT)
 def atan2_approx(y, x):
     """:func:`atan2_approx_inlined` as a call, for the callers off the hot loops. The loops over
-    every ray's azimuth (:func:`azimuth_bin`) and over every voxel's corners
-    (:func:`azimuth_range`) inline it: the first vectorises only then (inside the pass, LLVM had
-    left it a call per ray)."""
+    every ray's azimuth (:func:`azimuth_bin`) and over the voxels' corners (the online pass's bins)
+    inline it: the first vectorises only then (inside the pass, LLVM had left it a call per ray)."""
     return atan2_approx_inlined(y, x)
 
 
@@ -240,34 +239,6 @@ def ray_azimuths(points, origin):
     for i in range(n):
         az[i] = azimuth_bin_32(dx[i], dy[i])
     return az
-
-
-@nb.njit(**JIT)
-def azimuth_range(x0, y0, x1, y1):
-    """The azimuth bins (a0, a1; a1 may run past N_AZ and wraps, a0 may be negative) of the
-    directions from the origin into the rectangle [x0, x1] x [y0, y1] (relative to the origin,
-    which lies outside it), a bin's margin on each side.
-
-    The extreme directions are those of two corners, which the rectangle's side of the origin
-    names (two atan2 a call, not five): right of it (x0 > 0), the lower edge's and the upper
-    edge's corners nearest the x axis' far side; left of it, the same in the frame turned by pi;
-    else it straddles the y axis, above or below the origin."""
-    turned = x1 < 0.0  # left of the origin: in the frame turned by pi, right of it
-    if turned:
-        x0, y0, x1, y1 = -x1, -y1, -x0, -y0
-    if x0 > 0.0:
-        lo = atan2_approx_inlined(y0, x1 if y0 >= 0.0 else x0)
-        hi = atan2_approx_inlined(y1, x0 if y1 >= 0.0 else x1)
-    elif y0 > 0.0:
-        lo = atan2_approx_inlined(y0, x1)
-        hi = atan2_approx_inlined(y0, x0)
-    else:
-        lo = atan2_approx_inlined(y1, x0)
-        hi = atan2_approx_inlined(y1, x1)
-    if turned:
-        lo += math.pi
-        hi += math.pi
-    return int(math.floor((lo + math.pi) / BIN)) - 1, int(math.floor((hi + math.pi) / BIN)) + 1
 
 
 @nb.njit(**JIT, inline="always")

@@ -6,6 +6,9 @@
   segment from origin to endpoint passes through, in order.
 - :func:`alg1_reference` states the augmentation semantics of ``wysiwyg.pipeline.raycast``
   with Python sets.
+- :func:`voxel_bins` (with :func:`azimuth_range`) finds the direction bins a voxel can be seen
+  in, one voxel at a time with branches: the reference of the online pass's lane form. These two
+  are compiled (numba), so that their float arithmetic is the kernel's.
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ import math
 from fractions import Fraction
 
 import numpy as np
+from wysiwyg.pipeline.online import _ALL, BIN, N_AZ, N_EL
+from wysiwyg.pipeline.traversal import atan2_approx, atan2_approx_inlined, ngjit
 
 Key = tuple[int, int, int]
 
@@ -196,3 +201,65 @@ def alg1_reference(points, pasted, pasted_object, origin, grid, mode: str):
     keep_q = np.array([(key_of(q, res) in occupied) if inside(key_of(q, res)) else not s
                        for q, s in zip(pasted, q_stopped, strict=True)], dtype=bool)
     return labels, keep_p, keep_q
+
+
+@ngjit
+def azimuth_range(x0, y0, x1, y1):
+    """The azimuth bins (a0, a1; a1 may run past N_AZ and wraps, a0 may be negative) of the
+    directions from the origin into the rectangle [x0, x1] x [y0, y1] (relative to the origin,
+    which lies outside it), a bin's margin on each side.
+
+    The extreme directions are those of two corners, which the rectangle's side of the origin
+    names (two atan2 a call, not five): right of it (x0 > 0), the lower edge's and the upper
+    edge's corners nearest the x axis' far side; left of it, the same in the frame turned by pi;
+    else it straddles the y axis, above or below the origin."""
+    turned = x1 < 0.0  # left of the origin: in the frame turned by pi, right of it
+    if turned:
+        x0, y0, x1, y1 = -x1, -y1, -x0, -y0
+    if x0 > 0.0:
+        lo = atan2_approx_inlined(y0, x1 if y0 >= 0.0 else x0)
+        hi = atan2_approx_inlined(y1, x0 if y1 >= 0.0 else x1)
+    elif y0 > 0.0:
+        lo = atan2_approx_inlined(y0, x1)
+        hi = atan2_approx_inlined(y0, x0)
+    else:
+        lo = atan2_approx_inlined(y1, x0)
+        hi = atan2_approx_inlined(y1, x1)
+    if turned:
+        lo += math.pi
+        hi += math.pi
+    return int(math.floor((lo + math.pi) / BIN)) - 1, int(math.floor((hi + math.pi) / BIN)) + 1
+
+
+@ngjit
+def voxel_bins(v, origin, res, lo, dims):
+    """The direction bins (e0, e1, a0, a1; a may run past N_AZ and wraps) a voxel's box can be seen
+    in from the origin (conservatively), one voxel at a time with branches: the reference of the
+    pass's lane form, _voxels_bins."""
+    nx, ny = dims[0], dims[1]
+    gx = v % nx
+    gy = (v // nx) % ny
+    gz = v // (nx * ny)
+    x0 = (gx + lo[0]) * res - np.float64(origin[0])  # origin: float32, as the rays are walked
+    y0 = (gy + lo[1]) * res - np.float64(origin[1])
+    z0 = (gz + lo[2]) * res - np.float64(origin[2])
+    x1, y1, z1 = x0 + res, y0 + res, z0 + res
+    pad = 1e-6
+    if x0 - pad <= 0.0 <= x1 + pad and y0 - pad <= 0.0 <= y1 + pad and z0 - pad <= 0.0 <= z1 + pad:
+        return _ALL  # the origin's own voxel (or one it touches): every ray starts there
+    if x0 - pad <= 0.0 <= x1 + pad and y0 - pad <= 0.0 <= y1 + pad:
+        a_lo, a_hi = 0, N_AZ - 1  # above or below the origin: every azimuth
+        d_min = 0.0
+    else:
+        a_lo, a_hi = azimuth_range(x0, y0, x1, y1)
+        nxp = min(max(0.0, x0), x1) if not (x0 <= 0.0 <= x1) else 0.0
+        nyp = min(max(0.0, y0), y1) if not (y0 <= 0.0 <= y1) else 0.0
+        d_min = math.sqrt(nxp * nxp + nyp * nyp)
+    d_max = math.sqrt(max(x0 * x0, x1 * x1) + max(y0 * y0, y1 * y1))
+    e_hi = atan2_approx(z1, d_min if z1 >= 0 else d_max)
+    e_lo = atan2_approx(z0, d_max if z0 >= 0 else d_min)
+    e0 = max(0, int(math.floor((e_lo + math.pi / 2) / BIN)) - 1)
+    e1 = min(N_EL - 1, int(math.floor((e_hi + math.pi / 2) / BIN)) + 1)
+    if a_hi - a_lo >= N_AZ:
+        a_lo, a_hi = 0, N_AZ - 1
+    return e0, e1, a_lo, a_hi

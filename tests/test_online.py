@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
+from reference_raycast import voxel_bins
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import Grid, load_config
 from wysiwyg.pipeline.objects import points_in_box
@@ -17,7 +18,6 @@ from wysiwyg.pipeline.online import (
     N_AZ,
     OnlineScratch,
     _may_end_in_reach,
-    _voxel_bins,
     _voxels_bins,
     atan2_approx,
     online_pass,
@@ -336,5 +336,5 @@ def test_the_voxels_bins_in_lanes_are_each_voxels_bins(o, voxels, res) -> None:
     out = np.empty((4, len(vs)), np.int64)
     _voxels_bins(vs, len(vs), origin, float(res), lo, dims, out)
     for j, v in enumerate(vs):
-        assert tuple(out[:, j]) == _voxel_bins(v, origin, float(res), lo, dims)
+        assert tuple(out[:, j]) == voxel_bins(v, origin, float(res), lo, dims)
 

@@ -9,6 +9,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from reference_raycast import (
     alg1_reference,
+    azimuth_range,
     exact_segment_voxels,
     key_of,
     octomap_ray_keys,
@@ -819,7 +820,7 @@ def test_the_azimuth_range_of_a_rectangle_holds_every_direction_into_it(x0, y0, 
 
     x1, y1 = x0 + w, y0 + h
     assume(not (x0 <= 0 <= x1 and y0 <= 0 <= y1))
-    a0, a1 = traversal.azimuth_range(x0, y0, x1, y1)
+    a0, a1 = azimuth_range(x0, y0, x1, y1)
     bins = {a % traversal.N_AZ for a in range(a0, a1 + 1)}
     directions = [math.atan2(y, x) for x in (x0, x1) for y in (y0, y1)]
     directions += [math.atan2(y0 + v * h, x0 + u * w) for u, v in inside]
