@@ -13,16 +13,10 @@ small header before each segment's data, which the worker reads before it makes 
 A segment that is never released is never reused: the worker forgets it after
 :data:`MAX_IN_FLIGHT` more, and it is freed when the training process drops it. Batches made
 otherwise (evaluation's) get fresh segments that the worker does not keep.
-
-An item's own arrays (its volume, 5 MB at the paper grid, the points, the kernels' lists) are
-ordinary memory: :func:`keep_freed_memory` has glibc keep what a loader process frees for its
-next items, instead of handing it back to the kernel and faulting it in again (about 4 us a page
-on the 2-core VM: 500-1,300 pages an item with pasting).
 """
 
 from __future__ import annotations
 
-import ctypes
 import math
 import os
 from collections import OrderedDict, deque
@@ -40,26 +34,6 @@ _ROUND = 1 << 20  # segment sizes rounded up to whole MiB, so that batches of va
 # a segment serves a request of at least 1 / this of its size (the pillars' features vary 2x between batches)
 _LARGEST_WASTE = 2.5
 _IDLE_TAKES = 36  # about three training batches' tensors (a worker has two or three in flight)
-
-
-# glibc's mallopt parameters, and what the loader sets them to: freed memory at the top of the heap
-# is given back only beyond 64 MB (an item frees 20-40 MB; 256 MB kept a paper-config worker's peak
-# 1,254 MB resident, against 1,035 MB here and 1,064 MB with the defaults), and blocks up to 32 MB
-# (its most) come from the heap, not from a mapping of their own that free unmaps
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
-KEPT_FREE_BYTES, HEAP_BLOCK_BYTES = 64 << 20, 32 << 20
-
-
-def keep_freed_memory() -> bool:
-    """Has this process's allocator keep the memory it frees for its next allocations (glibc's trim
-    and mmap thresholds raised): a loader process frees and makes arrays of the same sizes item
-    after item. Returns whether it took (False where the C library has no mallopt)."""
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):
-        return False
-    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    return bool(mallopt(M_TRIM_THRESHOLD, KEPT_FREE_BYTES)) and bool(mallopt(M_MMAP_THRESHOLD, HEAP_BLOCK_BYTES))
 
 
 class _Pool:

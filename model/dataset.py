@@ -21,7 +21,7 @@ import torch
 from torch.utils.data import Dataset
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, HeadAnchors, assign, class_anchors
 from wysiwyg.model.augment import PasteScratch, Scene, flip, paste, sample_objects
-from wysiwyg.model.batch_memory import batch_empty, keep_freed_memory, recycling, release, stacked
+from wysiwyg.model.batch_memory import batch_empty, recycling, release, stacked
 from wysiwyg.model.pillars import Pillars, pillarize
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Config
@@ -159,7 +159,6 @@ class StoreDataset(Dataset):
         self.samples = complete[:limit]
         self._scratch: PasteScratch | None = None
         self._scratch_pid = 0
-        self._allocator_pid = 0  # the process whose allocator keep_freed_memory set
         self.db: ObjectDatabase | None = None
         if train and self.mode != "none":
             try:
@@ -203,9 +202,6 @@ class StoreDataset(Dataset):
         return Scene(sample, boxes, b.label[keep], np.ones(int(keep.sum())))
 
     def __getitem__(self, item: int) -> Item:
-        if self._allocator_pid != os.getpid():  # once per process (DataLoader workers too)
-            keep_freed_memory()
-            self._allocator_pid = os.getpid()
         i = int(self.samples[item])
         rng = np.random.default_rng([self.seed, self.epoch, i])
         scene = self.scene(i)

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -99,32 +97,3 @@ def test_release_leaves_tensors_made_outside_a_worker_alone() -> None:
 def test_stacked_equals_torch_stack() -> None:
     parts = [torch.arange(6.0).reshape(2, 3) * k for k in range(3)]
     assert torch.equal(stacked(parts), torch.stack(parts)) and torch.equal(stacked(parts[:1]), parts[0][None])
-
-
-_REFAULT = """
-import resource
-import numpy as np
-from wysiwyg.model.batch_memory import keep_freed_memory
-def items():  # eight 5 MB arrays, as an item's volume and lists, touched and freed
-    arrays = [np.ones(5 << 20, np.uint8) for _ in range(8)]
-    del arrays
-def faulted():  # the pages the second of two rounds faults in
-    items()
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    items()
-    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-given_back = faulted()
-took = keep_freed_memory()
-print(took, given_back, faulted())
-"""
-
-
-@pytest.mark.skipif(sys.platform != "linux", reason="glibc's allocator")
-def test_a_loader_process_keeps_the_memory_it_frees() -> None:
-    """After keep_freed_memory, arrays made again where others were freed fault no fresh pages in
-    (of the 10,240 pages of the 40 MB here, glibc's defaults fault in thousands again)."""
-    out = subprocess.run([sys.executable, "-c", _REFAULT], capture_output=True, text=True, check=True)
-    took, given_back, kept = out.stdout.split()
-    assert took == "True"
-    assert int(given_back) > 2_000
-    assert int(kept) < 200  # a few pages of numpy's and the interpreter's own
