@@ -469,6 +469,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                 flags[v] = _IN_U
                 touched[n_touched] = v
                 n_touched += 1
+    n_tables = n_touched  # U's voxels [0, n_tables) are the pasted endpoints'
     # the window's bins: those of the pasted voxels (and the removed points' rays)
     columns = scratch.columns
     window_bins = np.empty((4, n_touched), np.int64)
@@ -585,7 +586,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             # never inside another bin's rays
     stats[2] += walk_rays(origin[0], origin[1], origin[2], points, plain, 0, n_plain, res, inv_res, lo, dims, None,
                           None, np.uint16(stamp), prefix, None, None)
-    # the pasted rays (listed as W's)
+    # the pasted rays (listed as W's); U's voxels from n_traced_u on are theirs
+    n_traced_u = n_touched
     q_rays = np.arange(n_q)
     for i in range(n_q):
         r = i % rows.shape[0]
@@ -621,54 +623,38 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         if alive and v != NO_VOXEL:
             flags[v] |= _PASTED_END
         keep_q[i] = alive
-    # 3. voxels the traced rays leave undecided: rays outside W may still mark them free
+    # 3. voxels the traced rays leave undecided: rays outside W may still mark them free. Only the
+    # pasted endpoints' voxels and the pasted rays' (U's first n_tables and its last from n_traced_u
+    # on) can have an undecided original label or an undecided label after pasting that no cut ray's
+    # disc covers: a voxel that a traced ray put in U is on its walk (marked free before pasting) or
+    # holds its endpoint, and where Alg. 1 cut that ray off, the cut ray's disc covers it. Those
+    # voxels' own bins are covered; the rays outside W in covered bins are walked, flagging U's
+    # voxels they cross; then every voxel of U is decided, in one pass.
     n_u = n_touched
     stats[7] += n_u
-    # The decided voxels' counts change at once: a ray outside W can only flag a voxel whose label
-    # both before and after is decided without it (it observes the voxel in this sweep, so seen > 0,
-    # and marks it free in both). The others wait for those rays, in ``later``.
-    later = np.empty(n_u, np.int32)
-    n_later = 0
-    undecided = np.empty(n_u, np.int64)  # those whose own bins are covered
+    undecided = np.empty(n_tables + n_u - n_traced_u, np.int64)
     n_undecided = 0
-    for j in range(n_u):
-        v = touched[j]
+    for k in range(n_tables + n_u - n_traced_u):
+        v = touched[k if k < n_tables else k - n_tables + n_traced_u]
         u = np.uint64(v)
-        # seen: in how many sweeps v's code says it was observed; all of them or none decides it.
-        # The codes as the earlier sweeps' passes left them do: a pass changes its own sweep's
-        # count only, so this sweep's is still the original scene's, and "every sweep" or "none"
-        # still says whether this sweep observed v (no full-grid copy of the original counts)
         f = flags[u]
         e = ends[u]
         if prefix[u] == stamp:
             f |= _OLD_FREE | _NEW_FREE
-        no_end = (e & _END_MASK) == 0
-        seen = _observed_sweeps(codes[u]) if no_end and not (f & _OLD_FREE) else 0
+        seen = _observed_sweeps(codes[u]) if (e & _END_MASK) == 0 and not (f & _OLD_FREE) else 0
         undecided_old = 0 < seen < n_sweeps
-        if seen == n_sweeps:
-            f |= _SEEN_EVERY_SWEEP
-        flags[u] = f
-        all_ends_lost = (e & _END_MASK) == (e >> _LOST_SHIFT)
-        undecided_new = (not (f & _PASTED_END)) and all_ends_lost and not (f & (_NEW_FREE | _DRILLED))
-        if undecided_new and (f & _LOST_REMAINDER) and not undecided_old:
-            later[n_later] = v  # covered by its ray's disc
-            n_later += 1
-        elif undecided_old or undecided_new:
-            undecided[n_undecided] = v  # its bins covered below
-            n_undecided += 1
-            later[n_later] = v
-            n_later += 1
-        else:
-            codes[u] += _count_change(f, e, hit_step, miss_step)  # (modulo 256, and the result is in range)
+        undecided_new = ((not (f & _PASTED_END)) and (e & _END_MASK) == (e >> _LOST_SHIFT)
+                         and not (f & (_NEW_FREE | _DRILLED)))
+        undecided[n_undecided] = v
+        n_undecided += undecided_old or (undecided_new and not (f & _LOST_REMAINDER))
     stats[8] += n_undecided
     undecided_bins = np.empty((4, n_undecided), np.int64)
     _voxels_bins(undecided, n_undecided, origin, res, lo, dims, undecided_bins)
     for j in range(n_undecided):
         _cover_bins((undecided_bins[0, j], undecided_bins[1, j], undecided_bins[2, j], undecided_bins[3, j]), cover,
                     cover_rows)
-    need = n_later > 0
-    _resolve_cover(cover, cover_rows, bin_mark, columns, 2)
-    if need:  # (the order of these rays does not matter: they only add a flag)
+    if cover_rows[0] <= cover_rows[1]:  # (the order of these rays does not matter: they only add a flag)
+        _resolve_cover(cover, cover_rows, bin_mark, columns, 2)
         n_plain = 0
         unbinned = np.empty(n_p, np.int64)
         n_unbinned = 0
@@ -689,10 +675,21 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         stats[5] += n_plain
         stats[6] += walk_rays(origin[0], origin[1], origin[2], points, plain, 0, n_plain, res, inv_res, lo, dims,
                               flags, np.uint8(_IN_U), np.uint8(_FREED_OUTSIDE_W), None, None, None)
-    # 4. the waiting voxels' old and new labels -> counts
-    for j in range(n_later):
-        v = np.uint64(later[j])
-        codes[v] += _count_change(flags[v], ends[v], hit_step, miss_step)
+    # 4. old and new labels -> counts. A ray outside W that flagged a voxel whose labels were
+    # decided without it observes the voxel in this sweep and marks it free before and after: the
+    # flag agrees with them. The codes are still the original scene's for this sweep (a pass
+    # changes its own sweep's count only, and each voxel of U once), so "observed in every sweep"
+    # or "in none" still says whether this sweep observed a voxel (no full-grid copy of the
+    # original counts)
+    for j in range(n_u):
+        u = np.uint64(touched[j])
+        f = flags[u]
+        e = ends[u]
+        if prefix[u] == stamp:
+            f |= _OLD_FREE | _NEW_FREE
+        if (e & _END_MASK) == 0 and not (f & (_OLD_FREE | _FREED_OUTSIDE_W)) and _observed_sweeps(codes[u]) == n_sweeps:
+            f |= _SEEN_EVERY_SWEEP
+        codes[u] += _count_change(f, e, hit_step, miss_step)  # (modulo 256, and the result is in range)
     for i in ended[:n_ended]:
         v = end_p[i]
         if flags[v] & _IN_U and not removed[i]:
