@@ -37,6 +37,7 @@ from wysiwyg.pipeline.raycast import TemporalCounts
 from wysiwyg.pipeline.store import COUNT_BITS, HIT_STEP, MISS_STEP, decode_counts, encode_counts
 from wysiwyg.pipeline.traversal import (
     BIN,
+    BIN_MARGIN,
     BOX_MARGIN,
     JIT,
     N_AZ,
@@ -126,16 +127,16 @@ def _voxels_bins(vs, n, origin, res, lo, dims, out):
         c00, c01 = atan2_approx_inlined(v0, u0), atan2_approx_inlined(v0, u1)
         c10, c11 = atan2_approx_inlined(v1, u0), atan2_approx_inlined(v1, u1)
         shift = math.pi if turned else 0.0
-        a_lo = math.floor((min(min(c00, c01), min(c10, c11)) + shift + math.pi) / BIN) - 1
-        a_hi = math.floor((max(max(c00, c01), max(c10, c11)) + shift + math.pi) / BIN) + 1
+        a_lo = math.floor((min(min(c00, c01), min(c10, c11)) + shift + math.pi - BIN_MARGIN) / BIN)
+        a_hi = math.floor((max(max(c00, c01), max(c10, c11)) + shift + math.pi + BIN_MARGIN) / BIN)
         every = vertical | (a_hi - a_lo >= N_AZ)
         nxp, nyp = min(max(0.0, x0), x1), min(max(0.0, y0), y1)
         d_min = 0.0 if vertical else math.sqrt(nxp * nxp + nyp * nyp)
         d_max = math.sqrt(max(x0 * x0, x1 * x1) + max(y0 * y0, y1 * y1))
         e_hi = atan2_approx_inlined(z1, d_min if z1 >= 0.0 else d_max)
         e_lo = atan2_approx_inlined(z0, d_max if z0 >= 0.0 else d_min)
-        e0 = max(0.0, math.floor((e_lo + half_pi) / BIN) - 1)
-        e1 = min(N_EL - 1.0, math.floor((e_hi + half_pi) / BIN) + 1)
+        e0 = max(0.0, math.floor((e_lo + half_pi - BIN_MARGIN) / BIN))
+        e1 = min(N_EL - 1.0, math.floor((e_hi + half_pi + BIN_MARGIN) / BIN))
         out[0, j] = 0 if at_origin else np.int64(e0)
         out[1, j] = N_EL - 1 if at_origin else np.int64(e1)
         out[2, j] = 0 if every else np.int64(a_lo)
@@ -152,18 +153,20 @@ def _ray_disc_bins(dx, dy, dz, d_min, half_diag):
     is far inside the margins."""
     if d_min <= 2.0 * half_diag:
         return _ALL
-    r = 2.0 * (math.pi / 3) * (half_diag / d_min) + 1.5 * BIN
+    r = 2.0 * (math.pi / 3) * (half_diag / d_min) + BIN_MARGIN
     el = atan2_approx(dz, math.sqrt(dx * dx + dy * dy))
     az = atan2_approx(dy, dx)
-    e0 = max(0, int(math.floor((el - r + math.pi / 2) / BIN)) - 1)
-    e1 = min(N_EL - 1, int(math.floor((el + r + math.pi / 2) / BIN)) + 1)
+    e0 = max(0, int(math.floor((el - r + math.pi / 2) / BIN)))
+    e1 = min(N_EL - 1, int(math.floor((el + r + math.pi / 2) / BIN)))
     steepest = max(abs(el - r), abs(el + r))
     if steepest >= math.pi / 2 - 2 * BIN:
         a0, a1 = 0, N_AZ - 1
     else:
-        daz = r / math.cos(steepest) + BIN
-        a0 = int(math.floor((az - daz + math.pi) / BIN)) - 1
-        a1 = int(math.floor((az + daz + math.pi) / BIN)) + 1
+        # directions within r of one at elevation el differ in azimuth by at most asin(sin r / cos el)
+        # <= r / cos(|el| + r)
+        daz = r / math.cos(steepest) + BIN_MARGIN
+        a0 = int(math.floor((az - daz + math.pi) / BIN))
+        a1 = int(math.floor((az + daz + math.pi) / BIN))
         if a1 - a0 >= N_AZ:
             a0, a1 = 0, N_AZ - 1
     return e0, e1, a0, a1
@@ -291,9 +294,10 @@ def _observed_sweeps(code):
 # point rises at most 40 degrees (so the other at most 40 degrees + theta; m, the cosine of that,
 # bounds both horizontal parts, and the chord between them is at most theta). Beyond _REACH_NEAR
 # half diagonals asin(x) <= 1.002 x gives theta <= 2.004 h / (r - h) <= 0.182, and asin(theta / m)
-# <= 1.05 theta / m. A point farther than that, not steeper, and more than that angle and three
-# bins (the two bins' widths and atan2_approx's error) from every reach column cannot end in a
-# voxel of U or of a pasted ray: it stays out of the endpoint tables, and is kept. On the
+# <= 1.05 theta / m. Two rays d columns apart differ in azimuth by at least (d - 1) BIN less their
+# bins' errors: a point farther than _REACH_NEAR, not steeper, and more than that angle and
+# BIN_MARGIN beyond (d - 1) BIN from every reach column cannot end in a voxel of U or of a
+# pasted ray: it stays out of the endpoint tables, and is kept. On the
 # synthetic mini_train (paper config) this takes the endpoint tables, the keep masks and the
 # clearing from 4.8 to 3.2 ms an item; the bound is about twice the widest spread sampled.
 _HALF_DIAGONAL = 0.8660254037844386
@@ -330,11 +334,17 @@ def _reach_limits(h):
 
 @nb.njit(**JIT, inline="always")
 def _reach_test(dx, dy, dz, scale, limits):
-    """The bound in float32 (a scan of these runs in lanes), scale = (distance - 3) BIN _REACH_COS."""
+    """The bound in float32 (a scan of these runs in lanes), scale = :func:`_reach_scale` of the distance."""
     near2, tan2, bound, h = limits
     horizontal2 = dx * dx + dy * dy
     r2 = horizontal2 + dz * dz
     return (r2 <= near2) | (dz * dz > tan2 * horizontal2) | (scale * (np.sqrt(r2) - h) <= bound)
+
+
+@nb.njit(**JIT, inline="always")
+def _reach_scale(distance):
+    """The azimuth that distance columns leave at least between two rays, times _REACH_COS."""
+    return ((distance - 1) * BIN - BIN_MARGIN) * _REACH_COS
 
 
 @ngjit
@@ -342,7 +352,7 @@ def _may_end_in_reach(dx, dy, dz, distance, h):
     """Whether the point at (dx, dy, dz) from the origin, its azimuth bin distance bins from the
     nearest reach column, may end in a voxel that a reach column's ray crosses (see above), as the
     scan over the points (:func:`_scan_points`) decides it."""
-    return _reach_test(np.float32(dx), np.float32(dy), np.float32(dz), np.float32((distance - 3) * BIN * _REACH_COS),
+    return _reach_test(np.float32(dx), np.float32(dy), np.float32(dz), np.float32(_reach_scale(distance)),
                        _reach_limits(h))
 
 
@@ -374,7 +384,7 @@ def _scan_points(points, origin, reach, h, az, need):
         az[i] = azimuth_bin_32(dx[i], dy[i])
     scale = np.empty(N_AZ, np.float32)
     for a in range(N_AZ):
-        scale[a] = np.float32((reach[a] - 3) * BIN * _REACH_COS)
+        scale[a] = np.float32(_reach_scale(reach[a]))
     column_scale = np.empty(n, np.float32)
     for i in range(n):
         column_scale[i] = scale[az[i]]

@@ -162,6 +162,11 @@ def changed_mask(typingctx, new, old):
 BIN = math.radians(0.5)
 N_AZ = int(round(2 * math.pi / BIN))
 N_EL = int(round(math.pi / BIN))
+# How far past the angles it bounds a range of bins reaches: 50 times atan2_approx's error (2e-5
+# rad) and far more than the walk's (its float32 direction strays under 1e-6 rad from the
+# segment's), so a ray still falls in every range that its true direction does. A bin's margin
+# each side (8.7e-3 rad) made a voxel's range of bins about three times as many bins at 15 m.
+BIN_MARGIN = 1e-3
 
 
 # Abramowitz & Stegun 4.4.49 on [0, 1], |error| <= 1e-5: atan(a) = a (c1 + c3 a^2 + ... + c9 a^8)
@@ -171,9 +176,8 @@ _C1, _C3, _C5, _C7, _C9 = 0.9998660, -0.3302995, 0.1801410, -0.0851330, 0.020835
 @nb.njit(**JIT, inline="always")
 def atan2_approx_inlined(y, x):
     """atan2 within 2e-5 rad (a polynomial on the octant), at half of libm's cost, for binning rays
-    by direction: every range of bins marked from it keeps a bin's margin on each side (0.5
-    degree, over 200 times the errors together), so a ray still falls in every range that its
-    true direction does."""
+    by direction: every range of bins marked from it reaches BIN_MARGIN past the angles it bounds,
+    so a ray still falls in every range that its true direction does."""
     # selects, not branches: the signs and octants of a sweep's successive rays are unpredictable
     ax, ay = abs(x), abs(y)
     big, small = max(ax, ay), min(ax, ay)

@@ -17,7 +17,7 @@ import math
 from fractions import Fraction
 
 import numpy as np
-from wysiwyg.pipeline.online import _ALL, BIN, N_AZ, N_EL
+from wysiwyg.pipeline.online import _ALL, BIN, BIN_MARGIN, N_AZ, N_EL
 from wysiwyg.pipeline.traversal import atan2_approx, atan2_approx_inlined, ngjit
 
 Key = tuple[int, int, int]
@@ -207,7 +207,7 @@ def alg1_reference(points, pasted, pasted_object, origin, grid, mode: str):
 def azimuth_range(x0, y0, x1, y1):
     """The azimuth bins (a0, a1; a1 may run past N_AZ and wraps, a0 may be negative) of the
     directions from the origin into the rectangle [x0, x1] x [y0, y1] (relative to the origin,
-    which lies outside it), a bin's margin on each side.
+    which lies outside it), reaching BIN_MARGIN past them.
 
     The extreme directions are those of two corners, which the rectangle's side of the origin
     names (two atan2 a call, not five): right of it (x0 > 0), the lower edge's and the upper
@@ -228,7 +228,7 @@ def azimuth_range(x0, y0, x1, y1):
     if turned:
         lo += math.pi
         hi += math.pi
-    return int(math.floor((lo + math.pi) / BIN)) - 1, int(math.floor((hi + math.pi) / BIN)) + 1
+    return int(math.floor((lo + math.pi - BIN_MARGIN) / BIN)), int(math.floor((hi + math.pi + BIN_MARGIN) / BIN))
 
 
 @ngjit
@@ -258,8 +258,8 @@ def voxel_bins(v, origin, res, lo, dims):
     d_max = math.sqrt(max(x0 * x0, x1 * x1) + max(y0 * y0, y1 * y1))
     e_hi = atan2_approx(z1, d_min if z1 >= 0 else d_max)
     e_lo = atan2_approx(z0, d_max if z0 >= 0 else d_min)
-    e0 = max(0, int(math.floor((e_lo + math.pi / 2) / BIN)) - 1)
-    e1 = min(N_EL - 1, int(math.floor((e_hi + math.pi / 2) / BIN)) + 1)
+    e0 = max(0, int(math.floor((e_lo + math.pi / 2 - BIN_MARGIN) / BIN)))
+    e1 = min(N_EL - 1, int(math.floor((e_hi + math.pi / 2 + BIN_MARGIN) / BIN)))
     if a_hi - a_lo >= N_AZ:
         a_lo, a_hi = 0, N_AZ - 1
     return e0, e1, a_lo, a_hi

@@ -18,6 +18,8 @@ from wysiwyg.pipeline.online import (
     N_AZ,
     OnlineScratch,
     _may_end_in_reach,
+    _ray_disc_bins,
+    _rays_bins,
     _voxels_bins,
     atan2_approx,
     online_pass,
@@ -338,3 +340,69 @@ def test_the_voxels_bins_in_lanes_are_each_voxels_bins(o, voxels, res) -> None:
     for j, v in enumerate(vs):
         assert tuple(out[:, j]) == voxel_bins(v, origin, float(res), lo, dims)
 
+
+
+def _pass_bins(points: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """The direction bins the pass gives these rays (float32 azimuths, then the elevations' rows)."""
+    az = ray_azimuths(points, origin)
+    bins = np.full(len(points), -1, np.int32)
+    _rays_bins(points, np.arange(len(points)), len(points), origin, az, bins)
+    return bins
+
+
+def _holds(ranges: tuple[int, int, int, int], b: int) -> bool:
+    e0, e1, a0, a1 = ranges
+    e, a = divmod(int(b), N_AZ)
+    return e0 <= e <= e1 and (a1 - a0 >= N_AZ - 1 or (a - a0) % N_AZ <= a1 - a0)
+
+
+_fraction = st.one_of(st.floats(0.0, 1.0), st.sampled_from([0.0, 1.0, 0.5, 1e-7, 1 - 1e-7]))
+
+
+@settings(max_examples=1500, deadline=None)
+@given(st.tuples(st.floats(-2.0, 2.0, width=32), st.floats(-2.0, 2.0, width=32), st.floats(-1.0, 1.0, width=32)),
+       st.integers(0, 16 * 16 * 8 - 1), st.lists(st.tuples(_fraction, _fraction, _fraction), min_size=1, max_size=12),
+       st.floats(1.0, 40.0), st.sampled_from([0.25, 0.5]))
+def test_every_ray_into_a_voxel_falls_in_the_voxels_bins(o, v, inside, beyond, res) -> None:
+    """BIN_MARGIN is all the slack the bins keep: a ray from the origin through any point of a voxel's
+    box (its corners, faces and inside), ending there or beyond, gets from the pass a bin inside
+    the voxel's range."""
+    grid = Grid(x_min=-8 * res, x_max=8 * res, y_min=-8 * res, y_max=8 * res, z_min=-4 * res, z_max=4 * res, voxel=res)
+    lo, dims = np.asarray(grid.lower_key, np.int64), np.asarray(grid.dims_xyz, np.int64)
+    origin = np.asarray(o, np.float32)
+    out = np.empty((4, 1), np.int64)
+    _voxels_bins(np.array([v], np.int64), 1, origin, float(res), lo, dims, out)
+    ranges = tuple(int(x) for x in out[:, 0])
+    gx, gy, gz = v % dims[0], (v // dims[0]) % dims[1], v // (dims[0] * dims[1])
+    corner = (np.array([gx, gy, gz]) + lo) * res
+    x = corner + np.asarray(inside) * res  # points of the box, relative to the grid
+    d = x - origin.astype(np.float64)
+    points = np.zeros((len(x), 5), np.float32)
+    points[:, :3] = origin + d * np.array([[1.0], [beyond]] * ((len(x) + 1) // 2))[: len(x)]
+    keep = np.linalg.norm(points[:, :3].astype(np.float64) - origin, axis=1) > 0.05  # (float32's rounding)
+    for p, b in zip(points[keep], _pass_bins(points[keep], origin), strict=True):
+        assert _holds(ranges, b), (ranges, divmod(int(b), N_AZ), p)
+
+
+@settings(max_examples=1500, deadline=None)
+@given(st.floats(0.0, 2 * math.pi), st.floats(-1.3, 1.3), st.floats(0.0, 1.0), st.floats(0.0, 2 * math.pi),
+       st.floats(1.0, 60.0), st.sampled_from([0.1, 0.25, 0.5]))
+def test_the_cut_rays_disc_holds_every_direction_within_its_angle(azimuth, elevation, towards, turn, d, res) -> None:
+    """Every direction within 2 asin(h / d) of a cut ray (a ray through a voxel beyond d from the
+    origin) gets from the pass a bin inside the ray's disc."""
+    h = _HALF_DIAGONAL * res
+    assume(d > 2 * h)
+    angle = towards * 2 * math.asin(h / d)
+
+    def unit(az: float, el: float) -> np.ndarray:
+        return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+    ray = unit(azimuth, elevation)
+    side = np.cross(ray, [0.0, 0.0, 1.0]) if abs(elevation) < 1.5 else np.cross(ray, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    up = np.cross(ray, side)
+    other = math.cos(angle) * ray + math.sin(angle) * (math.cos(turn) * side + math.sin(turn) * up)
+    points = np.zeros((1, 5), np.float32)
+    points[0, :3] = 30.0 * other
+    disc = _ray_disc_bins(ray[0], ray[1], ray[2], d, h)
+    assert _holds(disc, _pass_bins(points, np.zeros(3, np.float32))[0])
