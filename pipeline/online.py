@@ -290,20 +290,20 @@ def _observed_sweeps(code):
 # ray's steps has its azimuth bin in a "reach" column: W's rays (in a marked column) and the pasted
 # rays (their endpoints in the grid or not). Two rays into one voxel's box, whose centre is at
 # least r - h from the origin (r: a point's distance in it, h: the half diagonal), are within
-# theta = 2 asin(h / (r - h)) of each other, and their azimuths within asin(theta / m) when the
-# point rises at most 40 degrees (so the other at most 40 degrees + theta; m, the cosine of that,
-# bounds both horizontal parts, and the chord between them is at most theta). Beyond _REACH_NEAR
-# half diagonals asin(x) <= 1.002 x gives theta <= 2.004 h / (r - h) <= 0.182, and asin(theta / m)
-# <= 1.05 theta / m. Two rays d columns apart differ in azimuth by at least (d - 1) BIN less their
-# bins' errors: a point farther than _REACH_NEAR, not steeper, and more than that angle and
-# BIN_MARGIN beyond (d - 1) BIN from every reach column cannot end in a voxel of U or of a
-# pasted ray: it stays out of the endpoint tables, and is kept. On the
-# synthetic mini_train (paper config) this takes the endpoint tables, the keep masks and the
-# clearing from 4.8 to 3.2 ms an item; the bound is about twice the widest spread sampled.
+# theta = 2 asin(h / (r - h)) of each other; directions within theta of the point's, at elevation
+# e, differ from its azimuth by at most asin(sin theta / cos e) (the cap's tangents from the pole),
+# at most asin(theta / m) with m = cos e, the point's horizontal part. Beyond _REACH_NEAR half
+# diagonals asin(x) <= 1.002 x gives theta <= 2.004 h / (r - h) <= 0.182, and a point that rises
+# at most 40 degrees has theta / m <= 0.24, where asin(x) <= 1.05 x. Two rays d columns apart
+# differ in azimuth by at least (d - 1) BIN less their bins' errors: a point farther than
+# _REACH_NEAR, not steeper, and more than 1.05 theta / m and BIN_MARGIN beyond (d - 1) BIN from
+# every reach column cannot end in a voxel of U or of a pasted ray: it stays out of the endpoint
+# tables, and is kept. On the synthetic mini_train (paper config) this takes the endpoint
+# tables, the keep masks and the clearing from 4.8 to 3.2 ms an item; the bound is about twice
+# the widest spread sampled.
 _HALF_DIAGONAL = 0.8660254037844386
 _REACH_NEAR = 12.0  # in half diagonals
 _REACH_TAN_ELEVATION = math.tan(math.radians(40.0))
-_REACH_COS = 0.63  # <= cos(40 degrees + 0.182)
 
 
 @ngjit
@@ -338,13 +338,15 @@ def _reach_test(dx, dy, dz, scale, limits):
     near2, tan2, bound, h = limits
     horizontal2 = dx * dx + dy * dy
     r2 = horizontal2 + dz * dz
-    return (r2 <= near2) | (dz * dz > tan2 * horizontal2) | (scale * (np.sqrt(r2) - h) <= bound)
+    r = np.sqrt(r2)
+    # scale (r - h) m <= 1.05 theta's bound, times r: m = |horizontal| / r
+    return (r2 <= near2) | (dz * dz > tan2 * horizontal2) | (scale * (r - h) * np.sqrt(horizontal2) <= bound * r)
 
 
 @nb.njit(**JIT, inline="always")
 def _reach_scale(distance):
-    """The azimuth that distance columns leave at least between two rays, times _REACH_COS."""
-    return ((distance - 1) * BIN - BIN_MARGIN) * _REACH_COS
+    """The azimuth that distance columns leave at least between two rays."""
+    return (distance - 1) * BIN - BIN_MARGIN
 
 
 @ngjit
