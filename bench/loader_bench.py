@@ -14,7 +14,8 @@ samples' own overhead and their share of the mean. Every timed item of the loade
 and of the online pass is checked against the full recompute (points and volume); a difference
 exits non-zero. One thread. Each time is the best of --repeat runs of the same item (the VM's
 neighbours add tens of percent to single runs); the object database's opened arrays are
-forgotten before every run, so every run opens its objects' arrays as a cold item does.
+forgotten before every run, so every run opens its objects' arrays as a cold item does. The
+three paths are timed in an order that turns from one sample to the next.
 """
 
 from __future__ import annotations
@@ -97,12 +98,15 @@ def main() -> None:
     rows, per_sample, exact = [], [], True
     # spread over the whole dataset: its scenes differ in what the sampler can paste (the first 80
     # samples of the synthetic mini_train take 2.6 objects on average, the next 80 3.4)
-    for k in spread(len(plain), args.samples):
+    names = list(paths)
+    for n, k in enumerate(spread(len(plain), args.samples)):
         i = int(plain.samples[k])
         _, t_none = timed(plain, k, args.repeat)
         items, times = {}, {}
-        for name, ds in paths.items():
-            items[name], times[name] = timed(ds, k, args.repeat)
+        # the paths' order turns from sample to sample: the one timed first after the item without
+        # pasting ran up to 1.7 ms slower (best of 3) than it did timed later, on this VM
+        for name in names[n % len(names):] + names[:n % len(names)]:
+            items[name], times[name] = timed(paths[name], k, args.repeat)
         sample = read_sample(plain.index, i, spec.dataroot, spec.sweeps.near_radius)
         t_ray = float("inf")
         for _ in range(args.repeat):
