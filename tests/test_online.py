@@ -15,6 +15,7 @@ from wysiwyg.pipeline.objects import points_in_box
 from wysiwyg.pipeline.online import (
     _HALF_DIAGONAL,
     BIN,
+    BIN_MARGIN,
     N_AZ,
     OnlineScratch,
     _may_end_in_reach,
@@ -266,12 +267,13 @@ _component = st.one_of(st.floats(-1e3, 1e3, allow_nan=False), st.sampled_from([0
 @settings(max_examples=2000, deadline=None)
 @given(_component, _component)
 def test_ray_bins_use_an_atan2_far_inside_the_bins_margin(y, x) -> None:
-    """The rays' bins come from an approximate atan2; the marked ranges have a bin's margin.
-    (A vertical ray, x = y = 0, has no azimuth: the voxels above and below the origin mark all.)"""
+    """The rays' bins come from an approximate atan2; the marked ranges reach BIN_MARGIN past the
+    angles they bound. (A vertical ray, x = y = 0, has no azimuth: the voxels above and below the
+    origin mark all.)"""
     assume(x != 0.0 or y != 0.0)
     err = abs(atan2_approx(y, x) - math.atan2(y, x))
     err = min(err, abs(err - 2 * math.pi))  # -pi and pi are the same direction
-    assert err <= 2e-5 < BIN / 400
+    assert err <= 2e-5 <= BIN_MARGIN / 50
 
 
 _coordinate = st.one_of(st.floats(-100.0, 100.0, width=32), st.sampled_from([0.0, -0.0, 1e-6, -1e-6, 50.0, -50.0]))
