@@ -614,7 +614,8 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         for j in range(m):
             v = buf[j]
             u = np.uint64(v)
-            b = blocker_q[u]
+            marked = prefix[u] == stamp  # free through a ray of W before any pasted voxel: not one
+            b = 0 if marked else blocker_q[u]
             if b != 0 and b != k:
                 alive = False
                 break
@@ -625,7 +626,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                     break
                 if mode == _DRILLING:
                     flags[u] |= _DRILLED
-            elif prefix[u] == stamp and not flags[u] & _IN_U:
+            elif marked and not flags[u] & _IN_U:
                 continue  # free before and after through a ray of W, and no endpoint changes here
             if not flags[u] & _IN_U:
                 touched[n_touched] = v
