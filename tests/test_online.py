@@ -380,7 +380,8 @@ def test_every_ray_into_a_voxel_falls_in_the_voxels_bins(o, v, inside, beyond, r
     x = corner + np.asarray(inside) * res  # points of the box, relative to the grid
     d = x - origin.astype(np.float64)
     points = np.zeros((len(x), 5), np.float32)
-    points[:, :3] = origin + d * np.array([[1.0], [beyond]] * ((len(x) + 1) // 2))[: len(x)]
+    reach = np.where(np.arange(len(x)) % 2 == 1, beyond, 1.0)[:, None]  # every other ray ends beyond the box
+    points[:, :3] = origin + d * reach
     keep = np.linalg.norm(points[:, :3].astype(np.float64) - origin, axis=1) > 0.05  # (float32's rounding)
     for p, b in zip(points[keep], _pass_bins(points[keep], origin), strict=True):
         assert _holds(ranges, b), (ranges, divmod(int(b), N_AZ), p)
