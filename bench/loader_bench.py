@@ -121,8 +121,7 @@ def main() -> None:
         exact &= all(same.values())
         pasted_boxes = items["full"].boxes[len(items["full"].boxes) - objects:, :7]
         took = "online" if online_pays(pasted_boxes, cfg.grid) else "full"
-        span, nearest = pasted_footprint(pasted_boxes)
-        per_sample.append({"sample": i, "objects": objects, "path": took, "span": span, "nearest": nearest,
+        per_sample.append({"sample": i, "objects": objects, "path": took, "share": pasted_footprint(pasted_boxes),
                            "none_ms": t_none,
                            "drilling_ms": times["auto"], "full_ms": times["full"], "online_ms": times["online"],
                            "raycast_ms": t_ray, "exact": same})

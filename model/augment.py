@@ -6,6 +6,7 @@ augmentation is a function of its seed.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -16,45 +17,68 @@ from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Augment, AugmentConfig, Grid
 from wysiwyg.pipeline.objects import ObjectDatabase, points_in_box
 from wysiwyg.pipeline.online import OnlineScratch, online_codes
+from wysiwyg.pipeline.simulate.lidar import ELEVATIONS_DEG
 from wysiwyg.pipeline.store import HIT_STEP, MISS_STEP, decode_counts, encode_counts
 from wysiwyg.pipeline.sweeps import DT, SAMPLE_COLUMNS, SampleSweeps
 from wysiwyg.pipeline.traversal import ngjit
 
 # Both paths are exact. The online pass re-traces the rays in the pasted objects' angular
-# footprint, so its cost follows that footprint, not the object count; the full recompute costs
-# about a plain raycast plus the pasted rays whatever the footprint (1.2-1.7x of one at the paper
-# grid). Measured on the paper grid (bench/loader_bench.py --samples 80, 0 to 6 objects, Intel
-# Xeon Ice Lake VM): the online pass is 0.3-0.7x of the full recompute while the objects' summed
-# azimuth span stays under 1 rad, 0.5-1.2x up to 1.3 rad, and 0.7-2.2x beyond; a box within 3 m
-# of the sensor puts most directions in its window. These thresholds, fitted on either half of
-# those samples, did best on the other half too (0.52-0.66x of a raycast against 0.58-0.72x with
-# the 2.5 rad and 2 m fitted earlier on a Zen 3 VM, where the one-ray walks were cheaper). At the
-# tiny grid the full recompute is cheaper whatever the count.
-ONLINE_MAX_SPAN = 1.3  # rad, the pasted boxes' azimuth spans summed, seen from the keyframe sensor
-ONLINE_MIN_DISTANCE = 3.0  # m, the nearest pasted box corner from the keyframe sensor (BEV)
+# footprint, so its cost follows the share of a sweep's rays in that footprint, not the object
+# count; the full recompute costs about a plain raycast plus the pasted rays whatever the footprint
+# (1.0-1.1x of one at the paper grid). A box's share is its azimuth span over 2 pi times the part of
+# the lidar's elevation range that its height covers, seen from its nearest corner: a near box puts
+# every beam of its azimuths in its window, a far one a few. Measured on the paper grid
+# (bench/loader_bench.py --samples 160, 2-core AMD EPYC VM, two runs of the same samples): the
+# online pass is the faster path up to a summed share of about 0.16; there the overhead was
+# 0.488x / 0.497x of a raycast against 0.494x / 0.503x with the rule it replaces (summed azimuth
+# span at most 1.3 rad, no box within 3 m, fitted before the online pass got faster), and within
+# 0.002x of that for thresholds from 0.14 to 0.17 (an oracle's choice per sample: 0.483x / 0.494x).
+# At the tiny grid the full recompute is cheaper whatever the footprint.
+ONLINE_MAX_SHARE = 0.16  # the pasted boxes' shares of a sweep's rays, summed
 ONLINE_MIN_VOXELS = 2_000_000
+# the elevations of nuScenes' lidar (an HDL-32E), whose beams the simulator shares
+LIDAR_ELEVATIONS = (float(np.radians(ELEVATIONS_DEG.min())), float(np.radians(ELEVATIONS_DEG.max())))
 
 
-def pasted_footprint(boxes: np.ndarray) -> tuple[float, float]:
-    """What the online pass's cost follows, for boxes (K, >=7) seen from the keyframe sensor: their
-    azimuth spans summed (rad) and the nearest corner's distance (m, BEV; inf with no boxes)."""
-    corners = bev_corners(np.asarray(boxes)[:, :7].reshape(-1, 7)) if len(boxes) else np.zeros((0, 4, 2))
-    nearest = float(np.hypot(corners[..., 0], corners[..., 1]).min()) if len(corners) else float("inf")
-    span = 0.0
-    for c in corners:
-        azimuth = np.sort(np.arctan2(c[:, 1], c[:, 0]))
-        gaps = np.diff(np.concatenate([azimuth, azimuth[:1] + 2 * np.pi]))
-        span += 2 * np.pi - gaps.max()  # the smallest arc holding the four corners
-    return span, nearest
+@ngjit
+def _rays_share(boxes, corners, e_lo, e_hi):
+    """The boxes' (K, >=7) summed shares of the rays of a lidar at the origin whose beams span the
+    elevations e_lo to e_hi (rad), corners (K, 4, 2) their BEV corners (see pasted_footprint)."""
+    share = 0.0
+    azimuths = np.empty(4)
+    for k in range(boxes.shape[0]):
+        nearest = np.inf
+        for c in range(4):
+            x, y = corners[k, c, 0], corners[k, c, 1]
+            azimuths[c] = math.atan2(y, x)
+            nearest = min(nearest, math.sqrt(x * x + y * y))
+        azimuths.sort()
+        widest_gap = azimuths[0] + 2 * math.pi - azimuths[3]
+        for c in range(3):
+            widest_gap = max(widest_gap, azimuths[c + 1] - azimuths[c])
+        span = 2 * math.pi - widest_gap  # the smallest arc holding the four corners
+        low = max(e_lo, math.atan2(boxes[k, 2] - boxes[k, 5] / 2, nearest))
+        high = min(e_hi, math.atan2(boxes[k, 2] + boxes[k, 5] / 2, nearest))
+        share += span / (2 * math.pi) * max(0.0, high - low) / (e_hi - e_lo)
+    return share
+
+
+def pasted_footprint(boxes: np.ndarray) -> float:
+    """What the online pass's cost follows, for boxes (K, >=7) seen from the keyframe sensor: the
+    share of a sweep's rays in their angular footprints, summed over the boxes (0 with none). Each
+    box's share: its azimuth span (the smallest arc holding its BEV corners) over 2 pi, times the
+    part of the lidar's elevation range between the directions to its bottom and its top at the
+    distance of its nearest corner."""
+    boxes = np.ascontiguousarray(np.asarray(boxes, np.float64).reshape(-1, np.shape(boxes)[-1])[:, :7])
+    if not len(boxes):
+        return 0.0
+    return float(_rays_share(boxes, bev_corners(boxes), *LIDAR_ELEVATIONS))
 
 
 def online_pays(boxes: np.ndarray, grid: Grid) -> bool:
     """The measured cost model: whether the online pass beats the full recompute for pasting these
     boxes (K, >=7) on this grid."""
-    if np.prod(grid.shape) < ONLINE_MIN_VOXELS:
-        return False
-    span, nearest = pasted_footprint(boxes)
-    return nearest >= ONLINE_MIN_DISTANCE and span <= ONLINE_MAX_SPAN
+    return np.prod(grid.shape) >= ONLINE_MIN_VOXELS and pasted_footprint(boxes) <= ONLINE_MAX_SHARE
 
 
 @dataclass(frozen=True)
@@ -119,11 +143,7 @@ def split_pasted(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, mode: str
                  ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """Per sweep: the scene points naive mode drops (inside a pasted box, as SECOND), the pasted
     points (each to the sweep nearest its dt, keeping its dt) and their object numbers."""
-    dts = scene.sample.dts
     q_points = db.points_of(chosen)
-    q_all = np.concatenate(q_points) if q_points else np.zeros((0, 5), np.float32)
-    q_obj = np.repeat(np.arange(len(q_points)), [len(p) for p in q_points])
-    q_sweep = nearest_sweep(q_all[:, DT], dts)
     removed = []
     for pts in scene.sample.points:
         inside = np.zeros(len(pts), bool)
@@ -131,9 +151,55 @@ def split_pasted(scene: Scene, db: ObjectDatabase, chosen: np.ndarray, mode: str
             for b in db.box(chosen):
                 inside |= points_in_box(pts, b)
         removed.append(inside)
-    order = np.argsort(q_sweep, kind="stable")  # by sweep, each sweep's points in their order
-    cuts = np.cumsum(np.bincount(q_sweep, minlength=len(dts)))[:-1]
-    return removed, np.split(q_all[order], cuts), np.split(q_obj[order], cuts)
+    pasted, objects = pasted_by_sweep(q_points, scene.sample.dts)
+    return removed, pasted, objects
+
+
+def pasted_by_sweep(q_points: list[np.ndarray], dts: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The objects' points (a (n, C) array each, column DT their dt) per sweep: each point goes to
+    the sweep whose dt is nearest its own (the earlier on a tie: |dt - dts|.argmin), keeping its dt;
+    each sweep's points in the objects' order, with their object numbers."""
+    q_all = np.concatenate(q_points) if q_points else np.zeros((0, len(SAMPLE_COLUMNS)), np.float32)
+    dts = np.ascontiguousarray(dts, np.float64)
+    pasted, objects = np.empty_like(q_all), np.empty(len(q_all), np.int64)
+    starts = np.empty(len(dts) + 1, np.int64)
+    _by_nearest_sweep(q_all, np.array([len(p) for p in q_points], np.int64), dts, pasted, objects, starts)
+    return ([pasted[starts[s]:starts[s + 1]] for s in range(len(dts))],
+            [objects[starts[s]:starts[s + 1]] for s in range(len(dts))])
+
+
+@ngjit
+def _by_nearest_sweep(points, sizes, dts, out, out_object, starts):
+    """points (M, C), sizes[j] rows of object j after another, into out by the sweep nearest each
+    row's dt (see pasted_by_sweep), each sweep's rows in their order (a stable counting sort: numpy's
+    argsort and splits took 0.3 ms an item); out_object the rows' object numbers, starts (S + 1)
+    where each sweep's rows start."""
+    n = points.shape[0]
+    sweep = np.zeros(n, np.int64)
+    last = np.zeros(1, np.float64)
+    nearest = np.zeros(1, np.int64)
+    for i in range(n):  # an object's points hold a few dts, each in runs: searched once a run
+        if i == 0 or points[i, DT] != points[i - 1, DT]:
+            last[0] = points[i, DT]
+            _nearest_sweeps(last, dts, nearest)
+        sweep[i] = nearest[0]
+    starts[:] = 0
+    for i in range(n):
+        starts[sweep[i] + 1] += 1
+    for s in range(dts.shape[0]):
+        starts[s + 1] += starts[s]
+    fill = starts[:-1].copy()
+    obj, left = -1, 0
+    for i in range(n):
+        while left == 0:  # (an object of no points takes no row)
+            obj += 1
+            left = sizes[obj]
+        left -= 1
+        row = fill[sweep[i]]
+        fill[sweep[i]] += 1
+        for c in range(points.shape[1]):
+            out[row, c] = points[i, c]
+        out_object[row] = obj
 
 
 @ngjit
@@ -146,17 +212,6 @@ def _nearest_sweeps(dt, dts, out):
             if d < best_d:
                 best, best_d = s, d
         out[i] = best
-
-
-def nearest_sweep(dt: np.ndarray, dts: np.ndarray) -> np.ndarray:
-    """The sweep whose dt is nearest each dt (the earlier sweep on a tie): |dt - dts|.argmin(axis=1),
-    in one loop (a sample's 11 sweeps, tens of thousands of pasted points: numpy's searchsorted and
-    its fix-ups took 3.4 ms an item)."""
-    dt = np.ascontiguousarray(dt, np.float64).reshape(-1)
-    out = np.zeros(len(dt), np.int64)
-    if len(dts) and len(dt):
-        _nearest_sweeps(dt, np.ascontiguousarray(dts, np.float64), out)
-    return out
 
 
 class PasteScratch:

@@ -257,8 +257,32 @@ def test_the_cost_model_takes_the_online_pass_for_narrow_far_objects() -> None:
     assert online_pays(far, paper) and not online_pays(far, tiny)  # the tiny grid: the full recompute
     assert not online_pays(np.array([[4.0, 0.0, *truck[2:]]]), paper)  # 1.4 m from the sensor
     ring = np.array([[12.0 * np.cos(a), 12.0 * np.sin(a), *truck[2:6], a + np.pi / 2] for a in np.linspace(0, 6, 8)])
-    assert not online_pays(ring, paper)  # eight trucks around the sensor: 3.9 rad of azimuth
+    assert not online_pays(ring, paper)  # eight trucks around the sensor: 0.22 of the rays
+    assert online_pays(ring[:4], paper)  # four of them: 0.11
     assert online_pays(np.zeros((0, 7)), paper)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(-50, 50), st.floats(-50, 50), st.floats(-3, 2), st.floats(0.3, 4),
+                          st.floats(0.3, 15), st.floats(0.3, 5), st.floats(-7, 7)), max_size=6))
+def test_the_cost_models_share_is_each_boxs_azimuth_span_times_its_elevation_share(boxes) -> None:
+    """A pasted box's share of a sweep's rays: the smallest arc holding its BEV corners over 2 pi,
+    times the part of the lidar's elevations between its bottom and its top at its nearest corner."""
+    from wysiwyg.model.augment import pasted_footprint
+    from wysiwyg.model.boxes import bev_corners
+
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    assume(all(np.hypot(*bev_corners(b)[0].T).min() > 0.1 for b in boxes))
+    low, high = np.radians(lidar.ELEVATIONS_DEG.min()), np.radians(lidar.ELEVATIONS_DEG.max())
+    expected = 0.0
+    for b in boxes:
+        corners = bev_corners(b)[0]
+        azimuth = np.sort(np.arctan2(corners[:, 1], corners[:, 0]))
+        span = 2 * np.pi - np.diff(np.concatenate([azimuth, azimuth[:1] + 2 * np.pi])).max()
+        d = np.hypot(corners[:, 0], corners[:, 1]).min()
+        covered = min(high, np.arctan2(b[2] + b[5] / 2, d)) - max(low, np.arctan2(b[2] - b[5] / 2, d))
+        expected += span / (2 * np.pi) * max(0.0, covered) / (high - low)
+    assert pasted_footprint(boxes) == pytest.approx(expected, rel=1e-9, abs=1e-12)
 
 
 _component = st.one_of(st.floats(-1e3, 1e3, allow_nan=False), st.sampled_from([0.0, -0.0, 1e-30, -1e-30, 1.0, -1.0]))

@@ -12,7 +12,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from wysiwyg.model.anchors import ANCHORS, IGNORE, NEGATIVE, assign
-from wysiwyg.model.augment import nearest_sweep, paste, sample_objects
+from wysiwyg.model.augment import paste, pasted_by_sweep, sample_objects
 from wysiwyg.model.boxes import bev_overlaps
 from wysiwyg.model.dataset import Collate, StoreDataset
 from wysiwyg.model.network import TwoStreamPointPillars
@@ -20,7 +20,7 @@ from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import load_config
 from wysiwyg.pipeline.objects import open_objects
 from wysiwyg.pipeline.store import VisibilityStore
-from wysiwyg.pipeline.sweeps import NETWORK_COLUMNS
+from wysiwyg.pipeline.sweeps import DT, NETWORK_COLUMNS
 
 PAPER = load_config("paper")
 TINY = load_config("tiny")
@@ -180,14 +180,26 @@ def test_the_log_counts_the_objects_pasted(tiny_train_store: Path, tmp_path: Pat
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.floats(0, 0.6, allow_nan=False), min_size=1, max_size=11, unique=True),
-       st.lists(st.one_of(st.floats(-0.1, 0.7, allow_nan=False), st.sampled_from([0.0, 0.05, 0.1, 0.25])),
-                max_size=50))
-def test_nearest_sweep_is_the_argmin_of_the_dt_distance(dts, dt) -> None:
-    """Pasted points go to the sweep of the nearest dt, the earlier one on a tie."""
+       st.lists(st.lists(st.one_of(st.floats(-0.1, 0.7, allow_nan=False), st.sampled_from([0.0, 0.05, 0.1, 0.25])),
+                         max_size=20), max_size=5))
+def test_pasted_points_go_to_the_sweep_of_the_nearest_dt(dts, objects) -> None:
+    """Pasted points go to the sweep of the nearest dt, the earlier one on a tie, each sweep's in
+    the objects' order, with their object numbers (an object may have no points)."""
     dts = np.sort(np.asarray(dts))
-    dt = np.asarray(dt, np.float32)
-    expected = np.abs(dt.astype(np.float64)[:, None] - dts[None, :]).argmin(axis=1) if len(dt) else np.zeros(0)
-    np.testing.assert_array_equal(nearest_sweep(dt, dts), expected)
+    q_points = []
+    for j, dt in enumerate(objects):
+        q = np.zeros((len(dt), 5), np.float32)
+        q[:, :3], q[:, 3], q[:, DT] = j, np.arange(len(dt)), dt  # (which row of which object, as the intensity)
+        q_points.append(q)
+    rows = [(j, row) for j, q in enumerate(q_points) for row in q]
+    nearest = [int(np.abs(np.float64(row[DT]) - dts).argmin()) for _, row in rows]
+    pasted, owners = pasted_by_sweep(q_points, dts)
+    assert len(pasted) == len(owners) == len(dts)
+    for s in range(len(dts)):
+        mine = [(j, row) for (j, row), n in zip(rows, nearest, strict=True) if n == s]
+        np.testing.assert_array_equal(pasted[s], np.array([row for _, row in mine], np.float32).reshape(-1, 5))
+        np.testing.assert_array_equal(owners[s], [j for j, _ in mine])
+        assert pasted[s].dtype == np.float32 and pasted[s].flags.c_contiguous
 
 
 @settings(max_examples=60, deadline=None)
