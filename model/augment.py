@@ -176,13 +176,11 @@ def _by_nearest_sweep(points, sizes, dts, out, out_object, starts):
     where each sweep's rows start."""
     n = points.shape[0]
     sweep = np.zeros(n, np.int64)
-    last = np.zeros(1, np.float64)
-    nearest = np.zeros(1, np.int64)
+    nearest = 0
     for i in range(n):  # an object's points hold a few dts, each in runs: searched once a run
         if i == 0 or points[i, DT] != points[i - 1, DT]:
-            last[0] = points[i, DT]
-            _nearest_sweeps(last, dts, nearest)
-        sweep[i] = nearest[0]
+            nearest = _nearest_sweep(np.float64(points[i, DT]), dts)
+        sweep[i] = nearest
     starts[:] = 0
     for i in range(n):
         starts[sweep[i] + 1] += 1
@@ -203,15 +201,14 @@ def _by_nearest_sweep(points, sizes, dts, out, out_object, starts):
 
 
 @ngjit
-def _nearest_sweeps(dt, dts, out):
-    """out[i] = the first s minimising |dt[i] - dts[s]| (numpy's argmin of the distances)."""
-    for i in range(dt.shape[0]):
-        best, best_d = 0, abs(dt[i] - dts[0])
-        for s in range(1, dts.shape[0]):
-            d = abs(dt[i] - dts[s])
-            if d < best_d:
-                best, best_d = s, d
-        out[i] = best
+def _nearest_sweep(dt, dts):
+    """The first s minimising |dt - dts[s]| (numpy's argmin of the distances; 0 with no sweeps)."""
+    best, best_d = 0, np.inf
+    for s in range(dts.shape[0]):
+        d = abs(dt - dts[s])
+        if d < best_d:
+            best, best_d = s, d
+    return best
 
 
 class PasteScratch:

@@ -367,7 +367,6 @@ def test_the_voxels_bins_in_lanes_are_each_voxels_bins(o, voxels, res) -> None:
         assert tuple(out[:, j]) == voxel_bins(v, origin, float(res), lo, dims)
 
 
-
 def _pass_bins(points: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """The direction bins the pass gives these rays (float32 azimuths, then the elevations' rows)."""
     az = ray_azimuths(points, origin)
