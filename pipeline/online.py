@@ -54,6 +54,8 @@ from wysiwyg.pipeline.traversal import (
     grid_args,
     ngjit,
     object_boxes,
+    prefetch,
+    prefetch_write,
     ray_azimuths,
     ray_rows,
     segment_meets_boxes,
@@ -62,6 +64,8 @@ from wysiwyg.pipeline.traversal import (
 )
 
 _CULLING, _DRILLING = int(Mode.CULLING), int(Mode.DRILLING)
+# how many voxels ahead the loops over lists of voxels ask for their lines (8 did as well, 32 worse)
+_AHEAD = 16
 
 
 @ngjit
@@ -555,6 +559,9 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         cut = 0
         if alive:  # up to the first pasted voxel: the same mark before and after
             while cut < m and blocker_q[np.uint64(buf[cut])] == 0:
+                ahead = np.uint64(buf[min(cut + _AHEAD, m - 1)])
+                prefetch(blocker_q, ahead)
+                prefetch_write(prefix, ahead)
                 prefix[np.uint64(buf[cut])] = np.uint16(stamp)
                 cut += 1
             if cut < m:
@@ -565,6 +572,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             # branch-free. (A voxel that another ray marks free before any pasted voxel is free before
             # and after, as step 3 finds; 1.3 % of these voxels, not worth a look here.)
             v = buf[j]
+            prefetch_write(flags, np.uint64(buf[min(j + _AHEAD, m - 1)]))
             u = np.uint64(v)  # (unsigned: no negative-index wrap in these loops)
             f = flags[u]
             touched[n_touched] = v  # (the list has a spare slot)
@@ -695,6 +703,11 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
     # or "in none" still says whether this sweep observed a voxel (no full-grid copy of the
     # original counts)
     for j in range(n_u):
+        ahead = np.uint64(touched[min(j + _AHEAD, n_u - 1)])  # (1.1 ms an item less, of 18)
+        prefetch(flags, ahead)
+        prefetch(ends, ahead)
+        prefetch(prefix, ahead)
+        prefetch_write(codes, ahead)
         u = np.uint64(touched[j])
         f = flags[u]
         e = ends[u]

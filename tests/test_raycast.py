@@ -269,7 +269,7 @@ def _check_traced_rows(pts, rays, o, grid) -> None:
     res, lo, dims = traversal.grid_args(grid)
     inv_res = 1.0 / res
     start = min(2, len(rays))
-    rows = np.full((max(1, len(rays) - start), int(dims.sum()) + 4), 99, np.int64)
+    rows = np.full((max(1, len(rays) - start), int(dims.sum()) + 4), 99, np.int32)  # as ray_rows
     total = traversal.trace_rays(o[0], o[1], o[2], pts, rays, start, len(rays), res, inv_res, lo, dims, rows)
     buf = traversal.ray_buffer(dims)
     counts = 0
