@@ -696,12 +696,21 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         stats[5] += n_plain
         stats[6] += walk_rays(origin[0], origin[1], origin[2], points, plain, 0, n_plain, res, inv_res, lo, dims,
                               flags, np.uint8(_IN_U), np.uint8(_FREED_OUTSIDE_W), None, None, None)
+    # the keep masks, from the labels after pasting (first: the pass below clears U's flags)
+    for i in ended[:n_ended]:
+        v = end_p[i]
+        if flags[v] & _IN_U and not removed[i]:
+            keep_p[i] = _occupied_after(flags[v], ends[v])
+    for i in range(n_q):
+        v = end_q[i]
+        if v != NO_VOXEL:
+            keep_q[i] = _occupied_after(flags[v], ends[v])
     # 4. old and new labels -> counts. A ray outside W that flagged a voxel whose labels were
     # decided without it observes the voxel in this sweep and marks it free before and after: the
     # flag agrees with them. The codes are still the original scene's for this sweep (a pass
     # changes its own sweep's count only, and each voxel of U once), so "observed in every sweep"
     # or "in none" still says whether this sweep observed a voxel (no full-grid copy of the
-    # original counts)
+    # original counts). Each voxel's flags are cleared as it is read (no second pass over U)
     for j in range(n_u):
         ahead = np.uint64(touched[min(j + _AHEAD, n_u - 1)])  # (1.1 ms an item less, of 18)
         prefetch(flags, ahead)
@@ -716,22 +725,15 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         if (e & _END_MASK) == 0 and not (f & (_OLD_FREE | _FREED_OUTSIDE_W)) and _observed_sweeps(codes[u]) == n_sweeps:
             f |= _SEEN_EVERY_SWEEP
         codes[u] += _count_change(f, e, hit_step, miss_step)  # (modulo 256, and the result is in range)
-    for i in ended[:n_ended]:
-        v = end_p[i]
-        if flags[v] & _IN_U and not removed[i]:
-            keep_p[i] = _occupied_after(flags[v], ends[v])
-    for i in range(n_q):
-        v = end_q[i]
-        if v != NO_VOXEL:
-            keep_q[i] = _occupied_after(flags[v], ends[v])
-    # clear the scratch for the next sweep: the flags where U is, the endpoint tables where they
-    # were written (the endpoints' voxels only)
+        flags[u] = 0
+    # clear the rest of the scratch for the next sweep: the endpoint tables where they were written
+    # (the endpoints' voxels only)
     for i in ended[:n_ended]:
         v = end_p[i]
         ends[v] = 0
         if any_removed:
             holds_p[v] = False
-    _clear_pasted_tables(flags, touched, n_u, blocker_q, end_q, bin_mark, columns)
+    _clear_pasted_tables(flags, touched, 0, blocker_q, end_q, bin_mark, columns)  # (U's flags: done)
     return 0
 
 
