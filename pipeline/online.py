@@ -248,11 +248,12 @@ def _resolve_cover(cover, rows, bin_mark, columns, mark):
 _IN_U = 1  # the voxel is in U (listed in touched)
 _OLD_FREE = 2  # a traced ray marks it free in the original sweep
 _FREED_OUTSIDE_W = 4  # a ray outside the window marks it free (the same before and after)
-_SEEN_EVERY_SWEEP = 8  # observed in every sweep without an endpoint here: free in this one
+_BLOCKS = 8  # a pasted endpoint's voxel (whose objects': blocker_q), so that the walks over U read one array
 _NEW_FREE = 16  # a traced ray marks it free after pasting
 _PASTED_END = 32  # a pasted ray that is not stopped ends here
 _DRILLED = 64  # a pasted ray drilled through its original points
 _LOST_REMAINDER = 128  # on the part of a window ray that Alg. 1 cuts off
+_SEEN_EVERY_SWEEP = 256  # (the final pass's word only) observed in every sweep without an endpoint here: free
 
 
 # a voxel's endpoints in one word: of the sweep's points (the low half), and of the rays among them
@@ -482,7 +483,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             elif blocker_q[v] != k:
                 blocker_q[v] = -1
             if not flags[v] & _IN_U:
-                flags[v] = _IN_U
+                flags[v] = _IN_U | _BLOCKS
                 touched[n_touched] = v
                 n_touched += 1
     n_tables = n_touched  # U's voxels [0, n_tables) are the pasted endpoints'
@@ -558,9 +559,9 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         stop_at = -1
         cut = 0
         if alive:  # up to the first pasted voxel: the same mark before and after
-            while cut < m and blocker_q[np.uint64(buf[cut])] == 0:
+            while cut < m and not flags[np.uint64(buf[cut])] & _BLOCKS:
                 ahead = np.uint64(buf[min(cut + _AHEAD, m - 1)])
-                prefetch(blocker_q, ahead)
+                prefetch_write(flags, ahead)
                 prefetch_write(prefix, ahead)
                 prefix[np.uint64(buf[cut])] = np.uint16(stamp)
                 cut += 1
@@ -584,7 +585,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                 flags[v] |= _IN_U
                 touched[n_touched] = v
                 n_touched += 1
-            if alive and blocker_q[v] != 0:
+            if alive and flags[v] & _BLOCKS:
                 alive = False
             elif not alive and stop_at != v:
                 flags[v] |= _LOST_REMAINDER
@@ -622,8 +623,9 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         for j in range(m):
             v = buf[j]
             u = np.uint64(v)
+            f = flags[u]
             marked = prefix[u] == stamp  # free through a ray of W before any pasted voxel: not one
-            b = 0 if marked else blocker_q[u]
+            b = blocker_q[u] if f & _BLOCKS else 0
             if b != 0 and b != k:
                 alive = False
                 break
@@ -633,13 +635,13 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
                     alive = False
                     break
                 if mode == _DRILLING:
-                    flags[u] |= _DRILLED
-            elif marked and not flags[u] & _IN_U:
+                    f |= _DRILLED
+            elif marked and not f & _IN_U:
                 continue  # free before and after through a ray of W, and no endpoint changes here
-            if not flags[u] & _IN_U:
+            if not f & _IN_U:
                 touched[n_touched] = v
                 n_touched += 1
-            flags[u] |= _IN_U | _NEW_FREE
+            flags[u] = f | _IN_U | _NEW_FREE
         v = end_q[i]
         if alive and v != NO_VOXEL:
             flags[v] |= _PASTED_END
@@ -718,7 +720,7 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         prefetch(prefix, ahead)
         prefetch_write(codes, ahead)
         u = np.uint64(touched[j])
-        f = flags[u]
+        f = np.int64(flags[u])
         e = ends[u]
         if prefix[u] == stamp:
             f |= _OLD_FREE | _NEW_FREE
