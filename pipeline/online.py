@@ -248,7 +248,7 @@ def _resolve_cover(cover, rows, bin_mark, columns, mark):
 _IN_U = 1  # the voxel is in U (listed in touched)
 _OLD_FREE = 2  # a traced ray marks it free in the original sweep
 _FREED_OUTSIDE_W = 4  # a ray outside the window marks it free (the same before and after)
-_BLOCKS = 8  # a pasted endpoint's voxel (whose objects': blocker_q), so that the walks over U read one array
+_BLOCKS = 8  # a pasted endpoint's voxel (which objects': blocker_q), so that the walks over U read one array
 _NEW_FREE = 16  # a traced ray marks it free after pasting
 _PASTED_END = 32  # a pasted ray that is not stopped ends here
 _DRILLED = 64  # a pasted ray drilled through its original points

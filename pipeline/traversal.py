@@ -162,7 +162,9 @@ def _prefetch(write: int):
             ptr = builder.bitcast(builder.gep(data, [args[1]]), ir.IntType(8).as_pointer())
             i32 = ir.IntType(32)
             fnty = ir.FunctionType(ir.VoidType(), [ptr.type, i32, i32, i32])
-            fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0")
+            # the name for typed pointers (numba 0.59's LLVM 14 needs it), which LLVM 15 and later
+            # remangle for their opaque ones
+            fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
             builder.call(fn, [ptr, ir.Constant(i32, write), ir.Constant(i32, 3), ir.Constant(i32, 1)])
             return context.get_dummy_value()
         return types.void(array, index), codegen
