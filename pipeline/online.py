@@ -64,7 +64,8 @@ from wysiwyg.pipeline.traversal import (
 )
 
 _CULLING, _DRILLING = int(Mode.CULLING), int(Mode.DRILLING)
-# how many voxels ahead the loops over lists of voxels ask for their lines (8 did as well, 32 worse)
+# how many voxels ahead the final pass over U asks for their lines (8 did as well, 32 worse; the
+# same in the traced rays' loops and the pasted rays' made no difference or cost 1 %)
 _AHEAD = 16
 
 
@@ -560,9 +561,6 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         cut = 0
         if alive:  # up to the first pasted voxel: the same mark before and after
             while cut < m and not flags[np.uint64(buf[cut])] & _BLOCKS:
-                ahead = np.uint64(buf[min(cut + _AHEAD, m - 1)])
-                prefetch_write(flags, ahead)
-                prefetch_write(prefix, ahead)
                 prefix[np.uint64(buf[cut])] = np.uint16(stamp)
                 cut += 1
             if cut < m:
@@ -573,7 +571,6 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
             # branch-free. (A voxel that another ray marks free before any pasted voxel is free before
             # and after, as step 3 finds; 1.3 % of these voxels, not worth a look here.)
             v = buf[j]
-            prefetch_write(flags, np.uint64(buf[min(j + _AHEAD, m - 1)]))
             u = np.uint64(v)  # (unsigned: no negative-index wrap in these loops)
             f = flags[u]
             touched[n_touched] = v  # (the list has a spare slot)
