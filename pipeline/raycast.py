@@ -99,7 +99,7 @@ def _chunks(n: int, n_chunks: int) -> np.ndarray:
 
 
 @ngjit_parallel
-def _instantaneous_kernel(points, origin, res, lo, dims, bounds, out):
+def _instantaneous_kernel(points, origin, res, lo, dims, bounds, near_once, out):
     """The volume of one sweep into out (any contents on entry). It is zeroed here, by the
     threads: calloc clears memory it reuses on the calling thread alone, a serial 5 MB before
     the parallel walks (two threads against one, in slow spells of the VM's second core,
@@ -111,10 +111,11 @@ def _instantaneous_kernel(points, origin, res, lo, dims, bounds, out):
     for b in nb.prange((out.shape[0] + step - 1) // step):
         out[b * step:min(out.shape[0], (b + 1) * step)] = UNKNOWN
     # the rays first: a free mark is a plain write (FREE | anything is FREE), so the threads'
-    # writes commute; then the endpoints' voxels, which are occupied whatever crossed them
+    # writes commute, and with near_once (more than one thread) the voxels all rays start in are
+    # marked once a chunk (walk_rays); then the endpoints' voxels, occupied whatever crossed them
     for c in nb.prange(bounds.shape[0] - 1):
         walk_rays(origin[0], origin[1], origin[2], points, None, bounds[c], bounds[c + 1], res, inv_res, lo, dims,
-                  out, None, free, None, None, None)
+                  out, None, free, None, None, None, None, near_once)
     for i in nb.prange(points.shape[0]):
         v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
         if v != NO_VOXEL:
@@ -572,8 +573,9 @@ def instantaneous_visibility(points: np.ndarray, origin: np.ndarray, grid: Grid,
     pts, o = as_points(points, "points"), as_origin(origin)
     res, lo, dims = grid_args(grid)
     out = np.empty(int(np.prod(grid.shape)), dtype=np.int8)  # zeroed by the kernel's threads
-    n_chunks = max(1, (threads or nb.get_num_threads()) * 4)
-    _instantaneous_kernel(pts, o, res, lo, dims, _chunks(len(pts), n_chunks), out)
+    n_threads = threads or nb.get_num_threads()
+    # near_once costs one thread 2 % (its two steps a ray, set up apart from the lanes)
+    _instantaneous_kernel(pts, o, res, lo, dims, _chunks(len(pts), max(1, n_threads * 4)), n_threads > 1, out)
     return out.reshape(grid.shape)
 
 

@@ -726,6 +726,45 @@ def _lane_block(ox, oy, oz, sx, sy, sz, qx, qy, qz, n, res, inv_res, lx, ly, lz,
         w_out[5, j] = (ex != sx) | (ey != sy) | (ez != sz)
 
 
+@nb.njit(**JIT, inline="always")
+def _near_steps(n, t_block, w_block, near):
+    """The n rays set up by :func:`_lane_block` moved past their first two voxels, by the lane
+    walk's rule: the start voxel, which they all share, and one of its six neighbours. near gets
+    bit 6 if a ray starts (marks its start voxel), bit 2 * axis (+ 1 for a positive step) where a
+    ray's second voxel is the neighbour on that side; a ray that stops within the two (out of the
+    grid, at its end voxel, or past its endpoint) is marked as marking nothing more (w_block[5, j]
+    = 0). Returns near. One loop without a branch, over the block's columns."""
+    for j in range(n):
+        tx, ty, tz = t_block[0, j], t_block[1, j], t_block[2, j]
+        ddx, ddy, ddz, flen = t_block[3, j], t_block[4, j], t_block[5, j], t_block[6, j]
+        wx, wy, wz, end, live = w_block[1, j], w_block[2, j], w_block[3, j], w_block[4, j], w_block[5, j]
+        w = w_block[0, j]
+        x_before_y = tx < ty
+        on_x = x_before_y & (tx < tz)
+        on_y = (not x_before_y) & (ty < tz)
+        tx += ddx if on_x else 0.0
+        ty += ddy if on_y else 0.0
+        tz += 0.0 if on_x | on_y else ddz
+        step = wx if on_x else (wy if on_y else wz)
+        w += step
+        stopped = ((w & LANE_SIGNS) != 0) | ((w >> LANE_INDEX_SHIFT) == end) | (flen < min(min(tx, ty), tz))
+        code = (0 if on_x else (2 if on_y else 4)) + (step > 0)
+        near |= (live << 6) | ((live & (not stopped)) << code)
+        live &= not stopped
+        x_before_y = tx < ty
+        on_x = x_before_y & (tx < tz)
+        on_y = (not x_before_y) & (ty < tz)
+        tx += ddx if on_x else 0.0
+        ty += ddy if on_y else 0.0
+        tz += 0.0 if on_x | on_y else ddz
+        w += wx if on_x else (wy if on_y else wz)
+        stopped = ((w & LANE_SIGNS) != 0) | ((w >> LANE_INDEX_SHIFT) == end) | (flen < min(min(tx, ty), tz))
+        t_block[0, j], t_block[1, j], t_block[2, j] = tx, ty, tz
+        w_block[0, j] = w
+        w_block[5, j] = live & (not stopped)
+    return near
+
+
 def _ray_numbers(rays, stop):
     """rays, or for None (the rays are the points) 0, 1, ..., stop - 1."""
 
@@ -773,8 +812,20 @@ def _walk_each(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, ma
 
 
 @nb.njit(**JIT, inline="always")
+def _mark_near(near, gx, gy, gz, nx, ny, marks, occ_mark, free_mark, misses):
+    """The voxels near records (:func:`_near_steps`) around the start voxel (gx, gy, gz) marked."""
+    start = (gz * ny + gy) * nx + gx
+    if near & 64:
+        _visit(start, 0, marks, occ_mark, free_mark, misses, None, None)
+    for code in range(6):
+        if near & (1 << code):
+            size = 1 if code < 2 else (nx if code < 4 else nx * ny)
+            _visit(start + (size if code & 1 else -size), 0, marks, occ_mark, free_mark, misses, None, None)
+
+
+@nb.njit(**JIT, inline="always")
 def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses,
-              blocker, blocked, rows=None):
+              blocker, blocked, rows=None, near_once=False):
     """:func:`walk` of the rays from the origin o (float32) to points[rays[k]] for k in [start,
     stop) (rays None: to points[k]), for the marking visits only (marks and free_mark, with occ_mark
     given or None; or the stamp free_mark into misses), which are idempotent and commute: the same
@@ -785,6 +836,13 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     they are. With rows (int32 (stop - start, >= nx + ny + nz + 4); marks, misses and blocker
     None), nothing is marked: ray k's voxels are listed in rows[k - start, 1:] in order, as
     :func:`trace` lists them, and their count is rows[k - start, 0] (see :func:`trace_rays`).
+    With near_once (marking visits without a blocker only), the voxels of each ray's first two
+    steps (the start voxel, o's, and one of its six neighbours) are gathered and marked once at the
+    end, not ray after ray, and not counted (the fallback below marks them as it goes): threads that
+    walk the rays of one origin into one volume otherwise all write those voxels' cache lines, which
+    then pass from core to core (the instantaneous kernel's two threads on the real sweep, in a
+    spell where the VM's two cores share no cache: 1.05x one, 1.32x with the start voxel gathered
+    alone; 1.78x for two halves of the rays from origins 16 m apart).
 
     Four rays are walked at once, one per lane of a vector (:mod:`wysiwyg.pipeline.lanes`), by
     OctoMap's rule on every step without a branch: each lane takes the axis of the smallest tMax
@@ -823,6 +881,8 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     live_lane = np.ones(LANES, np.bool_)
     w_rows[5, :] = 1  # every lane stopped: the first pass fills them
     signs = lanes.splat(LANE_SIGNS)
+    near = 0  # with near_once: which of the start voxel and its neighbours the rays visited
+    gx0, gy0, gz0 = sx - lx, sy - ly, sz - lz
     total = 0
     k = start
     live = LANES
@@ -846,6 +906,8 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
                         qx[j], qy[j], qz[j] = points[i, 0], points[i, 1], points[i, 2]
                     _lane_block(ox, oy, oz, sx, sy, sz, qx, qy, qz, n_block, res, inv_res, lx, ly, lz, nx, ny, nz,
                                 t_block, w_block)
+                    if near_once:
+                        near = _near_steps(n_block, t_block, w_block, near)
                     k += n_block
                     pos = 0
                 j = pos
@@ -865,6 +927,8 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
                 live_lane[lane] = False
                 live -= 1
         if live == 0:
+            if near_once:
+                _mark_near(near, gx0, gy0, gz0, nx, ny, marks, occ_mark, free_mark, misses)
             return total
         if live < LANES:  # the lanes left without a ray repeat a live one's (the visits are idempotent)
             src = 0

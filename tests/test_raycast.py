@@ -206,12 +206,13 @@ _jit = nb.njit(error_model="numpy")
 
 
 @_jit
-def _lanes_against_each_ray(points, rays, origin, res, lo, dims, lane_marks, ray_marks):
-    """Bit 2 set by the lane walk of points[rays] and by the walk of each ray alone; their visits."""
+def _lanes_against_each_ray(points, rays, origin, res, lo, dims, lane_marks, ray_marks, near_once=False):
+    """Bit 2 set by the lane walk of points[rays] (with near_once: the rays' first two voxels
+    gathered, marked at the end) and by the walk of each ray alone; their visits."""
     inv_res = 1.0 / res
     ox, oy, oz = origin[0], origin[1], origin[2]
     n_lanes = traversal.walk_rays(ox, oy, oz, points, rays, 0, rays.shape[0], res, inv_res, lo, dims, lane_marks,
-                                  None, np.uint8(2), None, None, None)
+                                  None, np.uint8(2), None, None, None, None, near_once)
     n_each = traversal._walk_each(ox, oy, oz, points, rays, np.int64(0), np.int64(rays.shape[0]), res, inv_res, lo,
                                   dims, ray_marks, None, np.uint8(2), None, None, None, None)
     return n_lanes, n_each
@@ -294,7 +295,7 @@ def lane_helpers() -> None:
     n_vox = int(np.prod(GRID.shape))
     pts, o = np.zeros((1, 3), np.float32), np.zeros(3, np.float32)
     _lanes_against_each_ray(pts, np.zeros(1, np.int64), o, res, lo, dims, np.zeros(n_vox, np.uint8),
-                            np.zeros(n_vox, np.uint8))
+                            np.zeros(n_vox, np.uint8), False)
     _stamps_against_each_ray(pts, o, res, lo, dims, np.zeros(n_vox, np.uint16), np.zeros(n_vox, np.uint16))
     one = np.zeros(1, bool)
     _blocked_against_each_ray(pts, np.zeros(1, np.int64), o, res, lo, dims, np.zeros(n_vox, np.int16),
@@ -317,9 +318,11 @@ def test_the_lane_walk_marks_what_the_walk_of_each_ray_marks(lane_helpers, origi
     o = np.asarray(origin, np.float32)
     res, lo, dims = traversal.grid_args(GRID)
     n_vox = int(np.prod(GRID.shape))
-    lane_marks, ray_marks = np.full(n_vox, 1, np.uint8), np.full(n_vox, 1, np.uint8)
-    n_lanes, n_each = _lanes_against_each_ray(pts, rays, o, res, lo, dims, lane_marks, ray_marks)
+    lane_marks, ray_marks, near_marks = (np.full(n_vox, 1, np.uint8) for _ in range(3))
+    n_lanes, n_each = _lanes_against_each_ray(pts, rays, o, res, lo, dims, lane_marks, ray_marks, False)
     np.testing.assert_array_equal(lane_marks, ray_marks)
+    _lanes_against_each_ray(pts, rays, o, res, lo, dims, near_marks, np.full(n_vox, 1, np.uint8), True)
+    np.testing.assert_array_equal(near_marks, ray_marks)
     assert n_lanes == n_each
     lane_stamps, ray_stamps = np.zeros(n_vox, np.uint16), np.zeros(n_vox, np.uint16)
     n_lanes, n_each = _stamps_against_each_ray(pts, o, res, lo, dims, lane_stamps, ray_stamps)
@@ -340,9 +343,11 @@ def test_the_lane_walk_of_a_grid_its_state_word_cannot_hold(lane_helpers, nx, fi
     pts = np.column_stack([rng.uniform(-10, nx * 0.25 + 10, 40), rng.uniform(-1, 1, 40),
                            rng.uniform(-1, 1, 40)]).astype(np.float32)
     o = np.asarray([nx * 0.125, 0.1, 0.05], np.float32)
-    lane_marks, ray_marks = np.zeros(int(np.prod(grid.shape)), np.uint8), np.zeros(int(np.prod(grid.shape)), np.uint8)
-    n_lanes, n_each = _lanes_against_each_ray(pts, np.arange(40), o, res, lo, dims, lane_marks, ray_marks)
+    lane_marks, ray_marks, near_marks = (np.zeros(int(np.prod(grid.shape)), np.uint8) for _ in range(3))
+    n_lanes, n_each = _lanes_against_each_ray(pts, np.arange(40), o, res, lo, dims, lane_marks, ray_marks, False)
     np.testing.assert_array_equal(lane_marks, ray_marks)
+    _lanes_against_each_ray(pts, np.arange(40), o, res, lo, dims, near_marks, ray_marks.copy(), True)
+    np.testing.assert_array_equal(near_marks, ray_marks)
     assert n_lanes == n_each > 40 * nx // 8
     _check_blocked_walks(pts, np.arange(40), o, grid, [(k, 0.5) for k in range(0, 40, 3)])
     _check_traced_rows(pts, np.arange(40), o, grid)
@@ -351,9 +356,11 @@ def test_the_lane_walk_of_a_grid_its_state_word_cannot_hold(lane_helpers, nx, fi
 def test_threads_give_the_same_volume() -> None:
     rng = np.random.default_rng(0)
     pts = rng.uniform(-6, 6, size=(3000, 3)).astype(np.float32)
-    one = raycast.instantaneous_visibility(pts, (0.1, 0.2, 0.3), GRID, threads=1)
-    two = raycast.instantaneous_visibility(pts, (0.1, 0.2, 0.3), GRID, threads=2)
-    np.testing.assert_array_equal(one, two)
+    for origin in ((0.1, 0.2, 0.3), (0.0, 0.0, 0.0)):  # the second on voxels' corners, as a key sweep's
+        one = raycast.instantaneous_visibility(pts, origin, GRID, threads=1)
+        two = raycast.instantaneous_visibility(pts, origin, GRID, threads=2)
+        np.testing.assert_array_equal(one, two)
+        np.testing.assert_array_equal(two, reference_labels(pts, origin, GRID))
 
 
 @pytest.mark.parametrize("n_sweeps", [2, 3, 11])
