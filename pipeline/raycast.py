@@ -94,32 +94,77 @@ def voxel_steps(points: np.ndarray, origin: np.ndarray, grid: Grid) -> int:
     return int(_count_steps(as_points(points, "points"), as_origin(origin), *grid_args(grid)))
 
 
-def _chunks(n: int, n_chunks: int) -> np.ndarray:
-    return np.linspace(0, n, n_chunks + 1).astype(np.int64)
+@ngjit
+def _halves_by_y(points, oy, rays):
+    """The rays split by the side of the sensor's y their point lies on, each side in the points'
+    order: rays[:a] the points at y >= oy, rays[a:] the others; returns a. Without a branch, so
+    that the points' order (nuScenes': by azimuth; KITTI's: by laser) costs the same. The order
+    kept: nuScenes' two threads then walk their halves in one sense of rotation, half a turn
+    apart, where the second half reversed brought them to the same azimuths at once (two threads
+    against one, 150 s alternating with the split by the points' order: reversed 1.74x against
+    1.78x, kept 1.73x against 1.74x)."""
+    n = points.shape[0]
+    a = 0
+    for i in range(n):
+        a += np.int64(points[i, 1] >= oy)
+    up, down = 0, a
+    for i in range(n):
+        is_up = np.int64(points[i, 1] >= oy)
+        rays[up * is_up + down * (1 - is_up)] = i
+        up += is_up
+        down += 1 - is_up
+    return a
+
+
+@ngjit
+def _thread_shares(n_threads, n_rays, n_up, ny, row):
+    """Per thread, its rays [start, stop) and its rows [y0, y1) of the grid: the first threads share
+    the rays to y >= the sensor's (rays[:n_up]) and the rows from the sensor's row up, the others the
+    rest (one thread: all of both). Rays to one side of the sensor's y cross only rows on that side
+    (and its own row), so each thread clears and writes rows the other threads touch at most there."""
+    shares = np.zeros((n_threads, 4), np.int64)
+    if n_threads == 1:
+        shares[0, 1], shares[0, 3] = n_rays, ny
+        return shares
+    up = min(max((n_threads * n_up + n_rays // 2) // max(n_rays, 1), 1), n_threads - 1)  # threads for y >= oy
+    for t in range(n_threads):
+        if t < up:
+            shares[t, 0], shares[t, 1] = n_up * t // up, n_up * (t + 1) // up
+            shares[t, 2], shares[t, 3] = row + (ny - row) * t // up, row + (ny - row) * (t + 1) // up
+        else:
+            k, m = t - up, n_threads - up
+            shares[t, 0] = n_up + (n_rays - n_up) * k // m
+            shares[t, 1] = n_up + (n_rays - n_up) * (k + 1) // m
+            shares[t, 2], shares[t, 3] = row * k // m, row * (k + 1) // m
+    return shares
 
 
 @ngjit_parallel
-def _instantaneous_kernel(points, origin, res, lo, dims, bounds, near_once, out):
-    """The volume of one sweep into out (any contents on entry). It is zeroed here, by the
-    threads: calloc clears memory it reuses on the calling thread alone, a serial 5 MB before
-    the parallel walks (two threads against one, in slow spells of the VM's second core,
-    alternating in one process: better in three runs of four, 1.05-1.21x -> 1.12-1.29x, equal in
-    the fourth)."""
+def _instantaneous_kernel(points, origin, res, lo, dims, shares, rays, out):
+    """The volume of one sweep into out (any contents on entry), a thread per row of shares (see
+    _thread_shares): each clears its rows (calloc would clear on the calling thread alone), walks
+    its rays and marks their endpoints. The rays first: a free mark is a plain write (FREE |
+    anything is FREE), so the threads' writes commute, and with more than one thread the two voxels
+    every ray starts in are marked once a thread (walk_rays' near_once); then the endpoints' voxels,
+    occupied whatever crossed them. Two threads against one on the real sweep, alternating in one
+    process with the rays split by the points' order and the rows by z: 1.51-1.56x -> 1.72-1.78x
+    in one spell, the same in others (1.74x over 150 s); the points shuffled, 1.21x -> 1.74x."""
     inv_res = 1.0 / res
     free = np.int8(FREE)
-    step = 1 << 16
-    for b in nb.prange((out.shape[0] + step - 1) // step):
-        out[b * step:min(out.shape[0], (b + 1) * step)] = UNKNOWN
-    # the rays first: a free mark is a plain write (FREE | anything is FREE), so the threads'
-    # writes commute, and with near_once (more than one thread) the voxels all rays start in are
-    # marked once a chunk (walk_rays); then the endpoints' voxels, occupied whatever crossed them
-    for c in nb.prange(bounds.shape[0] - 1):
-        walk_rays(origin[0], origin[1], origin[2], points, None, bounds[c], bounds[c + 1], res, inv_res, lo, dims,
-                  out, None, free, None, None, None, None, near_once)
-    for i in nb.prange(points.shape[0]):
-        v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
-        if v != NO_VOXEL:
-            out[v] = OCCUPIED
+    nx, ny = dims[0], dims[1]
+    n_threads = shares.shape[0]
+    for t in nb.prange(n_threads):
+        for z in range(dims[2]):
+            out[(z * ny + shares[t, 2]) * nx:(z * ny + shares[t, 3]) * nx] = UNKNOWN
+    for t in nb.prange(n_threads):
+        walk_rays(origin[0], origin[1], origin[2], points, rays, shares[t, 0], shares[t, 1], res, inv_res, lo, dims,
+                  out, None, free, None, None, None, None, n_threads > 1)
+    for t in nb.prange(n_threads):
+        for k in range(shares[t, 0], shares[t, 1]):
+            i = k if rays is None else rays[k]
+            v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
+            if v != NO_VOXEL:
+                out[v] = OCCUPIED
 
 
 @ngjit
@@ -574,8 +619,14 @@ def instantaneous_visibility(points: np.ndarray, origin: np.ndarray, grid: Grid,
     res, lo, dims = grid_args(grid)
     out = np.empty(int(np.prod(grid.shape)), dtype=np.int8)  # zeroed by the kernel's threads
     n_threads = threads or nb.get_num_threads()
-    # near_once costs one thread 2 % (its two steps a ray, set up apart from the lanes)
-    _instantaneous_kernel(pts, o, res, lo, dims, _chunks(len(pts), max(1, n_threads * 4)), n_threads > 1, out)
+    if n_threads == 1:  # the points in their order
+        _instantaneous_kernel(pts, o, res, lo, dims, _thread_shares(1, len(pts), 0, grid.shape[1], 0), None, out)
+        return out.reshape(grid.shape)
+    rays = np.empty(len(pts), np.int64)
+    n_up = _halves_by_y(pts, o[1], rays)
+    row = min(max(int(np.floor((1.0 / res) * float(o[1]))) - int(lo[1]), 0), grid.shape[1])  # the sensor's (key)
+    _instantaneous_kernel(pts, o, res, lo, dims, _thread_shares(n_threads, len(pts), n_up, grid.shape[1], row), rays,
+                          out)
     return out.reshape(grid.shape)
 
 

@@ -356,11 +356,29 @@ def test_the_lane_walk_of_a_grid_its_state_word_cannot_hold(lane_helpers, nx, fi
 def test_threads_give_the_same_volume() -> None:
     rng = np.random.default_rng(0)
     pts = rng.uniform(-6, 6, size=(3000, 3)).astype(np.float32)
-    for origin in ((0.1, 0.2, 0.3), (0.0, 0.0, 0.0)):  # the second on voxels' corners, as a key sweep's
+    pts[::7, 1] = 0.2  # on the sensor's y (the rays are split by their side of it)
+    for origin in ((0.1, 0.2, 0.3), (0.0, 0.0, 0.0), (0.3, 7.0, 0.1)):  # on voxels' corners; outside the grid
         one = raycast.instantaneous_visibility(pts, origin, GRID, threads=1)
-        two = raycast.instantaneous_visibility(pts, origin, GRID, threads=2)
-        np.testing.assert_array_equal(one, two)
-        np.testing.assert_array_equal(two, reference_labels(pts, origin, GRID))
+        np.testing.assert_array_equal(one, reference_labels(pts, origin, GRID))
+        for threads in (2, 3):
+            np.testing.assert_array_equal(raycast.instantaneous_visibility(pts, origin, GRID, threads=threads), one)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.floats(-5, 5, allow_nan=False, width=32), max_size=40), st.floats(-5, 5, width=32),
+       st.integers(1, 5), st.integers(0, 12))
+def test_thread_shares_split_the_rays_by_side_and_cover_rays_and_rows_once(ys, oy, n_threads, row) -> None:
+    pts = np.zeros((len(ys), 3), np.float32)
+    pts[:, 1] = ys
+    rays = np.empty(len(ys), np.int64)
+    n_up = raycast._halves_by_y(pts, np.float32(oy), rays)
+    up = [i for i, y in enumerate(pts[:, 1]) if y >= np.float32(oy)]
+    assert rays.tolist() == up + [i for i in range(len(ys)) if i not in up] and n_up == len(up)
+    shares = raycast._thread_shares(n_threads, len(ys), n_up, 12, row)
+    assert sorted(k for t in shares for k in range(t[0], t[1])) == list(range(len(ys)))
+    assert sorted(y for t in shares for y in range(t[2], t[3])) == list(range(12))
+    if n_threads > 1:  # a thread's rays on one side, its rows on that side
+        assert all(t[1] <= n_up and t[2] >= row or t[0] >= n_up and t[3] <= row for t in shares)
 
 
 @pytest.mark.parametrize("n_sweeps", [2, 3, 11])
