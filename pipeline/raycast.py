@@ -95,14 +95,15 @@ def voxel_steps(points: np.ndarray, origin: np.ndarray, grid: Grid) -> int:
 
 
 @ngjit
-def _halves_by_y(points, oy, rays):
-    """The rays split by the side of the sensor's y their point lies on, each side in the points'
-    order: rays[:a] the points at y >= oy, rays[a:] the others; returns a. Without a branch, so
-    that the points' order (nuScenes': by azimuth; KITTI's: by laser) costs the same. The order
-    kept: nuScenes' two threads then walk their halves in one sense of rotation, half a turn
-    apart, where the second half reversed brought them to the same azimuths at once (two threads
-    against one, 150 s alternating with the split by the points' order: reversed 1.74x against
-    1.78x, kept 1.73x against 1.74x)."""
+def _halves_by_y(points, oy, out):
+    """points' x y z copied into out (N, 3) split by the side of the sensor's y they lie on, each
+    side in the points' order: out[:a] the points at y >= oy, out[a:] the others; returns a.
+    Without a branch, so that the points' order (nuScenes': by azimuth; KITTI's: by laser) costs
+    the same. A copy, not an index (one compile of the kernel for one thread and several, 24 s
+    cold). The order kept: nuScenes' two threads then walk their halves in one sense of rotation,
+    half a turn apart, where the second half reversed brought them to the same azimuths at once
+    (two threads against one, 150 s alternating with the split by the points' order: reversed
+    1.74x against 1.78x, kept 1.73x against 1.74x)."""
     n = points.shape[0]
     a = 0
     for i in range(n):
@@ -110,7 +111,8 @@ def _halves_by_y(points, oy, rays):
     up, down = 0, a
     for i in range(n):
         is_up = np.int64(points[i, 1] >= oy)
-        rays[up * is_up + down * (1 - is_up)] = i
+        k = up * is_up + down * (1 - is_up)
+        out[k, 0], out[k, 1], out[k, 2] = points[i, 0], points[i, 1], points[i, 2]
         up += is_up
         down += 1 - is_up
     return a
@@ -119,7 +121,7 @@ def _halves_by_y(points, oy, rays):
 @ngjit
 def _thread_shares(n_threads, n_rays, n_up, ny, row):
     """Per thread, its rays [start, stop) and its rows [y0, y1) of the grid: the first threads share
-    the rays to y >= the sensor's (rays[:n_up]) and the rows from the sensor's row up, the others the
+    the rays to y >= the sensor's (the first n_up) and the rows from the sensor's row up, the others the
     rest (one thread: all of both). Rays to one side of the sensor's y cross only rows on that side
     (and its own row), so each thread clears and writes rows the other threads touch at most there."""
     shares = np.zeros((n_threads, 4), np.int64)
@@ -140,7 +142,7 @@ def _thread_shares(n_threads, n_rays, n_up, ny, row):
 
 
 @ngjit_parallel
-def _instantaneous_kernel(points, origin, res, lo, dims, shares, rays, out):
+def _instantaneous_kernel(points, origin, res, lo, dims, shares, out):
     """The volume of one sweep into out (any contents on entry), a thread per row of shares (see
     _thread_shares): each clears its rows (calloc would clear on the calling thread alone), walks
     its rays and marks their endpoints. The rays first: a free mark is a plain write (FREE |
@@ -157,11 +159,10 @@ def _instantaneous_kernel(points, origin, res, lo, dims, shares, rays, out):
         for z in range(dims[2]):
             out[(z * ny + shares[t, 2]) * nx:(z * ny + shares[t, 3]) * nx] = UNKNOWN
     for t in nb.prange(n_threads):
-        walk_rays(origin[0], origin[1], origin[2], points, rays, shares[t, 0], shares[t, 1], res, inv_res, lo, dims,
+        walk_rays(origin[0], origin[1], origin[2], points, None, shares[t, 0], shares[t, 1], res, inv_res, lo, dims,
                   out, None, free, None, None, None, None, n_threads > 1)
     for t in nb.prange(n_threads):
-        for k in range(shares[t, 0], shares[t, 1]):
-            i = k if rays is None else rays[k]
+        for i in range(shares[t, 0], shares[t, 1]):
             v = end_voxel(points[i, 0], points[i, 1], points[i, 2], inv_res, lo, dims)
             if v != NO_VOXEL:
                 out[v] = OCCUPIED
@@ -619,14 +620,13 @@ def instantaneous_visibility(points: np.ndarray, origin: np.ndarray, grid: Grid,
     res, lo, dims = grid_args(grid)
     out = np.empty(int(np.prod(grid.shape)), dtype=np.int8)  # zeroed by the kernel's threads
     n_threads = threads or nb.get_num_threads()
-    if n_threads == 1:  # the points in their order
-        _instantaneous_kernel(pts, o, res, lo, dims, _thread_shares(1, len(pts), 0, grid.shape[1], 0), None, out)
-        return out.reshape(grid.shape)
-    rays = np.empty(len(pts), np.int64)
-    n_up = _halves_by_y(pts, o[1], rays)
+    n_up = 0
+    if n_threads > 1:  # (one thread walks the points in their order)
+        pts_by_side = _stack_buffer(len(pts))
+        n_up = _halves_by_y(pts, o[1], pts_by_side)
+        pts = pts_by_side
     row = min(max(int(np.floor((1.0 / res) * float(o[1]))) - int(lo[1]), 0), grid.shape[1])  # the sensor's (key)
-    _instantaneous_kernel(pts, o, res, lo, dims, _thread_shares(n_threads, len(pts), n_up, grid.shape[1], row), rays,
-                          out)
+    _instantaneous_kernel(pts, o, res, lo, dims, _thread_shares(n_threads, len(pts), n_up, grid.shape[1], row), out)
     return out.reshape(grid.shape)
 
 

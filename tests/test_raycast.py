@@ -367,13 +367,15 @@ def test_threads_give_the_same_volume() -> None:
 @settings(max_examples=30, deadline=None)
 @given(st.lists(st.floats(-5, 5, allow_nan=False, width=32), max_size=40), st.floats(-5, 5, width=32),
        st.integers(1, 5), st.integers(0, 12))
-def test_thread_shares_split_the_rays_by_side_and_cover_rays_and_rows_once(ys, oy, n_threads, row) -> None:
-    pts = np.zeros((len(ys), 3), np.float32)
-    pts[:, 1] = ys
-    rays = np.empty(len(ys), np.int64)
-    n_up = raycast._halves_by_y(pts, np.float32(oy), rays)
+def test_thread_shares_split_the_points_by_side_and_cover_rays_and_rows_once(ys, oy, n_threads, row) -> None:
+    pts = np.zeros((len(ys), 5), np.float32)
+    pts[:, 0], pts[:, 1], pts[:, 2] = np.arange(len(ys)), ys, -np.arange(len(ys))
+    by_side = np.empty((len(ys), 3), np.float32)
+    n_up = raycast._halves_by_y(pts, np.float32(oy), by_side)
     up = [i for i, y in enumerate(pts[:, 1]) if y >= np.float32(oy)]
-    assert rays.tolist() == up + [i for i in range(len(ys)) if i not in up] and n_up == len(up)
+    order = up + [i for i in range(len(ys)) if i not in up]
+    np.testing.assert_array_equal(by_side, pts[order, :3])
+    assert n_up == len(up)
     shares = raycast._thread_shares(n_threads, len(ys), n_up, 12, row)
     assert sorted(k for t in shares for k in range(t[0], t[1])) == list(range(len(ys)))
     assert sorted(y for t in shares for y in range(t[2], t[3])) == list(range(12))
