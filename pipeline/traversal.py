@@ -1019,11 +1019,15 @@ def ray_buffer(dims):
 
 @ngjit
 def count_non_finite(points):
-    """How many of the points (N, >=3) have an x, y or z that is not finite."""
+    """How many of the points (N, >=3) have an x, y or z that is not finite. Without a branch:
+    x * 0 is 0 for a finite x and NaN for an infinite or NaN one, and NaN stays NaN in a sum (the
+    real sweep: 49 -> 34 us, against a test of each coordinate in turn; times an int 0, whose
+    products are float64, 58 us)."""
     bad = 0
+    zero = points.dtype.type(0)
     for i in range(points.shape[0]):
-        if not (math.isfinite(points[i, 0]) and math.isfinite(points[i, 1]) and math.isfinite(points[i, 2])):
-            bad += 1
+        s = points[i, 0] * zero + points[i, 1] * zero + points[i, 2] * zero
+        bad += s != s
     return bad
 
 

@@ -188,6 +188,15 @@ def test_instantaneous_invariants(points, origin) -> None:
         assert all(vol[v] != 0 for v in crossed)  # crossed before the endpoint: free or occupied
 
 
+def test_non_finite_points_are_counted_whatever_their_kind() -> None:
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-3e38, 3e38, size=(500, 5)).astype(np.float32)
+    pts[rng.integers(0, 500, 40), rng.integers(0, 3, 40)] = rng.choice([np.inf, -np.inf, np.nan], 40)
+    pts[::11, 3:] = np.nan  # the columns after x y z are not read
+    expected = int((~np.isfinite(pts[:, :3])).any(axis=1).sum())
+    assert 0 < expected == traversal.count_non_finite(pts) == traversal.count_non_finite(pts.astype(np.float64))
+
+
 def test_empty_and_bad_input() -> None:
     empty = raycast.instantaneous_visibility(np.zeros((0, 3)), (0, 0, 0), GRID)
     assert not empty.any()
