@@ -727,38 +727,39 @@ def _lane_block(ox, oy, oz, sx, sy, sz, qx, qy, qz, n, res, inv_res, lx, ly, lz,
 
 
 @nb.njit(**JIT, inline="always")
+def _block_step(tx, ty, tz, ddx, ddy, ddz, flen, w, wx, wy, wz, end):
+    """One step of a ray of a block by the lane walk's rule (as the lanes take it, without a
+    branch): its tMax and word after it, the step's code (2 * axis, + 1 for a positive step), and
+    whether the ray stopped (out of the grid, at its end voxel, or past its endpoint)."""
+    x_before_y = tx < ty
+    on_x = x_before_y & (tx < tz)
+    on_y = (not x_before_y) & (ty < tz)
+    tx += ddx if on_x else 0.0
+    ty += ddy if on_y else 0.0
+    tz += 0.0 if on_x | on_y else ddz
+    step = wx if on_x else (wy if on_y else wz)
+    w += step
+    stopped = ((w & LANE_SIGNS) != 0) | ((w >> LANE_INDEX_SHIFT) == end) | (flen < min(min(tx, ty), tz))
+    code = (0 if on_x else (2 if on_y else 4)) + (step > 0)
+    return tx, ty, tz, w, code, stopped
+
+
+@nb.njit(**JIT, inline="always")
 def _near_steps(n, t_block, w_block, near):
     """The n rays set up by :func:`_lane_block` moved past their first two voxels, by the lane
     walk's rule: the start voxel, which they all share, and one of its six neighbours. near gets
-    bit 6 if a ray starts (marks its start voxel), bit 2 * axis (+ 1 for a positive step) where a
-    ray's second voxel is the neighbour on that side; a ray that stops within the two (out of the
-    grid, at its end voxel, or past its endpoint) is marked as marking nothing more (w_block[5, j]
-    = 0). Returns near. One loop without a branch, over the block's columns."""
+    bit 6 if a ray starts (marks its start voxel), bit c where a ray's second voxel is the
+    neighbour its first step (code c, :func:`_block_step`) leads to; a ray that stops within the
+    two is marked as marking nothing more (w_block[5, j] = 0). Returns near. One loop without a
+    branch, over the block's columns."""
     for j in range(n):
-        tx, ty, tz = t_block[0, j], t_block[1, j], t_block[2, j]
         ddx, ddy, ddz, flen = t_block[3, j], t_block[4, j], t_block[5, j], t_block[6, j]
         wx, wy, wz, end, live = w_block[1, j], w_block[2, j], w_block[3, j], w_block[4, j], w_block[5, j]
-        w = w_block[0, j]
-        x_before_y = tx < ty
-        on_x = x_before_y & (tx < tz)
-        on_y = (not x_before_y) & (ty < tz)
-        tx += ddx if on_x else 0.0
-        ty += ddy if on_y else 0.0
-        tz += 0.0 if on_x | on_y else ddz
-        step = wx if on_x else (wy if on_y else wz)
-        w += step
-        stopped = ((w & LANE_SIGNS) != 0) | ((w >> LANE_INDEX_SHIFT) == end) | (flen < min(min(tx, ty), tz))
-        code = (0 if on_x else (2 if on_y else 4)) + (step > 0)
+        tx, ty, tz, w, code, stopped = _block_step(t_block[0, j], t_block[1, j], t_block[2, j], ddx, ddy, ddz, flen,
+                                                   w_block[0, j], wx, wy, wz, end)
         near |= (live << 6) | ((live & (not stopped)) << code)
         live &= not stopped
-        x_before_y = tx < ty
-        on_x = x_before_y & (tx < tz)
-        on_y = (not x_before_y) & (ty < tz)
-        tx += ddx if on_x else 0.0
-        ty += ddy if on_y else 0.0
-        tz += 0.0 if on_x | on_y else ddz
-        w += wx if on_x else (wy if on_y else wz)
-        stopped = ((w & LANE_SIGNS) != 0) | ((w >> LANE_INDEX_SHIFT) == end) | (flen < min(min(tx, ty), tz))
+        tx, ty, tz, w, _, stopped = _block_step(tx, ty, tz, ddx, ddy, ddz, flen, w, wx, wy, wz, end)
         t_block[0, j], t_block[1, j], t_block[2, j] = tx, ty, tz
         w_block[0, j] = w
         w_block[5, j] = live & (not stopped)
