@@ -53,6 +53,7 @@ from wysiwyg.pipeline.traversal import (
     as_points,
     end_voxel,
     grid_args,
+    key,
     ngjit,
     ngjit_parallel,
     object_boxes,
@@ -119,11 +120,14 @@ def _halves_by_y(points, oy, out):
 
 
 @ngjit
-def _thread_shares(n_threads, n_rays, n_up, ny, row):
+def _thread_shares(n_threads, n_rays, n_up, oy, res, lo, dims):
     """Per thread, its rays [start, stop) and its rows [y0, y1) of the grid: the first threads share
-    the rays to y >= the sensor's (the first n_up) and the rows from the sensor's row up, the others the
-    rest (one thread: all of both). Rays to one side of the sensor's y cross only rows on that side
-    (and its own row), so each thread clears and writes rows the other threads touch at most there."""
+    the rays to y >= the sensor's oy (the first n_up) and the rows from the sensor's row up, the
+    others the rest (one thread: all of both). Rays to one side of the sensor's y cross only rows on
+    that side (and its own row), so each thread clears and writes rows the other threads touch at
+    most there."""
+    ny = dims[1]
+    row = min(max(key(oy, 1.0 / res) - lo[1], 0), ny)  # the sensor's row, clamped to the grid
     shares = np.zeros((n_threads, 4), np.int64)
     if n_threads == 1:
         shares[0, 1], shares[0, 3] = n_rays, ny
@@ -625,8 +629,7 @@ def instantaneous_visibility(points: np.ndarray, origin: np.ndarray, grid: Grid,
         pts_by_side = _stack_buffer(len(pts))
         n_up = _halves_by_y(pts, o[1], pts_by_side)
         pts = pts_by_side
-    row = min(max(int(np.floor((1.0 / res) * float(o[1]))) - int(lo[1]), 0), grid.shape[1])  # the sensor's (key)
-    _instantaneous_kernel(pts, o, res, lo, dims, _thread_shares(n_threads, len(pts), n_up, grid.shape[1], row), out)
+    _instantaneous_kernel(pts, o, res, lo, dims, _thread_shares(n_threads, len(pts), n_up, o[1], res, lo, dims), out)
     return out.reshape(grid.shape)
 
 

@@ -843,7 +843,7 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     walk the rays of one origin into one volume otherwise all write those voxels' cache lines, which
     then pass from core to core (the instantaneous kernel's two threads on the real sweep, in a
     spell where the VM's two cores share no cache: 1.05x one, 1.32x with the start voxel gathered
-    alone; 1.78x for two halves of the rays from origins 16 m apart).
+    alone, 1.63-1.66x with both; 1.78x for two halves of the rays from origins 16 m apart).
 
     Four rays are walked at once, one per lane of a vector (:mod:`wysiwyg.pipeline.lanes`), by
     OctoMap's rule on every step without a branch: each lane takes the axis of the smallest tMax
@@ -883,7 +883,6 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     w_rows[5, :] = 1  # every lane stopped: the first pass fills them
     signs = lanes.splat(LANE_SIGNS)
     near = 0  # with near_once: which of the start voxel and its neighbours the rays visited
-    gx0, gy0, gz0 = sx - lx, sy - ly, sz - lz
     total = 0
     k = start
     live = LANES
@@ -929,7 +928,7 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
                 live -= 1
         if live == 0:
             if near_once:
-                _mark_near(near, gx0, gy0, gz0, nx, ny, marks, occ_mark, free_mark, misses)
+                _mark_near(near, sx - lx, sy - ly, sz - lz, nx, ny, marks, occ_mark, free_mark, misses)
             return total
         if live < LANES:  # the lanes left without a ray repeat a live one's (the visits are idempotent)
             src = 0

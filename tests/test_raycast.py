@@ -385,7 +385,9 @@ def test_thread_shares_split_the_points_by_side_and_cover_rays_and_rows_once(ys,
     order = up + [i for i in range(len(ys)) if i not in up]
     np.testing.assert_array_equal(by_side, pts[order, :3])
     assert n_up == len(up)
-    shares = raycast._thread_shares(n_threads, len(ys), n_up, 12, row)
+    # 12 rows of 1 m from y = 0, the sensor in row `row` (12: past the grid's last)
+    dims = np.array([1, 12, 1], np.int64)
+    shares = raycast._thread_shares(n_threads, len(ys), n_up, np.float32(row + 0.5), 1.0, np.zeros(3, np.int64), dims)
     assert sorted(k for t in shares for k in range(t[0], t[1])) == list(range(len(ys)))
     assert sorted(y for t in shares for y in range(t[2], t[3])) == list(range(12))
     if n_threads > 1:  # a thread's rays on one side, its rows on that side
