@@ -102,8 +102,11 @@ result: install
 
 .PRECIOUS: $(RESULT_RUNS)/%/trained $(RESULT_RUNS)/%/evaluated
 
+# The suite's files on two processes: a cold run is mostly numba compiling kernels, one core a
+# process (6 min 50 s -> 4 min 32 s on the 2-core VM, in the same minutes). TEST_WORKERS=0: one process.
+TEST_WORKERS ?= 2
 test: install
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 lint: install
 	$(BIN)/ruff check .
