@@ -187,3 +187,25 @@ def any_set(typingctx, v):
         wide = ir.IntType(64 * LANES)
         return builder.icmp_unsigned("!=", builder.bitcast(args[0], wide), ir.Constant(wide, 0))
     return types.boolean(v), codegen
+
+
+@intrinsic
+def lane_bits(typingctx, v):
+    """Which lanes of v (integers) are not zero, as the bits of an integer: lane i's at bit i."""
+    def codegen(context, builder, signature, args):
+        set_ = builder.icmp_unsigned("!=", args[0], ir.Constant(args[0].type, None))
+        return builder.zext(builder.bitcast(set_, ir.IntType(LANES)), ir.IntType(64))
+    return types.int64(v), codegen
+
+
+@intrinsic
+def lane_mask(typingctx, lane):
+    """The mask of the one lane ``lane`` (0 to LANES - 1)."""
+    def codegen(context, builder, signature, args):
+        k = context.cast(builder, args[0], lane, types.int64)
+        splatted = builder.insert_element(ir.Constant(_MASK, ir.Undefined), k, ir.Constant(ir.IntType(32), 0))
+        splatted = builder.shuffle_vector(splatted, ir.Constant(_MASK, ir.Undefined),
+                                          ir.Constant(ir.VectorType(ir.IntType(32), LANES), None))
+        iota = ir.Constant(_MASK, [ir.Constant(ir.IntType(64), i) for i in range(LANES)])
+        return builder.sext(builder.icmp_signed("==", iota, splatted), _MASK)
+    return I64X4(lane), codegen

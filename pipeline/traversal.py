@@ -875,22 +875,30 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     n_block = pos = 0
     block_start = start
     t_rows = np.empty((7, LANES), np.float64)  # tx ty tz, ddx ddy ddz, the length: a lane a column
-    w_rows = np.empty((6, LANES), np.int64)  # the word, its steps on x y z, the end voxel, stopped
+    w_rows = np.empty((5, LANES), np.int64)  # the word, its steps on x y z, the end voxel
     visit = np.empty((1, LANES), np.int64)
     kill = np.zeros((1, LANES), np.int64)  # -1 where the lane's ray met a blocker
     ray_of = np.full(LANES, -1, np.int64)  # the lane's ray, as its k (-1: none yet)
-    live_lane = np.ones(LANES, np.bool_)
-    w_rows[5, :] = 1  # every lane stopped: the first pass fills them
     signs = lanes.splat(LANE_SIGNS)
+    # The lanes' state stays in registers between rays: a lane whose ray stopped takes the next one
+    # by a blend of each vector with that ray's value (written to rows and read back as vectors,
+    # the narrow stores stall the wide loads)
+    TX = TY = TZ = DX = DY = DZ = LENGTH = lanes.splat(0.0)
+    W = SX = SY = SZ = END = lanes.splat(0)
     near = 0  # with near_once: which of the start voxel and its neighbours the rays visited
     total = 0
     k = start
     live = LANES
+    live_bits = (1 << LANES) - 1
+    to_load = live_bits  # the lanes whose ray stopped (at first: all)
     while True:
         # the lanes whose ray stopped take the next ray that goes through them
-        for lane in range(LANES):
-            if w_rows[5, lane] == 0 or not live_lane[lane]:
-                continue
+        to_load &= live_bits
+        while to_load:
+            lane = 0
+            while not (to_load >> lane) & 1:
+                lane += 1
+            to_load &= to_load - 1
             if rows is not None and ray_of[lane] >= 0:  # the count of the ray it listed
                 row = np.uint64((ray_of[lane] - start) * width)
                 listed[row] = np.int64(at[lane] - row) - 1
@@ -914,36 +922,58 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
                 pos += 1
                 if w_block[5, j] == 0:
                     continue
-                for r in range(7):
-                    t_rows[r, lane] = t_block[r, j]
-                for r in range(5):
-                    w_rows[r, lane] = w_block[r, j]
+                one = lanes.lane_mask(lane)
+                TX = lanes.pick(one, lanes.splat(t_block[0, j]), TX)
+                TY = lanes.pick(one, lanes.splat(t_block[1, j]), TY)
+                TZ = lanes.pick(one, lanes.splat(t_block[2, j]), TZ)
+                DX = lanes.pick(one, lanes.splat(t_block[3, j]), DX)
+                DY = lanes.pick(one, lanes.splat(t_block[4, j]), DY)
+                DZ = lanes.pick(one, lanes.splat(t_block[5, j]), DZ)
+                LENGTH = lanes.pick(one, lanes.splat(t_block[6, j]), LENGTH)
+                W = lanes.pick(one, lanes.splat(w_block[0, j]), W)
+                SX = lanes.pick(one, lanes.splat(w_block[1, j]), SX)
+                SY = lanes.pick(one, lanes.splat(w_block[2, j]), SY)
+                SZ = lanes.pick(one, lanes.splat(w_block[3, j]), SZ)
+                END = lanes.pick(one, lanes.splat(w_block[4, j]), END)
                 ray_of[lane] = block_start + j
                 if rows is not None:
                     at[lane] = np.uint64((ray_of[lane] - start) * width + 1)
                 loaded = True
                 break
             if not loaded:
-                live_lane[lane] = False
+                live_bits &= ~(1 << lane)
                 live -= 1
         if live == 0:
             if near_once:
                 _mark_near(near, sx - lx, sy - ly, sz - lz, nx, ny, marks, occ_mark, free_mark, misses)
             return total
         if live < LANES:  # the lanes left without a ray repeat a live one's (the visits are idempotent)
+            lanes.store(t_rows, 0, TX)
+            lanes.store(t_rows, 1, TY)
+            lanes.store(t_rows, 2, TZ)
+            lanes.store(t_rows, 3, DX)
+            lanes.store(t_rows, 4, DY)
+            lanes.store(t_rows, 5, DZ)
+            lanes.store(t_rows, 6, LENGTH)
+            lanes.store(w_rows, 0, W)
+            lanes.store(w_rows, 1, SX)
+            lanes.store(w_rows, 2, SY)
+            lanes.store(w_rows, 3, SZ)
+            lanes.store(w_rows, 4, END)
             src = 0
-            while not live_lane[src]:
+            while not (live_bits >> src) & 1:
                 src += 1
             for lane in range(LANES):
-                if not live_lane[lane]:
+                if not (live_bits >> lane) & 1:
                     t_rows[:, lane] = t_rows[:, src]
-                    w_rows[:5, lane] = w_rows[:5, src]
+                    w_rows[:, lane] = w_rows[:, src]
                     ray_of[lane] = ray_of[src]
                     at[lane] = at[src]
-        TX, TY, TZ = lanes.load(t_rows, 0), lanes.load(t_rows, 1), lanes.load(t_rows, 2)
-        DX, DY, DZ, LENGTH = lanes.load(t_rows, 3), lanes.load(t_rows, 4), lanes.load(t_rows, 5), lanes.load(t_rows, 6)
-        W, SX, SY, SZ, END = (lanes.load(w_rows, 0), lanes.load(w_rows, 1), lanes.load(w_rows, 2),
-                              lanes.load(w_rows, 3), lanes.load(w_rows, 4))
+            TX, TY, TZ = lanes.load(t_rows, 0), lanes.load(t_rows, 1), lanes.load(t_rows, 2)
+            DX, DY, DZ = lanes.load(t_rows, 3), lanes.load(t_rows, 4), lanes.load(t_rows, 5)
+            LENGTH = lanes.load(t_rows, 6)
+            W, SX, SY, SZ, END = (lanes.load(w_rows, 0), lanes.load(w_rows, 1), lanes.load(w_rows, 2),
+                                  lanes.load(w_rows, 3), lanes.load(w_rows, 4))
         while True:
             # the voxel each lane is in (a new ray's: its start voxel), then one step by OctoMap's rule
             lanes.store(visit, 0, lanes.shift_right(W, LANE_INDEX_SHIFT))
@@ -975,11 +1005,7 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
                 stopped = lanes.either(stopped, lanes.load(kill, 0))
             if lanes.any_set(stopped):
                 break
-        lanes.store(t_rows, 0, TX)
-        lanes.store(t_rows, 1, TY)
-        lanes.store(t_rows, 2, TZ)
-        lanes.store(w_rows, 0, W)
-        lanes.store(w_rows, 5, stopped)
+        to_load = lanes.lane_bits(stopped)
         kill[0, :] = 0  # the killed lanes stopped: they take new rays
 
 
