@@ -1,20 +1,40 @@
-"""Four-lane vectors for the numba kernels: the lane walk (:func:`~wysiwyg.pipeline.traversal.walk_rays`)
-steps four rays at once, branch-free, where the walk of one ray mispredicts a branch at most crossings
+"""Vectors of LANES lanes for the numba kernels: the lane walk (:func:`~wysiwyg.pipeline.traversal.walk_rays`)
+steps LANES rays at once, branch-free, where the walk of one ray mispredicts a branch at most crossings
 of its rarer axes.
 
-:data:`F64X4` and :data:`I64X4` are numba types whose values are LLVM's ``<4 x double>`` and
-``<4 x i64>`` (an AVX2 register); the functions below are single LLVM vector instructions, as numba
-intrinsics. A mask is an ``I64X4`` whose lanes are -1 (true) or 0. Lanes move to and from arrays
-by whole rows (:func:`load`, :func:`store`) only; a row is ``LANES`` consecutive elements.
+:data:`F64_LANES` and :data:`I64_LANES` are numba types whose values are LLVM's ``<LANES x double>``
+and ``<LANES x i64>`` (one register: 4 lanes in AVX2's, 8 in AVX-512's); the functions below are
+single LLVM vector instructions, as numba intrinsics. A mask is an ``I64_LANES`` whose lanes are -1
+(true) or 0. Lanes move to and from arrays by whole rows (:func:`load`, :func:`store`) only; a row
+is ``LANES`` consecutive elements.
 """
 
 from __future__ import annotations
 
+import os
+
+import llvmlite.binding as llvm
 from llvmlite import ir
-from numba import types
+from numba import config, types
 from numba.extending import intrinsic, models, register_model
 
-LANES = 4
+
+def _lane_count() -> int:
+    """8 where numba compiles for AVX-512 (the walk's state of 8 rays is 12 vectors, which its 32
+    registers hold: the real sweep's walk on one thread 3.3 -> 2.5 ms on the 2-core Zen 5 VM), else
+    4 (AVX2's 16 registers would spill the state of 8: there 3.1 -> 5.2 ms). The walk's result is
+    the same for any count; WYSIWYG_LANES (4 or 8) sets it, for tests and measurements."""
+    forced = os.environ.get("WYSIWYG_LANES")
+    if forced:
+        if forced not in ("4", "8"):
+            raise ValueError(f"WYSIWYG_LANES must be 4 or 8, got {forced!r}")
+        return int(forced)
+    # the features numba compiles for (NUMBA_CPU_FEATURES, else the host's)
+    features = config.CPU_FEATURES if config.CPU_FEATURES is not None else llvm.get_host_cpu_features().flatten()
+    return 8 if "+avx512f" in features.split(",") else 4
+
+
+LANES = _lane_count()
 
 
 class Lanes(types.Type):
@@ -23,8 +43,8 @@ class Lanes(types.Type):
         super().__init__(name=f"Lanes{LANES}({dtype})")
 
 
-F64X4 = Lanes(types.float64)
-I64X4 = Lanes(types.int64)
+F64_LANES = Lanes(types.float64)
+I64_LANES = Lanes(types.int64)
 _MASK = ir.VectorType(ir.IntType(64), LANES)
 
 
@@ -50,7 +70,7 @@ def _from_bits(builder, bits, t, like):
 @intrinsic
 def splat(typingctx, x):
     """x (an integer or a float) in every lane."""
-    t = F64X4 if isinstance(x, types.Float) else I64X4
+    t = F64_LANES if isinstance(x, types.Float) else I64_LANES
 
     def codegen(context, builder, signature, args):
         v = context.cast(builder, args[0], x, t.dtype)
@@ -70,7 +90,7 @@ def _row_pointer(context, builder, arrty, arr, row, vector_type):
 @intrinsic
 def load(typingctx, arr, row):
     """Row ``row`` of a C-contiguous 2-d float64 or int64 array with LANES columns."""
-    t = F64X4 if isinstance(arr.dtype, types.Float) else I64X4
+    t = F64_LANES if isinstance(arr.dtype, types.Float) else I64_LANES
 
     def codegen(context, builder, signature, args):
         return builder.load(_row_pointer(context, builder, arr, args[0], args[1], context.get_value_type(t)),
@@ -107,7 +127,7 @@ def less(typingctx, a, b):
         else:
             c = builder.icmp_signed("<", args[0], args[1])
         return builder.sext(c, _MASK)
-    return I64X4(a, b), codegen
+    return I64_LANES(a, b), codegen
 
 
 @intrinsic
@@ -115,7 +135,7 @@ def equal(typingctx, a, b):
     """The mask a == b (integers)."""
     def codegen(context, builder, signature, args):
         return builder.sext(builder.icmp_signed("==", args[0], args[1]), _MASK)
-    return I64X4(a, b), codegen
+    return I64_LANES(a, b), codegen
 
 
 @intrinsic
@@ -208,4 +228,4 @@ def lane_mask(typingctx, lane):
                                           ir.Constant(ir.VectorType(ir.IntType(32), LANES), None))
         iota = ir.Constant(_MASK, [ir.Constant(ir.IntType(64), i) for i in range(LANES)])
         return builder.sext(builder.icmp_signed("==", iota, splatted), _MASK)
-    return I64X4(lane), codegen
+    return I64_LANES(lane), codegen

@@ -46,14 +46,16 @@ def _numba_cache_folder(folder: str) -> Path:
     return Path(folder) / "__pycache__"
 
 
-def drop_stale_kernel_caches(source: Path = Path(__file__), dependents: tuple[str, ...] = INLINED_INTO) -> bool:
+def drop_stale_kernel_caches(source: Path = Path(__file__), dependents: tuple[str, ...] = INLINED_INTO,
+                             setting: str = "") -> bool:
     """Numba's on-disk cache of a kernel is keyed on the kernel's own file only, so a kernel that
     inlines this module's walk keeps running the old walk after this file changes (numba issue
     #1833). The cache files of the dependent modules (paths relative to the source's folder) are
-    removed when this file's hash differs from the one recorded beside them; returns whether they
-    were. Races between processes are harmless: a missing cache file only means a compile."""
+    removed when the hash of this file and setting (what else the compiled code depends on)
+    differs from the one recorded beside them; returns whether they were. Races between processes
+    are harmless: a missing cache file only means a compile."""
     cache = _numba_cache_folder(os.path.dirname(os.path.abspath(source)))
-    digest = hashlib.sha256(source.read_bytes()).hexdigest()
+    digest = hashlib.sha256(source.read_bytes() + setting.encode()).hexdigest()
     stamp = cache / f"{source.stem}.source-sha256"
     try:
         if stamp.read_text() == digest:
@@ -81,7 +83,8 @@ def drop_stale_kernel_caches(source: Path = Path(__file__), dependents: tuple[st
 
 
 drop_stale_kernel_caches()
-drop_stale_kernel_caches(Path(lanes.__file__))  # inlined with the walk
+# inlined with the walk, into this module's kernels too; the lane count comes from the CPU or is set
+drop_stale_kernel_caches(Path(lanes.__file__), (*INLINED_INTO, "traversal"), f"LANES={LANES}")
 
 OCCUPIED = np.int8(1)
 UNKNOWN = np.int8(0)

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import re
+import subprocess
+import sys
+
 import numba as nb
 import numpy as np
 import pytest
@@ -316,7 +321,7 @@ def lane_helpers() -> None:
 @given(origin3, st.lists(st.one_of(point3, far3, origin3), max_size=14), st.randoms(use_true_random=False),
        st.lists(st.tuples(st.integers(0, 40), st.floats(0, 1)), max_size=6))
 def test_the_lane_walk_marks_what_the_walk_of_each_ray_marks(lane_helpers, origin, points, random, picks) -> None:
-    """Four rays a vector, a lane taking the next ray as its ray stops: the same voxels marked and
+    """lanes.LANES rays a vector, a lane taking the next ray as its ray stops: the same voxels marked and
     visited as by the walk of each ray, whatever the rays (from outside the grid, ending in the
     origin's voxel, far beyond the grid, fewer than the lanes) and in whatever order, repeated;
     with blockers, the same rays stopped, each at the same voxel; and listed, each ray's voxels in
@@ -360,6 +365,23 @@ def test_the_lane_walk_of_a_grid_its_state_word_cannot_hold(lane_helpers, nx, fi
     assert n_lanes == n_each > 40 * nx // 8
     _check_blocked_walks(pts, np.arange(40), o, grid, [(k, 0.5) for k in range(0, 40, 3)])
     _check_traced_rows(pts, np.arange(40), o, grid)
+
+
+def test_the_lane_walk_with_the_other_lane_count(tmp_path) -> None:
+    """The lane count follows the CPU (8 with AVX-512, else 4); the lane walk's tests, and the
+    volume against OctoMap's port at the paper grid, pass with the other count too (a process of
+    its own: the count is fixed when the kernels compile, here into a cache of its own)."""
+    from wysiwyg.pipeline import lanes
+
+    other = "4" if lanes.LANES == 8 else "8"
+    env = {**os.environ, "WYSIWYG_LANES": other, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    tests = "lane_walk or threads_give or instantaneous_at_the_paper_grid or thread_shares"
+    run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:xdist",
+                          __file__, "-k", f"({tests}) and not other_lane_count"],
+                         env=env, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    passed = re.search(r"(\d+) passed", run.stdout)
+    assert passed and int(passed.group(1)) >= 6 and " skipped" not in run.stdout, run.stdout[-3000:]
 
 
 def test_threads_give_the_same_volume() -> None:
@@ -809,6 +831,11 @@ def test_kernel_caches_are_dropped_when_the_inlined_walk_changes(tmp_path) -> No
     source.write_text("def walk(): return 2\n")
     assert drop_stale_kernel_caches(source, ("raycast",))
     assert sorted(p.name for p in cache.glob("*.nb?")) == ["other.f-3.py311.nbi"]
+    cache_files()
+    assert drop_stale_kernel_caches(source, ("raycast",), "LANES=8")  # the same source, another setting
+    assert sorted(p.name for p in cache.glob("*.nb?")) == ["other.f-3.py311.nbi"]
+    cache_files()
+    assert not drop_stale_kernel_caches(source, ("raycast",), "LANES=8")
 
 
 def test_kernel_caches_under_numba_cache_dir_are_dropped_too(tmp_path, monkeypatch) -> None:
