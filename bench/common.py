@@ -23,7 +23,13 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, {platform.system()}"
+    # "AMD EPYC" alone names several generations of VM here: LLVM's name of the CPU and the walk's
+    # lanes (8 with AVX-512) say which one ran
+    import llvmlite.binding as llvm
+    from wysiwyg.pipeline.lanes import LANES
+
+    return (f"{cpu} ({llvm.get_host_cpu_name()}), {os.cpu_count()} cores, {LANES} lanes, "
+            f"Python {platform.python_version()}, {platform.system()}")
 
 
 def median_ms(fn: Callable[[], object], repeat: int = 15, warmup: int = 2) -> float:
