@@ -367,6 +367,28 @@ def test_the_lane_walk_of_a_grid_its_state_word_cannot_hold(lane_helpers, nx, fi
     _check_traced_rows(pts, np.arange(40), o, grid)
 
 
+def test_a_lane_is_picked_and_the_lanes_set_are_told_as_bits() -> None:
+    """The lane walk's refill: lane_mask selects one lane for a blend, lane_bits tells which lanes
+    are not zero (any bit, not only the sign: a stop from a budget's borrow sets a middle bit)."""
+    from wysiwyg.pipeline import lanes
+
+    @nb.njit
+    def picked_and_bits(lane, values):
+        out = np.zeros((2, lanes.LANES), np.int64)
+        lanes.store(out, 0, lanes.pick(lanes.lane_mask(lane), lanes.splat(7), lanes.splat(1)))
+        out[1, 0] = lanes.lane_bits(lanes.load(values, 0))
+        return out
+
+    n = lanes.LANES
+    for lane in range(n):
+        values = np.zeros((1, n), np.int64)
+        values[0, lane] = 1 << 38
+        values[0, (lane + 2) % n] = -1
+        out = picked_and_bits(lane, values)
+        np.testing.assert_array_equal(out[0], [7 if k == lane else 1 for k in range(n)])
+        assert out[1, 0] == (1 << lane) | (1 << ((lane + 2) % n))
+
+
 def test_the_lane_walk_with_the_other_lane_count(tmp_path) -> None:
     """The lane count follows the CPU (8 with AVX-512, else 4); the lane walk's tests, and the
     volume against OctoMap's port at the paper grid, pass with the other count too (a process of
