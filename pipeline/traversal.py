@@ -730,6 +730,16 @@ def _lane_block(ox, oy, oz, sx, sy, sz, qx, qy, qz, n, res, inv_res, lx, ly, lz,
 
 
 @nb.njit(**JIT, inline="always")
+def _blend_column(rows, one, block, j):
+    """The lane walk's refill: rows (R, LANES) get column j of block (>= R rows) in the lane of the
+    mask one, row by row as whole vectors. The vector loop's loads of the rows then read what these
+    stores wrote; a lane's values written one by one, as they were, stalled those wide loads until
+    the narrow stores left (one thread's walk of the real sweep 3.4 -> 3.2 ms)."""
+    for r in range(rows.shape[0]):
+        lanes.store(rows, r, lanes.pick(one, lanes.splat(block[r, j]), lanes.load(rows, r)))
+
+
+@nb.njit(**JIT, inline="always")
 def _block_step(tx, ty, tz, ddx, ddy, ddz, flen, w, wx, wy, wz, end):
     """One step of a ray of a block by the lane walk's rule (as the lanes take it, without a
     branch): its tMax and word after it, the step's code (2 * axis, + 1 for a positive step), and
@@ -877,17 +887,14 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     qx, qy, qz = np.empty(LANE_BLOCK, np.float32), np.empty(LANE_BLOCK, np.float32), np.empty(LANE_BLOCK, np.float32)
     n_block = pos = 0
     block_start = start
-    t_rows = np.empty((7, LANES), np.float64)  # tx ty tz, ddx ddy ddz, the length: a lane a column
-    w_rows = np.empty((5, LANES), np.int64)  # the word, its steps on x y z, the end voxel
+    # the lanes' state between passes of the vector loop, a lane a column: tx ty tz, ddx ddy ddz and
+    # the length; the word, its steps on x y z and the end voxel
+    t_rows = np.zeros((7, LANES), np.float64)
+    w_rows = np.zeros((5, LANES), np.int64)
     visit = np.empty((1, LANES), np.int64)
     kill = np.zeros((1, LANES), np.int64)  # -1 where the lane's ray met a blocker
     ray_of = np.full(LANES, -1, np.int64)  # the lane's ray, as its k (-1: none yet)
     signs = lanes.splat(LANE_SIGNS)
-    # The lanes' state stays in registers between rays: a lane whose ray stopped takes the next one
-    # by a blend of each vector with that ray's value (written to rows and read back as vectors,
-    # the narrow stores stall the wide loads)
-    TX = TY = TZ = DX = DY = DZ = LENGTH = lanes.splat(0.0)
-    W = SX = SY = SZ = END = lanes.splat(0)
     near = 0  # with near_once: which of the start voxel and its neighbours the rays visited
     total = 0
     k = start
@@ -926,18 +933,8 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
                 if w_block[5, j] == 0:
                     continue
                 one = lanes.lane_mask(lane)
-                TX = lanes.pick(one, lanes.splat(t_block[0, j]), TX)
-                TY = lanes.pick(one, lanes.splat(t_block[1, j]), TY)
-                TZ = lanes.pick(one, lanes.splat(t_block[2, j]), TZ)
-                DX = lanes.pick(one, lanes.splat(t_block[3, j]), DX)
-                DY = lanes.pick(one, lanes.splat(t_block[4, j]), DY)
-                DZ = lanes.pick(one, lanes.splat(t_block[5, j]), DZ)
-                LENGTH = lanes.pick(one, lanes.splat(t_block[6, j]), LENGTH)
-                W = lanes.pick(one, lanes.splat(w_block[0, j]), W)
-                SX = lanes.pick(one, lanes.splat(w_block[1, j]), SX)
-                SY = lanes.pick(one, lanes.splat(w_block[2, j]), SY)
-                SZ = lanes.pick(one, lanes.splat(w_block[3, j]), SZ)
-                END = lanes.pick(one, lanes.splat(w_block[4, j]), END)
+                _blend_column(t_rows, one, t_block, j)
+                _blend_column(w_rows, one, w_block, j)
                 ray_of[lane] = block_start + j
                 if rows is not None:
                     at[lane] = np.uint64((ray_of[lane] - start) * width + 1)
@@ -951,32 +948,22 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
                 _mark_near(near, sx - lx, sy - ly, sz - lz, nx, ny, marks, occ_mark, free_mark, misses)
             return total
         if live < LANES:  # the lanes left without a ray repeat a live one's (the visits are idempotent)
-            lanes.store(t_rows, 0, TX)
-            lanes.store(t_rows, 1, TY)
-            lanes.store(t_rows, 2, TZ)
-            lanes.store(t_rows, 3, DX)
-            lanes.store(t_rows, 4, DY)
-            lanes.store(t_rows, 5, DZ)
-            lanes.store(t_rows, 6, LENGTH)
-            lanes.store(w_rows, 0, W)
-            lanes.store(w_rows, 1, SX)
-            lanes.store(w_rows, 2, SY)
-            lanes.store(w_rows, 3, SZ)
-            lanes.store(w_rows, 4, END)
             src = 0
             while not (live_bits >> src) & 1:
                 src += 1
             for lane in range(LANES):
                 if not (live_bits >> lane) & 1:
-                    t_rows[:, lane] = t_rows[:, src]
-                    w_rows[:, lane] = w_rows[:, src]
+                    for r in range(7):
+                        t_rows[r, lane] = t_rows[r, src]
+                    for r in range(5):
+                        w_rows[r, lane] = w_rows[r, src]
                     ray_of[lane] = ray_of[src]
                     at[lane] = at[src]
-            TX, TY, TZ = lanes.load(t_rows, 0), lanes.load(t_rows, 1), lanes.load(t_rows, 2)
-            DX, DY, DZ = lanes.load(t_rows, 3), lanes.load(t_rows, 4), lanes.load(t_rows, 5)
-            LENGTH = lanes.load(t_rows, 6)
-            W, SX, SY, SZ, END = (lanes.load(w_rows, 0), lanes.load(w_rows, 1), lanes.load(w_rows, 2),
-                                  lanes.load(w_rows, 3), lanes.load(w_rows, 4))
+        TX, TY, TZ = lanes.load(t_rows, 0), lanes.load(t_rows, 1), lanes.load(t_rows, 2)
+        DX, DY, DZ = lanes.load(t_rows, 3), lanes.load(t_rows, 4), lanes.load(t_rows, 5)
+        LENGTH = lanes.load(t_rows, 6)
+        W, SX, SY, SZ, END = (lanes.load(w_rows, 0), lanes.load(w_rows, 1), lanes.load(w_rows, 2),
+                              lanes.load(w_rows, 3), lanes.load(w_rows, 4))
         while True:
             # the voxel each lane is in (a new ray's: its start voxel), then one step by OctoMap's rule
             lanes.store(visit, 0, lanes.shift_right(W, LANE_INDEX_SHIFT))
@@ -1008,6 +995,10 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
                 stopped = lanes.either(stopped, lanes.load(kill, 0))
             if lanes.any_set(stopped):
                 break
+        lanes.store(t_rows, 0, TX)
+        lanes.store(t_rows, 1, TY)
+        lanes.store(t_rows, 2, TZ)
+        lanes.store(w_rows, 0, W)
         to_load = lanes.lane_bits(stopped)
         kill[0, :] = 0  # the killed lanes stopped: they take new rays
 
