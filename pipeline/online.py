@@ -18,7 +18,7 @@ overlaps. Per sweep:
 4. old and new labels of U give the change of the counts; the keep masks follow from the new
    labels, as in Alg. 1.
 
-Every ray is walked by the full recompute's walk (``traversal.walk``, or its four-lane form, which
+Every ray is walked by the full recompute's walk (``traversal.walk``, or its lane form, which
 visits the same voxels: the tests compare them), so ties break the same way, and the counts are
 integers, so cached - old + new is exact: the result equals
 :func:`wysiwyg.pipeline.raycast.augmented_visibility` summed over the sweeps, voxel for voxel.
@@ -541,14 +541,14 @@ def _sweep_pass(points, removed, pasted, pasted_object, origin, res, lo, dims, m
         if not removed[i] and not segment_meets_boxes(origin, points, i, boxes):
             # it crosses no pasted voxel and ends in none: it marks its voxels free before and after
             # pasting, and its endpoint stays (its voxel changes only where a pasted ray reaches it)
-            plain[n_plain] = i  # walked below, four at a time (no ray here reads their stamps)
+            plain[n_plain] = i  # walked below, in lanes (no ray here reads their stamps)
             n_plain += 1
             continue
         traced[n_traced] = i
         n_traced += 1
     rows = scratch.rows
     for t in range(n_traced):
-        # listed four at a time, a block of rows at once; each ray's voxels then read in order
+        # listed in lanes, a block of rows at once; each ray's voxels then read in order
         r = t % rows.shape[0]
         if r == 0:
             stats[2] += trace_rays(origin[0], origin[1], origin[2], points, traced, t,

@@ -351,7 +351,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
                     blocker_q[v] = k
                 elif blocker_q[v] != k:
                     blocker_q[v] = -1
-        # rays of Q first, four at a time, object by object, each until the first voxel that blocks
+        # rays of Q first, in lanes, object by object, each until the first voxel that blocks
         # it: another object's pasted voxel (its object's own are cleared from blocker_q during its
         # walk, and a voxel of several objects', -1, blocks all). The voxels before it are free, and
         # a real endpoint's voxel among them is drilled (found below, with the real endpoints: this
@@ -421,7 +421,7 @@ def _augmented_counts_kernel(points, p_off, skip, pasted, q_off, pasted_object, 
             n_plain += 1
             if v != NO_VOXEL:
                 occ[v] |= bit
-        # both four at a time; the meeting rays mark free up to the first pasted voxel, where they stop
+        # both in lanes; the meeting rays mark free up to the first pasted voxel, where they stop
         walk_rays(o[0], o[1], o[2], points, plain, 0, n_plain, res, inv_res, lo, dims, plane, None, bit, None, None,
                   None)
         blocked[:n_meet] = False

@@ -732,9 +732,11 @@ def _lane_block(ox, oy, oz, sx, sy, sz, qx, qy, qz, n, res, inv_res, lx, ly, lz,
 @nb.njit(**JIT, inline="always")
 def _blend_column(rows, one, block, j):
     """The lane walk's refill: rows (R, LANES) get column j of block (>= R rows) in the lane of the
-    mask one, row by row as whole vectors. The vector loop's loads of the rows then read what these
-    stores wrote; a lane's values written one by one, as they were, stalled those wide loads until
-    the narrow stores left (one thread's walk of the real sweep 3.4 -> 3.2 ms)."""
+    mask one, row by row as whole vectors, so that the vector loop's loads of the rows read what
+    these stores wrote (a lane's values written one by one stall those wide loads until the narrow
+    stores have left). The state held in registers across the refill instead made LLVM spill it
+    inside the blocker walk's vector loop: the blocked walk of the real sweep took 4.3-7.8 ms
+    against 2.8-3.7 (8 lanes, alternating processes), the plain walk the same."""
     for r in range(rows.shape[0]):
         lanes.store(rows, r, lanes.pick(one, lanes.splat(block[r, j]), lanes.load(rows, r)))
 
@@ -858,9 +860,10 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     spell where the VM's two cores share no cache: 1.05x one, 1.32x with the start voxel gathered
     alone, 1.63-1.66x with both; 1.78x for two halves of the rays from origins 16 m apart).
 
-    Four rays are walked at once, one per lane of a vector (:mod:`wysiwyg.pipeline.lanes`), by
-    OctoMap's rule on every step without a branch: each lane takes the axis of the smallest tMax
-    (ties to the later axis) and stops on leaving the grid, at its end voxel, or past its endpoint
+    lanes.LANES rays are walked at once (8 with AVX-512, else 4), one per lane of a vector
+    (:mod:`wysiwyg.pipeline.lanes`), by OctoMap's rule on every step without a branch: each lane
+    takes the axis of the smallest tMax (ties to the later axis) and stops on leaving the grid, at
+    its end voxel, or past its endpoint
     (OctoMap's two rules, tested on every step as OctoMap does). A lane whose ray stopped takes the
     next ray; the loop leaves the vector code only then. Where the state word cannot hold the grid
     (:func:`lanes_fit`), and for rays from outside the grid, each ray is walked alone. The caller
@@ -869,8 +872,10 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     before it is skipped.
 
     Measured on the real sweep (one thread, the instantaneous visits, alternating in one process):
-    0.66 of the time of :func:`walk` ray by ray (3.8 against 5.7 ms), whose branches on the rarer
-    axes' crossings the CPU mispredicts."""
+    four lanes took 0.66 of the time of :func:`walk` ray by ray (3.8 against 5.7 ms, a Zen 3 VM),
+    whose branches on the rarer axes' crossings the CPU mispredicts; on a Zen 5 VM eight lanes take
+    0.75 of four's time (2.5 against 3.3 ms, the walk alone): a step's chain of compares and adds
+    is what bounds the vector loop, and it is the same for 8 rays as for 4."""
     if not lanes_fit(dims) or end_voxel(ox, oy, oz, inv_res, lo, dims) == NO_VOXEL:
         # the rays as an array and the bounds as int64 whatever the caller passes: one compile of
         # the fallback (a whole walk, 5 s) per kind of visit, not one per caller
@@ -1015,7 +1020,7 @@ def trace(ox, oy, oz, px, py, pz, res, inv_res, lo, dims, buf):
 
 @nb.njit(**JIT)
 def trace_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, rows):
-    """:func:`trace` of the rays to points[rays[k]] for k in [start, stop), four at a time (as
+    """:func:`trace` of the rays to points[rays[k]] for k in [start, stop), LANES at a time (as
     :func:`walk_rays`): ray k's voxels into rows[k - start, 1:] (:func:`ray_rows`), their count
     into rows[k - start, 0]; returns the total. A call, not inlined, as trace. On the real sweep,
     every ray listed and its voxels read: 4.3 ms, against 5.5 ms by trace ray by ray."""
