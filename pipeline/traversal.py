@@ -863,9 +863,9 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     lanes.LANES rays are walked at once (8 with AVX-512, else 4), one per lane of a vector
     (:mod:`wysiwyg.pipeline.lanes`), by OctoMap's rule on every step without a branch: each lane
     takes the axis of the smallest tMax (ties to the later axis) and stops on leaving the grid, at
-    its end voxel, or past its endpoint
-    (OctoMap's two rules, tested on every step as OctoMap does). A lane whose ray stopped takes the
-    next ray; the loop leaves the vector code only then. Where the state word cannot hold the grid
+    its end voxel, or past its endpoint (OctoMap's two rules, tested on every step as OctoMap
+    does). A lane whose ray stopped takes the next ray (:func:`_blend_column`); the loop leaves the
+    vector code only then. Where the state word cannot hold the grid
     (:func:`lanes_fit`), and for rays from outside the grid, each ray is walked alone. The caller
     is compiled with IEEE division (``JIT``'s error_model="numpy"): the rays are set up in blocks
     without a branch, so a ray that ends in its start voxel is divided by its length, maybe zero,
