@@ -9,6 +9,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import llvmlite.binding as llvm
+from wysiwyg.pipeline.lanes import LANES
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("WYSIWYG_SHARED", REPO.parent / "shared"))
 REAL_SWEEP = SHARED / "data" / "real" / "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
@@ -25,9 +28,6 @@ def machine() -> str:
         pass
     # "AMD EPYC" alone names several generations of VM here: LLVM's name of the CPU and the walk's
     # lanes (8 with AVX-512) say which one ran
-    import llvmlite.binding as llvm
-    from wysiwyg.pipeline.lanes import LANES
-
     return (f"{cpu} ({llvm.get_host_cpu_name()}), {os.cpu_count()} cores, {LANES} lanes, "
             f"Python {platform.python_version()}, {platform.system()}")
 

@@ -21,7 +21,7 @@ from numba.extending import intrinsic, models, register_model
 
 def _lane_count() -> int:
     """8 where numba compiles for AVX-512 (the walk's state of 8 rays is 12 vectors, which its 32
-    registers hold: the real sweep's walk on one thread 3.3 -> 2.5 ms on the 2-core Zen 5 VM), else
+    registers hold: the real sweep's walk on one thread 3.5-3.9 -> 2.8-3.2 ms on the 2-core Zen 5 VM), else
     4 (AVX2's 16 registers would spill the state of 8: there 3.1 -> 5.2 ms). The walk's result is
     the same for any count; WYSIWYG_LANES (4 or 8) sets it, for tests and measurements."""
     forced = os.environ.get("WYSIWYG_LANES")

@@ -874,8 +874,9 @@ def walk_rays(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, mar
     Measured on the real sweep (one thread, the instantaneous visits, alternating in one process):
     four lanes took 0.66 of the time of :func:`walk` ray by ray (3.8 against 5.7 ms, a Zen 3 VM),
     whose branches on the rarer axes' crossings the CPU mispredicts; on a Zen 5 VM eight lanes take
-    0.75 of four's time (2.5 against 3.3 ms, the walk alone): a step's chain of compares and adds
-    is what bounds the vector loop, and it is the same for 8 rays as for 4."""
+    0.77-0.80 of four's time (2.8-3.2 against 3.5-3.9 ms, the walk alone, alternating processes): a
+    step's chain of compares and adds is what bounds the vector loop, and it is the same for 8 rays
+    as for 4."""
     if not lanes_fit(dims) or end_voxel(ox, oy, oz, inv_res, lo, dims) == NO_VOXEL:
         # the rays as an array and the bounds as int64 whatever the caller passes: one compile of
         # the fallback (a whole walk, 5 s) per kind of visit, not one per caller
