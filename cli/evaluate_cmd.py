@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import click
@@ -19,20 +20,37 @@ from wysiwyg.cli.common import device_option, resolve_device
 @click.option("--batch-size", type=click.IntRange(1), default=2, show_default=True, help="Samples per forward pass.")
 @click.option("--curves/--no-curves", default=True, show_default=True,
               help="Save the devkit's PR-curve and per-class pictures beside the numbers.")
-def evaluate(run: Path, store: Path, out: Path | None, device: str, batch_size: int, curves: bool) -> None:
+@click.option("--submission", is_flag=True,
+              help="Write the result JSON and check it with the devkit's loader, without scoring: a leaderboard "
+                   "submission. Implied for a store of the test split (v1.0-test), which has no annotations.")
+@click.option("--nms-box", type=click.Choice(["enclosing", "nearest", "rotated"]), default=None,
+              help="Decode with this NMS box rule instead of the run's ([detector] nms_box): enclosing (the "
+                   "release's enclosing rectangle, +1 m IoU), nearest (snapped rectangle, exact IoU), rotated "
+                   "(exact). Decoding is post hoc, so one run can be scored under each; pair it with --out.")
+def evaluate(run: Path, store: Path, out: Path | None, device: str, batch_size: int, curves: bool,
+             submission: bool, nms_box: str | None) -> None:
     """Write the nuScenes result JSON of a split and print mAP, NDS and the per-class table.
 
     Example: wysiwyg evaluate --run runs/demo --store cache/v1.0-mini-mini_val-tiny.zarr
     """
     from wysiwyg.model.evaluate import evaluate_run
-    from wysiwyg.model.run import RunError
+    from wysiwyg.model.predict import DecodeSettings
+    from wysiwyg.model.run import RunError, load_run
     from wysiwyg.model.scoring import METRICS_FILE, metrics_table, visibility_table
     from wysiwyg.pipeline.store import StoreError
 
     try:
-        ev = evaluate_run(run, store, out, batch_size, resolve_device(device), curves)
-    except (StoreError, RunError) as err:
+        settings = None
+        if nms_box:
+            settings = dataclasses.replace(DecodeSettings.from_config(load_run(run).settings.config.detector),
+                                           box_rule=nms_box)
+        ev = evaluate_run(run, store, out, batch_size, resolve_device(device), curves, not submission, settings)
+    except (StoreError, RunError, ValueError) as err:
         raise click.ClickException(str(err)) from err
+    if ev.scores is None:
+        click.echo(f"submission: {ev.result} ({ev.boxes} boxes, every sample of the split; read back by the "
+                   "devkit's loader; not scored)")
+        return
     click.echo(metrics_table(ev.scores))
     if ev.visibility is not None:
         click.echo("\nper visibility level (paper Table 3):\n" + visibility_table(ev.visibility))

@@ -1,4 +1,4 @@
-"""Box coding, nearest-BEV IoU and NMS.
+"""Box coding, BEV IoUs (nearest, enclosing, rotated) and NMS.
 
 Box layout, the one used throughout (keyframe lidar frame): ``(x, y, z, w, l, h, yaw)`` with the
 centre in metres, the size w (across), l (along the heading), h in metres and the yaw in radians
@@ -66,12 +66,110 @@ def nearest_bev_iou(a: Tensor, b: Tensor) -> Tensor:
     return aligned_iou(nearest_bev(a), nearest_bev(b))
 
 
-def nms(boxes: Tensor, scores: Tensor, iou_threshold: float, max_out: int | None = None) -> Tensor:
-    """Greedy NMS on nearest-BEV IoU: indices of the kept boxes (N, >=7), best score first."""
+def enclosing_bev(boxes: Tensor) -> Tensor:
+    """(N, >=7) -> (N, 4) the axis-aligned rectangles x1, y1, x2, y2 enclosing the rotated BEV boxes
+    (the release's ``corner_to_standup_nd`` of the corners)."""
+    c, s = torch.abs(torch.cos(boxes[:, 6])), torch.abs(torch.sin(boxes[:, 6]))
+    ext_x = (boxes[:, 4] * c + boxes[:, 3] * s) / 2  # l along the heading, w across
+    ext_y = (boxes[:, 4] * s + boxes[:, 3] * c) / 2
+    return torch.stack([boxes[:, 0] - ext_x, boxes[:, 1] - ext_y, boxes[:, 0] + ext_x, boxes[:, 1] + ext_y], dim=1)
+
+
+def plus_one_iou(a: Tensor, b: Tensor) -> Tensor:
+    """(N, 4), (M, 4) -> IoU (N, M) by spconv 1.x's NMS kernel (``devIoU``): every extent plus 1
+    (the pixel rule of Faster R-CNN, applied to metres), width = max(right - left + 1, 0)."""
+    lo = torch.maximum(a[:, None, :2], b[None, :, :2])
+    hi = torch.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = (hi - lo + 1).clamp(min=0).prod(-1)
+    area_a = (a[:, 2:] - a[:, :2] + 1).prod(-1)
+    area_b = (b[:, 2:] - b[:, :2] + 1).prod(-1)
+    return inter / (area_a[:, None] + area_b[None, :] - inter)
+
+
+def rotated_bev_iou(a, b) -> np.ndarray:
+    """Exact IoU (N, M) of the rotated BEV rectangles of boxes a (N, >=7) and b (M, >=7), numpy or
+    torch: the area of the polygon where they intersect (convex clipping) over that of the union."""
+    ca, cb = bev_corners(_as_numpy(a)), bev_corners(_as_numpy(b))
+    out = np.zeros((len(ca), len(cb)), np.float64)
+    _rotated_iou(ca, cb, out)
+    return out
+
+
+def _as_numpy(boxes) -> np.ndarray:
+    return boxes.detach().cpu().numpy() if isinstance(boxes, Tensor) else np.asarray(boxes)
+
+
+@nb.njit(cache=True, nogil=True)
+def _polygon_area(poly, n):
+    area = 0.0
+    for k in range(n):
+        j = (k + 1) % n
+        area += poly[k, 0] * poly[j, 1] - poly[j, 0] * poly[k, 1]
+    return abs(area) / 2
+
+
+@nb.njit(cache=True, nogil=True)
+def _intersection_area(p, q):
+    """Area of the intersection of convex quadrilaterals p and q (4, 2), counter-clockwise: p clipped
+    by each edge of q in turn (Sutherland-Hodgman)."""
+    poly = np.empty((16, 2))
+    clipped = np.empty((16, 2))
+    n = 4
+    poly[:4] = p
+    for e in range(4):
+        ax, ay = q[e, 0], q[e, 1]
+        bx, by = q[(e + 1) % 4, 0], q[(e + 1) % 4, 1]
+        m = 0
+        for k in range(n):
+            cx, cy = poly[k, 0], poly[k, 1]
+            dx, dy = poly[(k + 1) % n, 0], poly[(k + 1) % n, 1]
+            side_c = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)  # >= 0: left of the edge, inside
+            side_d = (bx - ax) * (dy - ay) - (by - ay) * (dx - ax)
+            if side_c >= 0:
+                clipped[m, 0], clipped[m, 1] = cx, cy
+                m += 1
+            if (side_c >= 0) != (side_d >= 0):
+                t = side_c / (side_c - side_d)
+                clipped[m, 0], clipped[m, 1] = cx + t * (dx - cx), cy + t * (dy - cy)
+                m += 1
+        n = m
+        if n < 3:
+            return 0.0
+        poly[:n] = clipped[:n]
+    return _polygon_area(poly, n)
+
+
+@nb.njit(cache=True, nogil=True)
+def _rotated_iou(ca, cb, out):
+    for i in range(ca.shape[0]):
+        area_a = _polygon_area(ca[i], 4)
+        for j in range(cb.shape[0]):
+            inter = _intersection_area(ca[i], cb[j])
+            union = area_a + _polygon_area(cb[j], 4) - inter
+            out[i, j] = inter / union if union > 0 else 0.0
+
+
+def bev_iou(a: Tensor, b: Tensor, box_rule: str = "nearest") -> Tensor:
+    """IoU (N, M) of boxes (N, >=7) and (M, >=7) by a box rule (``[detector] nms_box``): "nearest"
+    (snapped rectangles, exact IoU), "enclosing" (enclosing rectangles, spconv's +1 IoU, the
+    release's NMS) or "rotated" (exact)."""
+    if box_rule == "nearest":
+        return nearest_bev_iou(a, b)
+    if box_rule == "enclosing":
+        return plus_one_iou(enclosing_bev(a), enclosing_bev(b))
+    if box_rule == "rotated":
+        return torch.as_tensor(rotated_bev_iou(a, b), dtype=a.dtype, device=a.device)
+    raise ValueError(f"unknown box rule {box_rule!r}: nearest, enclosing or rotated")
+
+
+def nms(boxes: Tensor, scores: Tensor, iou_threshold: float, max_out: int | None = None,
+        box_rule: str = "nearest") -> Tensor:
+    """Greedy NMS: indices of the kept boxes (N, >=7), best score first; a box is suppressed when its
+    IoU (by ``box_rule``, see :func:`bev_iou`) with a kept one exceeds the threshold."""
     order = torch.argsort(scores, descending=True, stable=True)
     if order.numel() == 0:
         return order
-    iou = nearest_bev_iou(boxes[order], boxes[order])
+    iou = bev_iou(boxes[order], boxes[order], box_rule)
     suppressed = torch.zeros(order.numel(), dtype=torch.bool, device=boxes.device)
     keep = []
     for i in range(order.numel()):

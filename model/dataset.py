@@ -24,7 +24,7 @@ from wysiwyg.model.augment import PasteScratch, Scene, flip, paste, sample_objec
 from wysiwyg.model.batch_memory import batch_empty, recycling, release, stacked
 from wysiwyg.model.pillars import Pillars, pillarize
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
-from wysiwyg.pipeline.config import Config
+from wysiwyg.pipeline.config import Config, SceneBoxes
 from wysiwyg.pipeline.objects import ObjectDatabase, ObjectDatabaseError, open_objects
 from wysiwyg.pipeline.raycast import FREE, OCCUPIED, UNKNOWN, TemporalCounts
 from wysiwyg.pipeline.store import (
@@ -188,18 +188,27 @@ class StoreDataset(Dataset):
         self.epoch = epoch
 
     def scene(self, i: int) -> Scene:
-        """Sample i's points and boxes; in training, only the boxes that can be targets: at least
-        min_target_points lidar points and the centre inside the grid (as the release)."""
+        """Sample i's points and boxes; in training, only the boxes with at least min_target_points
+        lidar points (at any range: :meth:`targets` keeps those centred in the grid)."""
         spec = self.store.spec
         sample = read_sample(self.index, i, spec.dataroot, spec.sweeps.near_radius, 1 + self.n_sweeps)
         b = self.index.boxes(i)
-        keep = np.ones(len(b), bool)
-        if self.train:
-            g = self.cfg.grid
-            keep = ((b.num_points >= self.cfg.train.min_target_points) & (b.box[:, 0] >= g.x_min)
-                    & (b.box[:, 0] < g.x_max) & (b.box[:, 1] >= g.y_min) & (b.box[:, 1] < g.y_max))
+        keep = b.num_points >= self.cfg.train.min_target_points if self.train else np.ones(len(b), bool)
         boxes = np.concatenate([b.box, np.nan_to_num(b.velocity)], axis=1)[keep]
         return Scene(sample, boxes, b.label[keep], np.ones(int(keep.sum())))
+
+    def in_grid(self, boxes: np.ndarray) -> np.ndarray:
+        """Which boxes (K, >=2) are centred inside the grid's x-y range."""
+        g = self.cfg.grid
+        return (boxes[:, 0] >= g.x_min) & (boxes[:, 0] < g.x_max) & (boxes[:, 1] >= g.y_min) & (boxes[:, 1] < g.y_max)
+
+    def targets(self, boxes: np.ndarray, n_pasted: int) -> np.ndarray:
+        """Which boxes (the scene's, then n_pasted pasted ones) are training targets: those centred in
+        the grid, the pasted ones too when range_filter_pasted (the release range-filters after pasting)."""
+        keep = self.in_grid(boxes)
+        if n_pasted and not self.cfg.train.range_filter_pasted:
+            keep[len(boxes) - n_pasted:] = True
+        return keep
 
     def __getitem__(self, item: int) -> Item:
         i = int(self.samples[item])
@@ -209,7 +218,10 @@ class StoreDataset(Dataset):
         n_pasted = 0
         chosen = None
         if self.db is not None:
-            chosen = sample_objects(self.db, scene.boxes, scene.labels, self.cfg.augment, rng)
+            # "already in the scene" and the collisions: every box with points, or the targets only
+            present = (np.ones(len(scene.boxes), bool) if self.cfg.augment.scene_boxes == SceneBoxes.WITH_POINTS
+                       else self.in_grid(scene.boxes))
+            chosen = sample_objects(self.db, scene.boxes[present], scene.labels[present], self.cfg.augment, rng)
             n_pasted = len(chosen)
             if not n_pasted and self.path == "auto":
                 chosen = None  # nothing to paste: the stored volume is Alg. 1's (benchmarks force a path to check it)
@@ -225,12 +237,14 @@ class StoreDataset(Dataset):
             codes = self.store.temporal_raw(i)
         table = LABEL_TABLE if single else self.table
         points = scene.network_points()
-        boxes, labels = scene.boxes, scene.labels
+        boxes, labels, weights = scene.boxes, scene.labels, scene.weights
         if self.train:
+            keep = self.targets(boxes, n_pasted)
+            boxes, labels, weights = boxes[keep], labels[keep], weights[keep]
             for axis, enabled in (("x", self.cfg.augment.flip_x), ("y", self.cfg.augment.flip_y)):
                 if enabled and rng.random() < 0.5:
                     points, boxes, codes = flip(points, boxes, codes, axis)
-        return Item(str(self.index.token[i]), points, codes, table, boxes, labels, scene.weights, n_pasted)
+        return Item(str(self.index.token[i]), points, codes, table, boxes, labels, weights, n_pasted)
 
 
 class Collate:

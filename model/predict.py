@@ -19,13 +19,25 @@ class DecodeSettings:
     score_threshold: float = 0.05
     pre_max: int = 1000  # before NMS: over all anchors (class-agnostic) or per head (per class)
     post_max: int = 300  # per sample, after NMS
-    iou_threshold: float = 0.5  # nearest-BEV (axis-aligned) NMS, as the released code
+    iou_threshold: float = 0.5
     class_agnostic: bool = True  # the release: one NMS over every anchor's best class; else per class
+    box_rule: str = "enclosing"  # the IoU NMS suppresses on (boxes.bev_iou); the release's by default
+    post_center_range: tuple[float, ...] = ()  # centres kept after NMS (x, y, z lows, then highs); () all
 
     @classmethod
     def from_config(cls, det: DetectorConfig) -> DecodeSettings:
         return cls(det.score_threshold, det.nms_pre_max, det.nms_post_max, det.nms_iou,
-                   det.nms == Nms.CLASS_AGNOSTIC.value)
+                   det.nms == Nms.CLASS_AGNOSTIC.value, det.nms_box, tuple(det.post_center_range))
+
+
+def in_center_range(boxes: torch.Tensor, limits: tuple[float, ...]) -> torch.Tensor:
+    """(M,) bool: the boxes (M, >=3) centred within limits (x_min, y_min, z_min, x_max, y_max, z_max);
+    all of them when limits is empty."""
+    if not limits:
+        return torch.ones(len(boxes), dtype=torch.bool, device=boxes.device)
+    lo = torch.tensor(limits[:3], dtype=boxes.dtype, device=boxes.device)
+    hi = torch.tensor(limits[3:], dtype=boxes.dtype, device=boxes.device)
+    return ((boxes[:, :3] >= lo) & (boxes[:, :3] <= hi)).all(dim=1)
 
 
 @dataclass(frozen=True)
@@ -79,14 +91,15 @@ def decode(output: DetectorOutput, anchors: HeadAnchors, settings: DecodeSetting
         labels = torch.cat([p[2] for p in parts])
         if s.class_agnostic:
             top = torch.argsort(scores, descending=True, stable=True)[: s.pre_max]
-            order = top[nms(boxes[top], scores[top], s.iou_threshold)]
+            order = top[nms(boxes[top], scores[top], s.iou_threshold, box_rule=s.box_rule)]
         else:
             kept = []
             for c in torch.unique(labels):
                 idx = torch.nonzero(labels == c).squeeze(1)
-                kept.append(idx[nms(boxes[idx], scores[idx], s.iou_threshold)])
+                kept.append(idx[nms(boxes[idx], scores[idx], s.iou_threshold, box_rule=s.box_rule)])
             order = torch.cat(kept) if kept else torch.zeros(0, dtype=torch.long)
         order = order[torch.argsort(scores[order], descending=True, stable=True)][: s.post_max]
+        order = order[in_center_range(boxes[order], s.post_center_range)]  # after the cut, as the release
         results.append(Detections(boxes[order].detach().cpu().numpy().astype(np.float64),
                                   scores[order].detach().cpu().numpy(), labels[order].cpu().numpy()))
     return results

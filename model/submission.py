@@ -2,13 +2,15 @@
 
 Boxes go lidar -> ego (calibrated_sensor) -> global (ego_pose) with the 4x4s stored in the index;
 sizes are written as w, l, h, rotations as quaternions w, x, y, z; attributes come from the
-predicted velocity as mmdetection3d does; at most 500 boxes per sample; every sample of the split
-is present.
+predicted velocity as mmdetection3d does, or, for a run that regresses no velocity, NaN
+velocities and a fixed attribute per class as the release writes them (the devkit then scores
+velocity as error 1); at most 500 boxes per sample; every sample of the split is present.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +24,12 @@ _VEHICLES = ("car", "construction_vehicle", "bus", "truck", "trailer")
 _DEFAULT_ATTRIBUTE = {"car": "vehicle.parked", "pedestrian": "pedestrian.moving", "trailer": "vehicle.parked",
                       "truck": "vehicle.parked", "bus": "vehicle.moving", "motorcycle": "cycle.without_rider",
                       "construction_vehicle": "vehicle.parked", "bicycle": "cycle.without_rider", "barrier": "",
+                      "traffic_cone": ""}
+
+
+# the release's attributes when no velocity is regressed (a fixed one per class)
+_RELEASE_ATTRIBUTE = {**{name: "vehicle.parked" for name in _VEHICLES}, "pedestrian": "pedestrian.moving",
+                      "bicycle": "cycle.without_rider", "motorcycle": "cycle.without_rider", "barrier": "",
                       "traffic_cone": ""}
 
 
@@ -64,8 +72,9 @@ def to_global(boxes: np.ndarray, lidar_to_ego: np.ndarray, ego_to_global: np.nda
     return GlobalBoxes(centres, boxes[:, 3:6], np.asarray(rotations).reshape(-1, 4), velocity[:, :2])
 
 
-def result_json(index: SampleIndex, detections: dict[str, Detections]) -> dict:
-    """The nuScenes detection result for every sample of the index (missing ones get no boxes)."""
+def result_json(index: SampleIndex, detections: dict[str, Detections], velocity: bool = True) -> dict:
+    """The nuScenes detection result for every sample of the index (missing ones get no boxes).
+    velocity False: the boxes carry NaN velocities and the release's fixed attribute per class."""
     results = {}
     for i, token in enumerate(index.token):
         det = detections.get(str(token))
@@ -77,9 +86,10 @@ def result_json(index: SampleIndex, detections: dict[str, Detections]) -> dict:
                 name = DETECTION_CLASSES[int(det.labels[j])]
                 boxes.append({"sample_token": str(token), "translation": g.translation[k].tolist(),
                               "size": np.maximum(g.size[k], 1e-3).tolist(), "rotation": g.rotation[k].tolist(),
-                              "velocity": g.velocity[k].tolist(), "detection_name": name,
-                              "detection_score": float(max(det.scores[j], 1e-6)),
-                              "attribute_name": attribute_for(name, g.velocity[k])})
+                              "velocity": g.velocity[k].tolist() if velocity else [math.nan, math.nan],
+                              "detection_name": name, "detection_score": float(max(det.scores[j], 1e-6)),
+                              "attribute_name": attribute_for(name, g.velocity[k]) if velocity
+                              else _RELEASE_ATTRIBUTE[name]})
         results[str(token)] = boxes
     meta = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
     return {"meta": meta, "results": results}
@@ -90,3 +100,16 @@ def write_result(path: Path, result: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result))
     return path
+
+
+def check_submission(path: Path, index: SampleIndex) -> int:
+    """Reads a result file back with the devkit's own loader (as the leaderboard's server does) and
+    checks that it holds every sample of the index; returns the number of boxes."""
+    from nuscenes.eval.common.loaders import load_prediction
+    from nuscenes.eval.detection.data_classes import DetectionBox
+
+    boxes, _ = load_prediction(str(path), MAX_BOXES, DetectionBox, verbose=False)
+    missing = set(map(str, index.token)) - set(boxes.sample_tokens)
+    if missing:
+        raise ValueError(f"{path} lacks {len(missing)} samples of the split (e.g. {sorted(missing)[0]})")
+    return len(boxes.all)

@@ -79,6 +79,29 @@ class StepLog:
     pasted: float  # objects pasted per sample of the batch (0 for a run that pastes nothing)
 
 
+def steps_per_epoch(frames: int, batch_size: int, keep_partial_batch: bool, world: int = 1) -> int:
+    """Steps in one pass over the frames: ceil(frames / batch) when the last partial batch is trained
+    (the release's count: ceil(28,130 / 3) x 20 = 187,540 steps), else floor (at least 1)."""
+    per_step = batch_size * world
+    return max(1, math.ceil(frames / per_step) if keep_partial_batch else frames // per_step)
+
+
+def epoch_loader(dataset, collate, batch_size: int, epoch: int, seed: int, workers: int, keep_partial_batch: bool,
+                 world: int = 1, rank: int = 0) -> DataLoader:
+    """One epoch's batches: every sample once in an order drawn from (seed, epoch), so that a resumed
+    run sees the order it would have; with world > 1, this process's share of the epoch."""
+    if world > 1:
+        from torch.utils.data.distributed import DistributedSampler
+
+        sampler = DistributedSampler(dataset, world, rank, shuffle=True, seed=seed, drop_last=not keep_partial_batch)
+        sampler.set_epoch(epoch)
+        return DataLoader(dataset, batch_size=batch_size, sampler=sampler, drop_last=not keep_partial_batch,
+                          collate_fn=collate, num_workers=workers)
+    order = torch.Generator().manual_seed(seed * 1000 + epoch)
+    return DataLoader(dataset, batch_size=batch_size, shuffle=True, drop_last=not keep_partial_batch,
+                      generator=order, collate_fn=collate, num_workers=workers)
+
+
 def batch_loss(model: torch.nn.Module, batch: Batch, device: torch.device) -> Losses:
     out = model(batch.pillars.to(device), batch.visibility.to(device), batch.size)
     terms = [head_terms(o.cls, o.box, o.dir, t.labels.to(device), t.codes.to(device), t.direction.to(device),
@@ -129,9 +152,10 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda"
                                                         else None)
-    steps_per_epoch = max(1, len(dataset) // (opts.batch_size * world))
-    total_steps = opts.steps or opts.epochs * steps_per_epoch
-    epochs = math.ceil(total_steps / steps_per_epoch)
+    keep_partial = cfg.train.keep_partial_batch
+    per_epoch = steps_per_epoch(len(dataset), opts.batch_size, keep_partial, world)
+    total_steps = opts.steps or opts.epochs * per_epoch
+    epochs = math.ceil(total_steps / per_epoch)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr_max / cfg.train.div_factor,
                                   weight_decay=cfg.train.weight_decay, betas=(0.95, 0.99))
     schedule = torch.optim.lr_scheduler.OneCycleLR(
@@ -165,18 +189,8 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
         with open(out / METRICS_LOG if rank == 0 else os.devnull, "a") as log:
             for epoch in range(start_epoch, epochs):
                 dataset.set_epoch(epoch)
-                order = torch.Generator().manual_seed(cfg.train.seed * 1000 + epoch)
-                if world > 1:
-                    from torch.utils.data.distributed import DistributedSampler
-
-                    sampler = DistributedSampler(dataset, world, rank, shuffle=True, seed=cfg.train.seed,
-                                                 drop_last=True)
-                    sampler.set_epoch(epoch)
-                    loader = DataLoader(dataset, batch_size=opts.batch_size, sampler=sampler, drop_last=True,
-                                        collate_fn=collate, num_workers=opts.workers)
-                else:
-                    loader = DataLoader(dataset, batch_size=opts.batch_size, shuffle=True, drop_last=True,
-                                        generator=order, collate_fn=collate, num_workers=opts.workers)
+                loader = epoch_loader(dataset, collate, opts.batch_size, epoch, cfg.train.seed, opts.workers,
+                                      keep_partial, world, rank)
                 model.train()
                 for i, batch in enumerate(loader):
                     if epoch == start_epoch and i < skip:

@@ -157,6 +157,21 @@ class Nms(str, Enum):
     PER_CLASS = "per_class"  # one NMS per class
 
 
+class NmsBox(str, Enum):
+    """The box and the IoU that NMS suppresses on."""
+
+    ENCLOSING = "enclosing"  # the release: the rotated box's enclosing rectangle, spconv 1.x's IoU (+1 m extents)
+    NEAREST = "nearest"  # the rectangle after snapping the yaw to 0 or 90 deg, exact IoU
+    ROTATED = "rotated"  # the rotated rectangle itself, exact IoU (polygon intersection)
+
+
+class SceneBoxes(str, Enum):
+    """Which of a sample's boxes the object sampler counts and tests collisions against."""
+
+    WITH_POINTS = "with_points"  # the release: every annotated box with lidar points, at any range
+    TARGETS = "targets"  # the training targets only: in the grid, with min_target_points points
+
+
 COUNTS_MAX_SWEEPS = 15  # the unclamped store keeps hits and misses in a nibble each
 
 
@@ -181,15 +196,22 @@ class DetectorConfig:
     class_logits: str = ClassLogits.ALL.value
     regress_velocity: bool = False  # the release regresses none; NDS scores velocity
     nms: str = Nms.CLASS_AGNOSTIC.value
-    nms_iou: float = 0.5  # nearest-BEV (axis-aligned) IoU
+    nms_iou: float = 0.5  # suppressed above this IoU
+    nms_box: str = NmsBox.ENCLOSING.value
     score_threshold: float = 0.05
     nms_pre_max: int = 1000
     nms_post_max: int = 300
+    # after NMS, centres kept within (x_min, y_min, z_min, x_max, y_max, z_max); empty: all kept
+    post_center_range: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         _choice(Fusion, self.fusion, "[detector] fusion")
         _choice(ClassLogits, self.class_logits, "[detector] class_logits")
         _choice(Nms, self.nms, "[detector] nms")
+        _choice(NmsBox, self.nms_box, "[detector] nms_box")
+        if len(self.post_center_range) not in (0, 6):
+            raise ConfigError("[detector] post_center_range must hold 6 numbers (x_min, y_min, z_min, x_max, "
+                              f"y_max, z_max) or none, got {list(self.post_center_range)}")
 
 
 @dataclass(frozen=True)
@@ -201,11 +223,13 @@ class AugmentConfig:
     max_per_class: int = 4  # per class, pastes max_per_class minus the number already in the scene
     min_points: int = 0  # database objects with fewer points are not pasted
     pasted_weight: float = 0.5  # loss weight of the anchors matched to pasted objects (sample_importance)
+    scene_boxes: str = SceneBoxes.WITH_POINTS.value  # what "already in the scene" and a collision count
     flip_x: bool = True
     flip_y: bool = True
 
     def __post_init__(self) -> None:
         _choice(Augment, self.mode, "[augment] mode")
+        _choice(SceneBoxes, self.scene_boxes, "[augment] scene_boxes")
 
 
 @dataclass(frozen=True)
@@ -222,8 +246,11 @@ class TrainConfig:
     num_workers: int = 2
     seed: int = 0
     steps: int = 0  # the schedule's length in steps; 0: epochs over the (strided) train frames
-    frame_stride: int = 1  # train on every n-th frame in time order (the release: 2)
+    frame_stride: int = 1  # train on every n-th frame in time order
+    # an epoch's last partial batch: trained (ceil(N / batch) steps an epoch, every frame every epoch) or dropped
+    keep_partial_batch: bool = True
     min_target_points: int = 1  # boxes with fewer lidar points are not training targets
+    range_filter_pasted: bool = True  # pasted boxes centred outside the grid are no targets (the release)
 
 
 @dataclass(frozen=True)

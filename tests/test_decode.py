@@ -155,3 +155,15 @@ def test_without_velocity_codes_velocity_decodes_to_zero() -> None:
                            HeadOutput(output.small.cls, output.small.box[..., :7], output.small.dir))
     det = decode(seven, ANCHORS)[0]
     assert len(det.scores) == len(BOXES) and (det.boxes[:, 7:] == 0).all()
+
+
+def test_decoding_keeps_the_centres_within_the_post_centre_range() -> None:
+    """After NMS only the boxes centred within [detector] post_center_range stay (the release's
+    post_center_limit_range); the others are dropped, not moved."""
+    output, _ = perfect_output()
+    everything = decode(output, ANCHORS, DecodeSettings(class_agnostic=False))[0]
+    det = decode(output, ANCHORS, DecodeSettings(class_agnostic=False,
+                                                 post_center_range=(-30.0, -30.0, -10.0, 0.0, 30.0, 10.0)))[0]
+    inside = everything.boxes[:, 0] <= 0
+    assert 0 < inside.sum() < len(everything.scores)
+    np.testing.assert_array_equal(det.boxes, everything.boxes[inside])

@@ -174,3 +174,39 @@ def test_compare_rows_of_seeds_gives_mean_std_and_paired_differences(val_index, 
     assert diff[1].endswith("*") and float(diff[1].split(" ± ")[0]) < -20  # mAP: far beyond the spread
     assert "Paired differences against good" in res.output
     assert (tmp_path / "c.png").stat().st_size > 10_000
+
+
+def test_without_velocity_the_result_is_the_releases(val_index, mini_dataroot: Path, tmp_path: Path) -> None:
+    """A run that regresses no velocity writes NaN velocities and a fixed attribute per class, as the
+    release does: the devkit reads the file and scores velocity as error 1 (NDS's velocity term 0)."""
+    import json
+    import math
+
+    from wysiwyg.model.submission import check_submission
+
+    detections = ground_truth_as_detections(val_index, lambda b: b.num_points > 0)
+    path = write_result(tmp_path / "result.json", result_json(val_index, detections, velocity=False))
+    boxes = [b for sample in json.loads(path.read_text())["results"].values() for b in sample]
+    assert boxes and all(math.isnan(v) for b in boxes for v in b["velocity"])
+    fixed = {"car": "vehicle.parked", "truck": "vehicle.parked", "bus": "vehicle.parked", "trailer": "vehicle.parked",
+             "construction_vehicle": "vehicle.parked", "pedestrian": "pedestrian.moving",
+             "bicycle": "cycle.without_rider", "motorcycle": "cycle.without_rider", "barrier": "", "traffic_cone": ""}
+    assert all(b["attribute_name"] == fixed[b["detection_name"]] for b in boxes)
+    assert check_submission(path, val_index) == len(boxes)
+    metrics = official_metrics(path, mini_dataroot, "v1.0-mini", "mini_val", tmp_path / "eval")
+    assert metrics.mean_ap == pytest.approx(1.0)
+    assert metrics.tp_errors["vel_err"] == pytest.approx(1.0)
+    assert metrics.class_tp_errors["car"]["vel_err"] == pytest.approx(1.0)
+    with_velocity = write_result(tmp_path / "v.json", result_json(val_index, detections))
+    assert official_metrics(with_velocity, mini_dataroot, "v1.0-mini", "mini_val",
+                            tmp_path / "eval_v").tp_errors["vel_err"] < 1e-3
+
+
+def test_a_submission_missing_a_sample_is_refused(val_index, tmp_path: Path) -> None:
+    from wysiwyg.model.submission import check_submission
+
+    result = result_json(val_index, ground_truth_as_detections(val_index, lambda b: b.num_points > 0))
+    dropped = next(iter(result["results"]))
+    del result["results"][dropped]
+    with pytest.raises(ValueError, match="lacks 1 samples"):
+        check_submission(write_result(tmp_path / "r.json", result), val_index)

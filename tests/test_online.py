@@ -124,7 +124,7 @@ def test_loader_online_equals_exact_on_the_synthetic_store(tiny_train_store) -> 
         compared = 0
         for k in range(len(online)):
             a = online[k]
-            if len(a.boxes) == len(exact.scene(int(exact.samples[k])).boxes):
+            if a.pasted == 0:
                 continue  # nothing pasted here
             b = exact[k]
             np.testing.assert_array_equal(a.points, b.points)

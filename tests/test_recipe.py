@@ -1,4 +1,5 @@
-"""The paper config trains as the authors' release does (SPEC section 5): targets, pasting, schedule."""
+"""The paper config trains as the authors' release does: targets, pasting, schedule (the README's
+recipe table)."""
 
 from __future__ import annotations
 
@@ -29,15 +30,18 @@ RECIPE = dataclasses.replace(TINY, detector=dataclasses.replace(TINY.detector, c
                                                                regress_velocity=False, nms="class_agnostic"),
                              augment=dataclasses.replace(PAPER.augment, max_per_class=4, flip_x=False,
                                                          flip_y=False),
-                             train=dataclasses.replace(TINY.train, frame_stride=2))
+                             train=dataclasses.replace(TINY.train, keep_partial_batch=True, range_filter_pasted=True))
 
 
 def test_the_paper_config_is_the_releases() -> None:
     d, a, t = PAPER.detector, PAPER.augment, PAPER.train
     assert (d.class_logits, d.regress_velocity, d.nms, d.nms_iou, d.nms_pre_max, d.nms_post_max) == \
         ("all", False, "class_agnostic", 0.5, 1000, 300)
+    assert (d.nms_box, d.post_center_range) == ("enclosing", (-59.6, -59.6, -10.0, 59.6, 59.6, 10.0))
     assert (a.classes, a.max_per_class, a.min_points, a.pasted_weight) == (("bus", "trailer", "truck"), 4, 0, 0.5)
-    assert (t.steps, t.batch_size, t.frame_stride, t.min_target_points) == (58650, 3, 2, 1)
+    assert a.scene_boxes == "with_points"
+    assert (t.steps, t.epochs, t.batch_size, t.frame_stride, t.min_target_points) == (0, 20, 3, 1, 1)
+    assert t.keep_partial_batch and t.range_filter_pasted
     assert (d.max_points_per_pillar, d.max_pillars_train, d.max_pillars_eval) == (60, 25000, 30000)
     net = TwoStreamPointPillars(PAPER.grid, d)
     per_cell = net.large_head.anchors
@@ -61,12 +65,84 @@ def test_training_targets_are_boxes_with_points_inside_the_range(tiny_train_stor
     assert dropped > 0
 
 
-def test_every_second_frame_in_time_order(tiny_train_store: Path) -> None:
+def test_the_paper_schedule_is_the_releases_length() -> None:
+    """The release: ceil(28,130 / 3) x 20 = 187,540 steps on every train frame of nuScenes."""
+    from wysiwyg.model.train import steps_per_epoch
+
+    t = PAPER.train
+    assert steps_per_epoch(28130, t.batch_size, t.keep_partial_batch) * t.epochs == 187540
+    assert steps_per_epoch(28130, 3, False) * 20 == 187520  # dropping the partial batch loses 20 steps
+    assert steps_per_epoch(321, 3, True) == 107 and steps_per_epoch(322, 3, True) == 108
+
+
+def test_every_frame_in_every_epoch(tiny_train_store: Path) -> None:
+    """With the partial batch kept, each epoch's batches hold every frame once, in an order that
+    differs between epochs and repeats for the same (seed, epoch)."""
+    from wysiwyg.model.train import epoch_loader
+
+    train = StoreDataset(tiny_train_store, RECIPE, train=True, augment_mode="none", limit=7)
+    assert len(train) == 7 and RECIPE.train.frame_stride == 1
     store = VisibilityStore.open(tiny_train_store)
-    train = StoreDataset(tiny_train_store, RECIPE, train=True, augment_mode="none")
-    order = np.argsort(store.index.timestamp, kind="stable")
-    np.testing.assert_array_equal(train.samples, order[::2])
-    assert len(StoreDataset(tiny_train_store, RECIPE, train=False)) == len(store)
+    assert len(StoreDataset(tiny_train_store, RECIPE, train=True, augment_mode="none")) == len(store)
+    orders = []
+    for epoch in range(2):
+        train.set_epoch(epoch)
+        loader = epoch_loader(train, lambda items: [it.token for it in items], 3, epoch, 0, 0, True)
+        batches = list(loader)
+        assert [len(b) for b in batches] == [3, 3, 1]
+        tokens = [t for b in batches for t in b]
+        assert sorted(tokens) == sorted(str(store.index.token[i]) for i in train.samples)
+        orders.append(tokens)
+    assert orders[0] != orders[1]
+    again = [t for b in epoch_loader(train, lambda items: [it.token for it in items], 3, 1, 0, 0, True) for t in b]
+    assert again == orders[1]
+    dropped = list(epoch_loader(train, lambda items: [it.token for it in items], 3, 0, 0, 0, False))
+    assert [len(b) for b in dropped] == [3, 3]
+
+
+def test_pasted_boxes_outside_the_range_are_no_targets(tiny_train_store: Path) -> None:
+    """The release range-filters every box after pasting: a pasted box centred outside the grid is no
+    target (range_filter_pasted); without it, the pasted boxes all stay."""
+    far = dataclasses.replace(RECIPE, augment=dataclasses.replace(RECIPE.augment, mode="naive",
+                                                                   classes=DETECTION_CLASSES, max_per_class=6))
+    ds = StoreDataset(tiny_train_store, far, train=True)
+    outside = np.abs(ds.db.box(np.arange(len(ds.db.label)))[:, :2]).max(axis=1) >= 32
+    assert outside.any()  # the database holds objects of the whole sweep, beyond the grid
+    keep_all = StoreDataset(tiny_train_store, dataclasses.replace(far, train=dataclasses.replace(
+        far.train, range_filter_pasted=False)), train=True)
+    dropped = 0
+    for k in range(0, len(ds), 3):
+        filtered, kept = ds[k], keep_all[k]
+        assert filtered.pasted == kept.pasted
+        assert (np.abs(filtered.boxes[:, :2]) < 32).all()
+        n_own = int((kept.weights == 1).sum())
+        pasted = kept.boxes[n_own:]
+        assert len(pasted) == kept.pasted
+        dropped += int((np.abs(pasted[:, :2]) >= 32).any(axis=1).sum())
+        np.testing.assert_array_equal(filtered.boxes, kept.boxes[np.abs(kept.boxes[:, :2]).max(axis=1) < 32])
+    assert dropped > 0
+
+
+def test_pasting_counts_and_collides_with_every_box_with_points(tiny_train_store: Path) -> None:
+    """scene_boxes "with_points" (the release): the boxes with points at any range count as already
+    in the scene and are collision-tested; "targets": only those centred in the grid."""
+    for scene_boxes in ("with_points", "targets"):
+        cfg = dataclasses.replace(RECIPE, augment=dataclasses.replace(RECIPE.augment, mode="naive",
+                                                                       scene_boxes=scene_boxes))
+        ds = StoreDataset(tiny_train_store, cfg, train=True)
+        store = VisibilityStore.open(tiny_train_store)
+        outside_seen = False
+        for k in range(0, len(ds), 4):
+            i = int(ds.samples[k])
+            b = store.index.boxes(i)
+            with_points = b.num_points > 0
+            present = with_points & ((np.abs(b.box[:, :2]).max(axis=1) < 32) if scene_boxes == "targets" else True)
+            outside_seen |= bool((with_points & (np.abs(b.box[:, :2]).max(axis=1) >= 32)).any())
+            rng = np.random.default_rng([ds.seed, ds.epoch, i])
+            want = sample_objects(ds.db, b.box[present], b.label[present], cfg.augment, rng)
+            assert ds[k].pasted == len(want)
+            assert not bev_overlaps(ds.db.box(want).reshape(-1, 7), b.box[present]).any()
+        assert outside_seen
 
 
 def _reference_sampling(db, boxes, labels, cfg, rng):

@@ -174,6 +174,18 @@ def _detections(model, dataset, anchors):
         return decode(model.eval()(inputs.pillars, inputs.visibility, 2), anchors, EVERY_SCORE)
 
 
+def test_a_submission_is_written_and_read_back_but_not_scored(single_frame_run: Path, small_store: Path,
+                                                              tmp_path: Path) -> None:
+    """evaluate --submission (implied on the test split) writes the result JSON of every sample,
+    checked by the devkit's loader, and scores nothing; --nms-box decodes with another box rule."""
+    res = CliRunner().invoke(cli, ["evaluate", "--run", str(single_frame_run), "--store", str(small_store),
+                                   "--out", str(tmp_path / "sub"), "--submission", "--nms-box", "rotated"])
+    assert res.exit_code == 0, res.output
+    assert "submission:" in res.output and "mAP" not in res.output
+    assert len(json.loads((tmp_path / "sub" / "results_nusc.json").read_text())["results"]) == 8
+    assert not (tmp_path / "sub" / "metrics.json").exists()
+
+
 def test_evaluation_reads_the_runs_sweeps(single_frame_run: Path, small_store: Path) -> None:
     """A single-frame run (paper Table 4 rows f, g) is predicted on single-frame inputs."""
     from wysiwyg.model.inference import predict_store
