@@ -22,9 +22,10 @@ from torch.utils.data import Dataset
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, HeadAnchors, assign, class_anchors
 from wysiwyg.model.augment import PasteScratch, Scene, flip, paste, sample_objects
 from wysiwyg.model.batch_memory import batch_empty, recycling, release, stacked
+from wysiwyg.model.center import CenterTargets, MapGeometry, encode_targets
 from wysiwyg.model.pillars import Pillars, pillarize
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
-from wysiwyg.pipeline.config import Config, SceneBoxes
+from wysiwyg.pipeline.config import Config, HeadKind, SceneBoxes
 from wysiwyg.pipeline.objects import ObjectDatabase, ObjectDatabaseError, open_objects
 from wysiwyg.pipeline.raycast import FREE, OCCUPIED, UNKNOWN, TemporalCounts
 from wysiwyg.pipeline.store import (
@@ -100,16 +101,18 @@ def collate_inputs(items: list[Item], cfg: Config, train: bool) -> Inputs:
 
 @dataclass(frozen=True)
 class Batch:
-    """A training batch: the inputs and the targets of both heads."""
+    """A training batch: the inputs and the targets of the anchor heads (large, small) or of the
+    center head (center)."""
 
     tokens: list[str]
     pillars: Pillars
     visibility: torch.Tensor  # (B, Z, Y, X)
-    large: HeadTargets
-    small: HeadTargets
+    large: HeadTargets | None
+    small: HeadTargets | None
     boxes: list[np.ndarray]
     labels: list[np.ndarray]
     pasted: list[int]  # objects pasted into each sample
+    center: CenterTargets | None = None
 
     @property
     def size(self) -> int:
@@ -118,7 +121,10 @@ class Batch:
     def release(self) -> None:
         """Lets the DataLoader worker that made this batch make later ones in its memory; call it
         when the step is done with the batch (nothing may read its tensors afterwards)."""
-        targets = (getattr(h, f) for h in (self.large, self.small) for f in ("labels", "codes", "direction", "weight"))
+        targets = [getattr(h, f) for h in (self.large, self.small) if h is not None
+                   for f in ("labels", "codes", "direction", "weight")]
+        if self.center is not None:
+            targets += self.center.tensors()
         release([self.pillars.features, self.pillars.mask, self.pillars.coords, self.visibility, *targets])
 
 
@@ -248,12 +254,17 @@ class StoreDataset(Dataset):
 
 
 class Collate:
-    """Items -> a training Batch: the inputs and the targets of both heads."""
+    """Items -> a training Batch: the inputs and the targets of the config's head."""
 
-    def __init__(self, cfg: Config, anchors: HeadAnchors, train: bool, recycle: bool = False) -> None:
-        """recycle: in a DataLoader worker, make the batches in memory the worker reuses once the
-        consumer calls :meth:`Batch.release` (the training loop does, after each step)."""
+    def __init__(self, cfg: Config, anchors: HeadAnchors | None, train: bool, recycle: bool = False) -> None:
+        """anchors: the anchor heads' (None for the center head); recycle: in a DataLoader worker,
+        make the batches in memory the worker reuses once the consumer calls :meth:`Batch.release`
+        (the training loop does, after each step)."""
         self.cfg, self.anchors, self.train, self.recycle = cfg, anchors, train, recycle
+        self.center = cfg.detector.head == HeadKind.CENTER.value
+        if self.center:
+            self.geometry = MapGeometry.of(cfg.grid, cfg.detector)
+            return
         self._large = torch.tensor([DETECTION_CLASSES.index(n) for n in LARGE_HEAD])
         self._small = torch.tensor([DETECTION_CLASSES.index(n) for n in SMALL_HEAD])
         # the same for every batch: built once (and, in a DataLoader worker, moved to shared memory once)
@@ -276,9 +287,21 @@ class Collate:
                                                                                    "weight")),
                            self._anchor_class[classes])
 
+    def _center(self, items: list[Item]) -> CenterTargets:
+        det = self.cfg.detector
+        per_item = [encode_targets(it.boxes, it.labels, it.weights, self.geometry, det.center_max_objects,
+                                   det.center_min_overlap, det.center_min_radius, det.regress_velocity)
+                    for it in items]
+        fields = ("heatmap", "index", "task", "regression", "weight")
+        return CenterTargets(*(stacked([torch.from_numpy(getattr(t, f)) for t in per_item]) for f in fields))
+
     def __call__(self, items: list[Item]) -> Batch:
         with recycling() if self.recycle else contextlib.nullcontext():
             inputs = collate_inputs(items, self.cfg, self.train)
+            if self.center:
+                return Batch(inputs.tokens, inputs.pillars, inputs.visibility, None, None,
+                             [it.boxes for it in items], [it.labels for it in items], [it.pasted for it in items],
+                             self._center(items))
             a = self.anchors
             return Batch(inputs.tokens, inputs.pillars, inputs.visibility,
                          self._head(items, a.large, a.large_class, LARGE_HEAD, self._large),

@@ -16,7 +16,9 @@ Shapes (paper config; the tiny config scales every number down):
 
 Each head predicts, per anchor at each cell: class logits (``class_logits``: one per detection
 class, as the release, or one for the anchor's own class), box codes (7, or 9 with velocity,
-``regress_velocity``) and 2 direction logits.
+``regress_velocity``) and 2 direction logits. With ``head = "center"`` the two anchor heads are
+replaced by :class:`~wysiwyg.model.center.CenterHead` on the concatenated map (its stride is the
+config's: layer_strides[0] / upsample_strides[0] pillar cells).
 """
 
 from __future__ import annotations
@@ -28,9 +30,10 @@ import torch
 from torch import Tensor, nn
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, anchors_per_cell, small_head_window
 from wysiwyg.model.boxes import BOX_DIMS, CODE_DIMS
+from wysiwyg.model.center import CenterHead, CenterOutput, MapGeometry
 from wysiwyg.model.pillars import POINT_FEATURES, Pillars
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
-from wysiwyg.pipeline.config import ClassLogits, DetectorConfig, Grid
+from wysiwyg.pipeline.config import ClassLogits, DetectorConfig, Grid, HeadKind
 
 
 class PillarFeatureNet(nn.Module):
@@ -155,22 +158,31 @@ class TwoStreamPointPillars(nn.Module):
         self.visibility_backbone = Backbone(nz, *args) if cfg.fusion == "late" else None
         merged = self.backbone.out_channels * (2 if cfg.fusion == "late" else 1)
         first = self.backbone.first_channels * (2 if cfg.fusion == "late" else 1)
+        self.center_head = None
+        if cfg.head == HeadKind.CENTER.value:
+            self.center_head = CenterHead(merged, MapGeometry.of(grid, cfg), cfg.center_channels,
+                                          cfg.center_branch_channels, cfg.regress_velocity)
+        else:
+            self._anchor_heads(cfg, first, merged)
+        for m in self.modules():
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                m.momentum = cfg.norm_momentum
+
+    def _anchor_heads(self, cfg: DetectorConfig, first: int, merged: int) -> None:
         self.small_tower = nn.Sequential(*[_conv(first if i == 0 else cfg.small_head_channels, cfg.small_head_channels)
                                            for i in range(3)])
         classes = len(DETECTION_CLASSES) if cfg.class_logits == ClassLogits.ALL.value else 1
         codes = CODE_DIMS if cfg.regress_velocity else BOX_DIMS
         self.large_head = Head(merged, anchors_per_cell(LARGE_HEAD)[0].shape[0], classes, codes)
         self.small_head = Head(cfg.small_head_channels, anchors_per_cell(SMALL_HEAD)[0].shape[0], classes, codes)
-        for m in self.modules():
-            if isinstance(m, nn.modules.batchnorm._BatchNorm):
-                m.momentum = cfg.norm_momentum
 
     def small_crop(self) -> tuple[slice, slice]:
         """Rows and columns of block 1's map kept for the small head (the central +-range)."""
         rows, cols, _, _ = small_head_window(self.grid, self.cfg)
         return rows, cols
 
-    def forward(self, pillars: Pillars | None, visibility: Tensor | None, batch_size: int) -> DetectorOutput:
+    def forward(self, pillars: Pillars | None, visibility: Tensor | None,
+                batch_size: int) -> DetectorOutput | CenterOutput:
         """pillars from :func:`~wysiwyg.model.pillars.pillarize`, visibility (B, Z, Y, X) float; either
         may be None if unused."""
         streams = []
@@ -186,6 +198,8 @@ class TwoStreamPointPillars(nn.Module):
             assert visibility is not None
             vis_merged, vis_first = self.visibility_backbone(visibility)
             merged, first = torch.cat([merged, vis_merged], 1), torch.cat([first, vis_first], 1)
+        if self.center_head is not None:
+            return self.center_head(merged)
         rows, cols = self.small_crop()
         small = self.small_tower(first[:, :, rows, cols])
         return DetectorOutput(HeadOutput(*self.large_head(merged)), HeadOutput(*self.small_head(small)))

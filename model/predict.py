@@ -1,4 +1,5 @@
-"""Decoding the heads into boxes: scores, box codes, direction, NMS (class-agnostic or per class)."""
+"""Decoding the heads into boxes: scores, box codes, direction, NMS (class-agnostic or per class);
+the center head's peaks, NMS per task group."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import numpy as np
 import torch
 from wysiwyg.model.anchors import LARGE_HEAD, SMALL_HEAD, HeadAnchors
 from wysiwyg.model.boxes import CODE_DIMS, BoxCoder, nms
+from wysiwyg.model.center import CLASS_OF_CHANNEL, TASK_OF_CHANNEL, TASKS, CenterOutput, decode_boxes
 from wysiwyg.model.network import DetectorOutput, HeadOutput
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import DetectorConfig, Nms
@@ -22,12 +24,13 @@ class DecodeSettings:
     iou_threshold: float = 0.5
     class_agnostic: bool = True  # the release: one NMS over every anchor's best class; else per class
     box_rule: str = "enclosing"  # the IoU NMS suppresses on (boxes.bev_iou); the release's by default
-    post_center_range: tuple[float, ...] = ()  # centres kept after NMS (x, y, z lows, then highs); () all
+    post_center_range: tuple[float, ...] = ()  # centres kept (x, y, z lows, then highs); () all
+    topk: int = 500  # the center head: heatmap peaks per task (post_max is then per task)
 
     @classmethod
     def from_config(cls, det: DetectorConfig) -> DecodeSettings:
         return cls(det.score_threshold, det.nms_pre_max, det.nms_post_max, det.nms_iou,
-                   det.nms == Nms.CLASS_AGNOSTIC.value, det.nms_box, tuple(det.post_center_range))
+                   det.nms == Nms.CLASS_AGNOSTIC.value, det.nms_box, tuple(det.post_center_range), det.center_topk)
 
 
 def in_center_range(boxes: torch.Tensor, limits: tuple[float, ...]) -> torch.Tensor:
@@ -77,10 +80,52 @@ def _head(out: HeadOutput, b: int, anchors: torch.Tensor, anchor_class: torch.Te
     return boxes, scores[keep], labels[keep]
 
 
-def decode(output: DetectorOutput, anchors: HeadAnchors, settings: DecodeSettings | None = None) -> list[Detections]:
-    """Detections per sample of the batch, the best post_max after NMS (class-agnostic by default,
-    as the release: the pre_max best anchors of both heads, one NMS)."""
+MAX_BOXES = 500  # per sample: the nuScenes result format's limit
+
+
+def decode_center(output: CenterOutput, s: DecodeSettings) -> list[Detections]:
+    """The center head's detections per sample, as CenterPoint decodes: per task the topk heatmap
+    peaks (any class of the task) above the score threshold, centres within the post-centre range,
+    then NMS per task (pre_max before, post_max after); at most 500 per sample, best first."""
+    b, _, h, w = output.heatmap.shape
+    scores_all = torch.sigmoid(output.heatmap)
+    task_of_channel = torch.as_tensor(TASK_OF_CHANNEL, device=scores_all.device)
+    class_of_channel = torch.as_tensor(CLASS_OF_CHANNEL, device=scores_all.device)
+    results = []
+    for i in range(b):
+        boxes_out, scores_out, labels_out = [], [], []
+        for t in range(len(TASKS)):
+            channels = torch.nonzero(task_of_channel == t).squeeze(1)
+            flat = scores_all[i, channels].reshape(-1)  # (C_t * H * W), channel-major
+            top = torch.topk(flat, min(s.topk, flat.numel()))
+            keep = top.values > s.score_threshold
+            scores, where = top.values[keep], top.indices[keep]
+            channel, cell = channels[where // (h * w)], where % (h * w)
+            rows, cols = cell // w, cell % w
+            codes = output.regression[i, t].reshape(output.regression.shape[2], -1)[:, cell].T
+            boxes = decode_boxes(codes, rows, cols, output.geometry)
+            inside = in_center_range(boxes, s.post_center_range)
+            boxes, scores, channel = boxes[inside], scores[inside], channel[inside]
+            order = torch.argsort(scores, descending=True, stable=True)[: s.pre_max]
+            kept = order[nms(boxes[order], scores[order], s.iou_threshold, s.post_max, box_rule=s.box_rule)]
+            boxes_out.append(boxes[kept])
+            scores_out.append(scores[kept])
+            labels_out.append(class_of_channel[channel[kept]])
+        boxes, scores, labels = torch.cat(boxes_out), torch.cat(scores_out), torch.cat(labels_out)
+        order = torch.argsort(scores, descending=True, stable=True)[:MAX_BOXES]
+        results.append(Detections(boxes[order].detach().cpu().numpy().astype(np.float64),
+                                  scores[order].detach().cpu().numpy(), labels[order].cpu().numpy()))
+    return results
+
+
+def decode(output: DetectorOutput | CenterOutput, anchors: HeadAnchors | None,
+           settings: DecodeSettings | None = None) -> list[Detections]:
+    """Detections per sample of the batch. The anchor heads: the best post_max after NMS
+    (class-agnostic by default, as the release: the pre_max best anchors of both heads, one NMS).
+    The center head (anchors unused): :func:`decode_center`."""
     s = settings or DecodeSettings()
+    if isinstance(output, CenterOutput):
+        return decode_center(output, s)
     coder = BoxCoder()
     results = []
     for b in range(output.large.cls.shape[0]):

@@ -6,7 +6,8 @@ its share of every epoch (DistributedSampler) with DistributedDataParallel (NCCL
 the CPU), and only rank 0 writes the run folder. The batch size is per process.
 
 The run folder (:mod:`wysiwyg.model.run`) holds ``config.json`` (what the run is trained with),
-``metrics.jsonl`` (one line per step: epoch, step, lr, losses, objects pasted per sample),
+``metrics.jsonl`` (one line per step: epoch, step, lr, losses, objects pasted per sample,
+seconds waited for the batch and seconds of the whole step),
 ``checkpoint_last.pt`` (after every epoch and on interrupt) and ``checkpoint_epoch<N>.pt``.
 Resuming restores the model, optimizer, schedule position and the place in the epoch (the shuffle
 order is a function of the epoch), and refuses settings other than the run's own.
@@ -28,6 +29,7 @@ import torch
 from torch.utils.data import DataLoader
 from wysiwyg.model.anchors import head_anchors
 from wysiwyg.model.batch_memory import forget_released, share_by_name
+from wysiwyg.model.center import center_loss
 from wysiwyg.model.dataset import Batch, Collate, StoreDataset
 from wysiwyg.model.losses import Losses, detection_loss, head_terms
 from wysiwyg.model.run import (
@@ -41,7 +43,7 @@ from wysiwyg.model.run import (
     save_checkpoint,
     write_settings,
 )
-from wysiwyg.pipeline.config import Config
+from wysiwyg.pipeline.config import Config, HeadKind
 
 FINAL_LR = 3e-7
 KEEP_EPOCH_CHECKPOINTS = 3  # checkpoint_epoch<N>.pt of the last epochs kept beside checkpoint_last.pt
@@ -77,6 +79,8 @@ class StepLog:
     loc: float
     dir: float
     pasted: float  # objects pasted per sample of the batch (0 for a run that pastes nothing)
+    data_time: float = 0.0  # seconds this step waited for its batch (the loader's share of the step)
+    step_time: float = 0.0  # seconds from the end of the last step to the end of this one, the wait included
 
 
 def steps_per_epoch(frames: int, batch_size: int, keep_partial_batch: bool, world: int = 1) -> int:
@@ -103,7 +107,12 @@ def epoch_loader(dataset, collate, batch_size: int, epoch: int, seed: int, worke
 
 
 def batch_loss(model: torch.nn.Module, batch: Batch, device: torch.device) -> Losses:
+    """The batch's loss: the anchor heads' (cls, loc, dir) or the center head's (cls: the heatmap,
+    loc: the regression, dir 0)."""
     out = model(batch.pillars.to(device), batch.visibility.to(device), batch.size)
+    if batch.center is not None:
+        c = center_loss(out, batch.center.to(device))
+        return Losses(c.total, c.heatmap, c.regression, torch.zeros((), device=device))
     terms = [head_terms(o.cls, o.box, o.dir, t.labels.to(device), t.codes.to(device), t.direction.to(device),
                         t.weight.to(device), t.anchor_class.to(device))
              for o, t in ((out.large, batch.large), (out.small, batch.small))]
@@ -145,7 +154,7 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
                            f"(see {out / 'config.json'}), or pass another --out")
     elif rank == 0:
         write_settings(out, settings)
-    anchors = head_anchors(cfg.grid, cfg.detector)
+    anchors = head_anchors(cfg.grid, cfg.detector) if cfg.detector.head == HeadKind.ANCHOR.value else None
     collate = Collate(cfg, anchors, train=True, recycle=True)  # each batch released after its step
     model = build_model(cfg).to(device)
     net = model
@@ -192,8 +201,11 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
                 loader = epoch_loader(dataset, collate, opts.batch_size, epoch, cfg.train.seed, opts.workers,
                                       keep_partial, world, rank)
                 model.train()
+                last_end = time.perf_counter()
                 for i, batch in enumerate(loader):
+                    fetched = time.perf_counter()
                     if epoch == start_epoch and i < skip:
+                        last_end = time.perf_counter()
                         continue
                     if global_step >= total_steps:
                         break  # the schedule ends within this (last) epoch
@@ -207,14 +219,18 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
                     optimizer.step()
                     schedule.step()
                     global_step += 1
-                    entry = StepLog(epoch, global_step, lr, losses.total.item(), losses.cls.item(),
-                                    losses.loc.item(), losses.dir.item(), float(np.mean(batch.pasted)))
+                    total = losses.total.item()  # waits for the device: the step is done when it returns
+                    end = time.perf_counter()
+                    entry = StepLog(epoch, global_step, lr, total, losses.cls.item(), losses.loc.item(),
+                                    losses.dir.item(), float(np.mean(batch.pasted)), fetched - last_end,
+                                    end - last_end)
                     batch.release()  # the step is done with it: its memory goes back to the worker that made it
                     log.write(json.dumps({**dataclasses.asdict(entry), "time": time.time()}) + "\n")
                     log.flush()
                     logs.append(entry)
                     if on_step:
                         on_step(entry)
+                    last_end = time.perf_counter()
                 del loader
                 forget_released()  # this epoch's workers are gone, and with them the reuse of their segments
                 i = 0

@@ -155,6 +155,14 @@ class Nms(str, Enum):
 
     CLASS_AGNOSTIC = "class_agnostic"  # the release: each anchor's best class, one NMS over all anchors
     PER_CLASS = "per_class"  # one NMS per class
+    PER_TASK = "per_task"  # the center head: one NMS per task group (CenterPoint), nms_post_max kept each
+
+
+class HeadKind(str, Enum):
+    """The detection head on the backbone's map."""
+
+    ANCHOR = "anchor"  # the release's two anchor heads (large and small classes)
+    CENTER = "center"  # a CenterPoint-style heatmap head, six task groups (model/center.py)
 
 
 class NmsBox(str, Enum):
@@ -201,10 +209,25 @@ class DetectorConfig:
     score_threshold: float = 0.05
     nms_pre_max: int = 1000
     nms_post_max: int = 300
-    # after NMS, centres kept within (x_min, y_min, z_min, x_max, y_max, z_max); empty: all kept
+    # centres kept within (x_min, y_min, z_min, x_max, y_max, z_max), after NMS for the anchor
+    # heads (the release), before it for the center head (CenterPoint); empty: all kept
     post_center_range: tuple[float, ...] = ()
+    head: str = HeadKind.ANCHOR.value
+    center_channels: int = 64  # the center head's shared 3x3 conv
+    center_branch_channels: int = 64  # each output branch's 3x3 conv
+    center_min_overlap: float = 0.1  # CornerNet's Gaussian radius at this overlap
+    center_min_radius: int = 2  # cells
+    center_max_objects: int = 500  # per sample
+    center_topk: int = 500  # heatmap peaks per task decoded
 
     def __post_init__(self) -> None:
+        _choice(HeadKind, self.head, "[detector] head")
+        if self.head == HeadKind.CENTER.value and self.nms != Nms.PER_TASK.value:
+            raise ConfigError(f'[detector] head = "center" decodes per task group: set nms = "per_task", '
+                              f'got {self.nms!r}')
+        if self.head == HeadKind.ANCHOR.value and self.nms == Nms.PER_TASK.value:
+            raise ConfigError('[detector] nms = "per_task" is the center head\'s; the anchor heads take '
+                              '"class_agnostic" or "per_class"')
         _choice(Fusion, self.fusion, "[detector] fusion")
         _choice(ClassLogits, self.class_logits, "[detector] class_logits")
         _choice(Nms, self.nms, "[detector] nms")
