@@ -50,7 +50,8 @@ def test_the_configs_geometry() -> None:
     assert map_stride(CENTER.detector) == 2 and GEOMETRY.cell == 1.0 and GEOMETRY.shape == (64, 64)
     center = load_config("center")
     assert MapGeometry.of(center.grid, center.detector).shape == (200, 200)  # 0.5 m cells on the paper grid
-    assert HEATMAP_CLASSES == tuple(c for t in TASKS for c in t) and sorted(HEATMAP_CLASSES) == sorted(DETECTION_CLASSES)
+    assert HEATMAP_CLASSES == tuple(c for t in TASKS for c in t)
+    assert sorted(HEATMAP_CLASSES) == sorted(DETECTION_CLASSES)
     with pytest.raises(ConfigError, match="per_task"):
         dataclasses.replace(CENTER.detector, nms="class_agnostic")
     with pytest.raises(ConfigError, match="center head"):
