@@ -47,10 +47,12 @@ demo: install
 	@echo "inspect:        $(OUT)/inspect/ (predictions.png, instantaneous.png, temporal.png, bev.png, summary.txt)"
 	@echo "README pictures: $(BIN)/python docs/make_pictures.py $(OUT)/inspect"
 
-# The README's result, a protocol: three rows of the tiny config on a synthetic trainval set,
-# (a) two-stream (paper Table 4 row a: early fusion, drilling), (k) vanilla PointPillars (row k:
-# no visibility, naive pasting, two thirds of the widths) and (w) the width control (vanilla as
-# wide as the two-stream network, within 1 % of its parameters); three seeds per row (the model's
+# The README's result, a protocol: five rows on a synthetic trainval set, three of the tiny
+# config's anchor heads, (a) two-stream (paper Table 4 row a: early fusion, drilling), (k) vanilla
+# PointPillars (row k: no visibility, naive pasting, two thirds of the widths) and (w) the width
+# control (vanilla as wide as the two-stream network, within 1 % of its parameters), and two of
+# the center head (center_tiny), (c) two-stream as (a) and (cv) vanilla as wide as (c), naive
+# pasting; RESULT_ROWS picks some of them. Three seeds per row (the model's
 # initialisation, the data order and the augmentation draws; the same simulated set), the same
 # step budget for every run; two trainings at a time (make -j2), one core each. Every stage
 # leaves a file behind that make checks: a finished dataset, store, training or evaluation is
@@ -59,14 +61,21 @@ demo: install
 RESULT_SCENES ?= 30
 RESULT_STEPS ?= 1000
 RESULT_SEEDS ?= 0 1 2
-RESULT_ROWS := a k w
+RESULT_ROWS ?= a k w c cv
 RESULT_DATAROOT ?= data/sim-trainval$(RESULT_SCENES)
 RESULT_RUNS ?= runs/result
 RESULT_TRAIN := cache/$(notdir $(RESULT_DATAROOT))-train-tiny.zarr
 RESULT_VAL := cache/$(notdir $(RESULT_DATAROOT))-val-tiny.zarr
-ROW_a := --fusion early --augment drilling
-ROW_k := --fusion none --augment naive
-ROW_w := --fusion none --augment naive --vanilla-width 1.0
+ROW_a := --config tiny --fusion early --augment drilling
+ROW_k := --config tiny --fusion none --augment naive
+ROW_w := --config tiny --fusion none --augment naive --vanilla-width 1.0
+ROW_c := --config center_tiny --fusion early --augment drilling
+ROW_cv := --config center_tiny --fusion none --augment naive --vanilla-width 1.0
+NAME_a := two-stream (a)
+NAME_k := vanilla (k)
+NAME_w := width control (w)
+NAME_c := center (c)
+NAME_cv := center vanilla (cv)
 ONE_CORE := OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1
 RESULT_EVALS := $(foreach r,$(RESULT_ROWS),$(foreach s,$(RESULT_SEEDS),$(RESULT_RUNS)/$(r)-seed$(s)/evaluated))
 comma := ,
@@ -86,7 +95,7 @@ $(RESULT_VAL).done: $(RESULT_DATAROOT)/v1.0-trainval/map.json
 
 # <row>-seed<N>: the row's flags and the seed from the folder's name
 $(RESULT_RUNS)/%/trained: | $(RESULT_TRAIN).done
-	$(ONE_CORE) $(BIN)/wysiwyg train --config tiny --store $(RESULT_TRAIN) --out $(RESULT_RUNS)/$* \
+	$(ONE_CORE) $(BIN)/wysiwyg train --store $(RESULT_TRAIN) --out $(RESULT_RUNS)/$* \
 		$(ROW_$(firstword $(subst -seed, ,$*))) --seed $(lastword $(subst -seed, ,$*)) \
 		--steps $(RESULT_STEPS) --resume --quiet
 	touch $@
@@ -97,8 +106,8 @@ $(RESULT_RUNS)/%/evaluated: $(RESULT_RUNS)/%/trained | $(RESULT_VAL).done
 result: install
 	$(MAKE) -f $(THIS_MAKEFILE) $(RESULT_TRAIN).done $(RESULT_VAL).done
 	$(MAKE) -f $(THIS_MAKEFILE) -j2 $(RESULT_EVALS)
-	$(BIN)/wysiwyg compare --row "two-stream (a)=$(call row_runs,a)" --row "vanilla (k)=$(call row_runs,k)" \
-		--row "width control (w)=$(call row_runs,w)" --out $(OUT)/result_compare.png
+	$(BIN)/wysiwyg compare $(foreach r,$(RESULT_ROWS),--row "$(NAME_$(r))=$(call row_runs,$(r))") \
+		--out $(OUT)/result_compare.png
 
 .PRECIOUS: $(RESULT_RUNS)/%/trained $(RESULT_RUNS)/%/evaluated
 

@@ -58,7 +58,7 @@ class Plan:
 def plan_for(device: str, steps: int | None, workers: int | None) -> Plan:
     cores = os.cpu_count() or 1
     if device == "cuda":
-        return Plan("cuda", "paper", 10.0, steps or 300, workers if workers is not None else min(8, cores - 1),
+        return Plan("cuda", "paper", 6.0, steps or 300, workers if workers is not None else min(8, cores - 1),
                     max(1, cores - 1), 20)
     return Plan("cpu", "tiny", 1.5, steps or 6, workers if workers is not None else 1, 1, 1)
 

@@ -2,8 +2,9 @@
 
     .venv/bin/python bench/train_bench.py [--store cache/v1.0-mini-mini_train-tiny.zarr] [--steps 5]
 
-The loader figures use the store's config; the step times use synthetic batches of the
-store's sample at the tiny and paper grids (a paper store is not needed). Needs `make demo` first.
+The loader figures use the store's config; the step times use batches of the store's samples
+at the tiny and paper grids (a paper store is not needed), for the anchor heads (tiny, paper)
+and the center head (center_tiny, center). Needs `make demo` first.
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ def step_time(cfg, items, steps: int) -> float:
     torch.manual_seed(0)
     model = build_model(cfg)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    batch = Collate(cfg, head_anchors(cfg.grid, cfg.detector), train=True)(items)
+    anchors = head_anchors(cfg.grid, cfg.detector) if cfg.detector.head == "anchor" else None
+    batch = Collate(cfg, anchors, train=True)(items)
     times = []
     for _ in range(steps + 1):
         start = time.perf_counter()
@@ -57,20 +59,25 @@ def main() -> None:
     parser.add_argument("--store", type=Path, default=Path("cache/v1.0-mini-mini_train-tiny.zarr"))
     parser.add_argument("--samples", type=int, default=12)
     parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--only-steps", action="store_true", help="the step times only, not the loader's rates")
     args = parser.parse_args()
     if not args.store.exists():
         sys.exit(f"{args.store} not found: run `make demo` first (or pass --store)")
     store_cfg_name = VisibilityStore.open(args.store).spec.grid
     cfg = load_config("tiny") if store_cfg_name == load_config("tiny").grid else load_config("paper")
-    rows = [("loader, no augmentation", f"{loader_rate(args.store, cfg, 'none', args.samples):.2f} samples/s")]
+    rows = []
+    if not args.only_steps:
+        rows.append(("loader, no augmentation", f"{loader_rate(args.store, cfg, 'none', args.samples):.2f} samples/s"))
     for per_class, label in ((None, "config's objects (up to 2 per class)"), (1, "one object per class")):
         for exact in (False, True):
+            if args.only_steps:
+                continue
             rate = loader_rate(args.store, cfg, "drilling", args.samples, exact, per_class)
             rows.append((f"loader, drilling, {label}, {'full recompute' if exact else 'path by the cost model'}",
                          f"{rate:.2f} samples/s"))
     ds = StoreDataset(args.store, dataclasses.replace(cfg, augment=dataclasses.replace(cfg.augment, mode="none")),
                       train=False)
-    for name in ("tiny", "paper"):
+    for name in ("tiny", "center_tiny", "paper", "center"):
         c = load_config(name)
         items = []
         for k in range(c.train.batch_size):  # the same points on the config's own grid

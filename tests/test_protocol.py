@@ -11,8 +11,10 @@ from pathlib import Path
 import pytest
 
 MAKEFILE = Path(__file__).resolve().parents[1] / "Makefile"
-ROWS = {"a": "--fusion early --augment drilling", "k": "--fusion none --augment naive",
-        "w": "--fusion none --augment naive --vanilla-width 1.0"}
+ROWS = {"a": "--config tiny --fusion early --augment drilling", "k": "--config tiny --fusion none --augment naive",
+        "w": "--config tiny --fusion none --augment naive --vanilla-width 1.0",
+        "c": "--config center_tiny --fusion early --augment drilling",
+        "cv": "--config center_tiny --fusion none --augment naive --vanilla-width 1.0"}
 
 
 def _touch(path: Path, when: float) -> None:
@@ -62,3 +64,15 @@ def test_a_rerun_of_the_protocol_redoes_nothing_and_a_stopped_one_resumes(tmp_pa
     evaluations = [line for line in out.splitlines() if "wysiwyg evaluate" in line]
     assert len(evaluations) == 1 and "runs/result/w-seed1" in evaluations[0]
     assert "width control (w)=runs/result/w-seed0,runs/result/w-seed1,runs/result/w-seed2" in out
+    assert "center vanilla (cv)=runs/result/cv-seed0,runs/result/cv-seed1,runs/result/cv-seed2" in out
+
+    # the center rows alone: a rerun trains only what they lack, and compares only them
+    (tmp_path / "runs" / "result" / "c-seed2" / "trained").unlink()
+    (tmp_path / "runs" / "result" / "c-seed2" / "evaluated").unlink()
+    res = subprocess.run(["make", "-n", "-f", str(MAKEFILE), "result", "RESULT_ROWS=c cv"], cwd=tmp_path,
+                         capture_output=True, text=True, check=True)
+    trains = [line for line in res.stdout.splitlines() if "wysiwyg train" in line]
+    assert len(trains) == 1 and "--out runs/result/c-seed2" in trains[0]
+    assert ROWS["c"] in res.stdout[res.stdout.index("wysiwyg train"):]
+    compare = next(line for line in res.stdout.splitlines() if "wysiwyg compare" in line)
+    assert "center (c)=" in compare and "two-stream (a)" not in compare
