@@ -26,11 +26,13 @@ def load_sweep(path: str | Path, dims: int = POINT_DIMS) -> np.ndarray:
     path = Path(path)
     if not path.exists():
         raise SweepError(f"{path}: missing sweep file")
-    raw = np.fromfile(path, dtype=np.float32)
-    if raw.size == 0 or raw.size % dims:
-        raise SweepError(f"{path}: truncated or not a {dims}-column float32 .pcd.bin "
-                         f"({path.stat().st_size} bytes)")
-    return raw.reshape(-1, dims)
+    size = path.stat().st_size
+    point_bytes = dims * np.dtype(np.float32).itemsize
+    # the file's bytes, not the floats read: np.fromfile drops a trailing partial float
+    if size == 0 or size % point_bytes:
+        raise SweepError(f"{path}: truncated or not a {dims}-column float32 .pcd.bin ({size} bytes, not a "
+                         f"whole number of {point_bytes}-byte points); download the file again")
+    return np.fromfile(path, dtype=np.float32).reshape(-1, dims)
 
 
 def drop_near_sensor(points: np.ndarray, radius: float) -> np.ndarray:

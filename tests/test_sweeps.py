@@ -75,3 +75,20 @@ def test_network_points_refuse_a_keep_mask_of_another_length() -> None:
         sample.network_points([np.ones(2, bool)])
     with pytest.raises(ValueError, match="2 keep masks for 1 sweeps"):
         sample.network_points([np.ones(3, bool)] * 2)
+
+
+def test_a_sweep_cut_anywhere_but_between_points_is_refused(tmp_path: Path) -> None:
+    """A .pcd.bin cut inside a point, inside a float too (np.fromfile drops a partial float), is
+    refused by name; a file of whole points reads as those points."""
+    from wysiwyg.pipeline.sweeps import SweepError, load_sweep
+
+    points = np.arange(60, dtype=np.float32).reshape(12, 5)
+    whole = points.tobytes()
+    path = tmp_path / "cut.pcd.bin"
+    for cut in range(len(whole) + 1):
+        path.write_bytes(whole[:cut])
+        if cut and cut % 20 == 0:
+            np.testing.assert_array_equal(load_sweep(path), points[: cut // 20])
+        else:
+            with pytest.raises(SweepError, match="cut.pcd.bin"):
+                load_sweep(path)
