@@ -1,6 +1,13 @@
-"""Preprocess throughput with 1 and 2 dask workers, store size, and the trainval projection.
+"""Preprocess per stage, throughput with 1 and 2 dask workers, store size, the trainval projection.
 
-    .venv/bin/python bench/preprocess_bench.py [--dataroot data/nuscenes] [--split val] [--config paper]
+    .venv/bin/python bench/preprocess_bench.py [--dataroot data/nuscenes] [--split train] [--config paper]
+        [--json PATH]
+
+The stages (one process, one thread, medians per sample over --samples samples, timed around the
+calls `preprocess.run_job` makes): reading the sweeps, the raycast (both volumes), the object crop
+(train split) and the store's write (both volumes, the objects, the marks). --json writes them and
+the two throughputs (read_ms, raycast_ms, objects_ms, write_ms, total_ms, samples_per_s_1_worker,
+samples_per_s_2_workers).
 
 Needs a dataset (`make demo` writes the synthetic mini set to data/nuscenes). Each run writes a
 fresh store in a temporary folder; the local cluster's start and the devkit index (built once on
@@ -10,16 +17,20 @@ the client) are not timed, the workers' first compile (or numba cache load) is.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import statistics
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 from common import machine, table
+from wysiwyg.pipeline import objects as object_db
 from wysiwyg.pipeline.config import load_config
-from wysiwyg.pipeline.preprocess import execute_dask, preprocess
+from wysiwyg.pipeline.preprocess import compute_volumes, execute_dask, open_store, preprocess
 from wysiwyg.pipeline.store import VisibilityStore
+from wysiwyg.pipeline.sweeps import load_sample_sweeps
 
 TRAINVAL_SAMPLES = 34_149
 
@@ -39,17 +50,47 @@ def run(dataroot: Path, split: str, cfg, workers: int, folder: Path) -> tuple[fl
     return seconds, summary.samples, VisibilityStore.open(store).bytes_per_sample()
 
 
+def stages(dataroot: Path, split: str, cfg, samples: int, folder: Path) -> dict[str, float]:
+    """Median ms per sample of each stage of run_job, in this process on one thread."""
+    import numba
+
+    numba.set_num_threads(1)
+    times: dict[str, list[float]] = {"read_ms": [], "raycast_ms": [], "objects_ms": [], "write_ms": [], "total_ms": []}
+
+    def executor(jobs, settings):
+        for n, job in enumerate(jobs[: samples + 1]):
+            t0 = time.perf_counter()
+            sample = load_sample_sweeps(list(job.files), job.transforms, job.dts, settings.sweeps.near_radius)
+            t1 = time.perf_counter()
+            inst, temporal = compute_volumes(sample.points, sample.origins, settings.grid, settings.logodds, 1)
+            t2 = time.perf_counter()
+            part = object_db.extract_objects(sample, job.boxes) if job.boxes is not None else None
+            t3 = time.perf_counter()
+            open_store(settings.store, settings.run).write_sample(job.index, inst, temporal, sample.dropped, part)
+            t4 = time.perf_counter()
+            if n:  # the first sample compiles (or loads the numba cache)
+                for key, seconds in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0), strict=True):
+                    times[key].append(1e3 * seconds)
+        return iter(())
+
+    preprocess(dataroot, split, cfg, store_path=folder / "stages.zarr", executor=executor)
+    return {key: statistics.median(v) for key, v in times.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataroot", type=Path, default=Path("data/nuscenes"))
-    parser.add_argument("--split", default="val")
+    parser.add_argument("--split", default="train")
     parser.add_argument("--config", default="paper")
+    parser.add_argument("--samples", type=int, default=20, help="samples timed per stage")
+    parser.add_argument("--json", type=Path, default=None, help="write the figures to this JSON file")
     args = parser.parse_args()
     if not args.dataroot.exists():
         sys.exit(f"{args.dataroot} not found: run `make demo` or `wysiwyg simulate --dataroot {args.dataroot}`")
     cfg = load_config(args.config)
     rows, rates = [], {}
     with tempfile.TemporaryDirectory() as tmp:
+        per_stage = stages(args.dataroot, args.split, cfg, args.samples, Path(tmp))
         for workers in (1, 2):
             seconds, samples, size = run(args.dataroot, args.split, cfg, workers, Path(tmp))
             rates[workers] = samples / seconds
@@ -61,12 +102,21 @@ def main() -> None:
     print(f"dataset: {args.dataroot} {args.split}, config {cfg.name} (grid {cfg.grid.shape}, "
           f"{cfg.sweeps.n_sweeps} previous sweeps, {cfg.logodds.clamp and 'clamped' or 'unclamped'})")
     print()
+    print(table([(k.removesuffix("_ms"), f"{v:.1f}", f"{v / per_stage['raycast_ms']:.2f}")
+                 for k, v in per_stage.items()], ("stage", "ms per sample", "x raycast")))
+    print()
     print(table(rows, ("workers", "samples", "s", "samples/s", "KB instantaneous", "KB temporal", "KB both")))
     print()
     print(f"scaling 1 -> 2 workers: {rates[2] / rates[1]:.2f}x (target >= 1.8x)")
     print(f"store per sample: {total_kb:.0f} KB (target <= 500 KB at the paper grid)")
     print(f"projection for nuScenes trainval ({TRAINVAL_SAMPLES} samples) on this machine, 2 workers: "
           f"{TRAINVAL_SAMPLES / rates[2] / 3600:.1f} h, {TRAINVAL_SAMPLES * total_kb / 1e6:.1f} GB")
+    print(f"on 16 workers at one worker's rate each: {TRAINVAL_SAMPLES / (16 * rates[1]) / 3600:.2f} h")
+    if args.json:
+        figures = {**per_stage, "samples_per_s_1_worker": rates[1], "samples_per_s_2_workers": rates[2],
+                   "split": args.split, "config": cfg.name, "machine": machine()}
+        args.json.write_text(json.dumps(figures, indent=1) + "\n")
+        print(f"figures: {args.json}")
 
 
 if __name__ == "__main__":

@@ -88,34 +88,72 @@ def _inside(points, i, cx, cy, cz, half_w, half_l, half_h, c, s, radius):
     return abs(c * dx + s * dy) <= half_l and abs(-s * dx + c * dy) <= half_w
 
 
-@nb.njit(cache=True, nogil=True, parallel=True)
+CROP_CELL = 1.0  # m: the BEV bins of the crop; a box tests the points of the bins its circle touches
+MAX_CROP_BINS = 1 << 22  # boxes spread wider than this many 1 m bins get coarser bins
+
+
+@nb.njit(cache=True, nogil=True)
 def _in_boxes(points, boxes):
     """The points (N, >=3) inside each box (K, 7) as CSR: box j's are idx[ptr[j]:ptr[j + 1]], in
-    point order. Two passes over the boxes in parallel (count, then fill); a radius test skips most
-    pairs."""
+    point order. The points are binned once on a BEV grid over the boxes' circles (a counting sort,
+    stable), and each box tests only the points of the bins its circle's square covers, by the same
+    predicate as :func:`points_in_box`."""
     n, k = points.shape[0], boxes.shape[0]
-    counts = np.zeros(k + 1, dtype=np.int64)
-    for j in nb.prange(k):
+    ptr = np.zeros(k + 1, dtype=np.int64)
+    if k == 0 or n == 0:
+        return ptr, np.empty(0, dtype=np.int64)
+    radius = 0.5 * np.sqrt(boxes[:, 3] ** 2 + boxes[:, 4] ** 2)
+    cell = CROP_CELL
+    # one bin of margin on every side: rounding at a bin's edge cannot drop a point
+    x0, y0 = np.min(boxes[:, 0] - radius) - cell, np.min(boxes[:, 1] - radius) - cell
+    x1, y1 = np.max(boxes[:, 0] + radius) + cell, np.max(boxes[:, 1] + radius) + cell
+    nx, ny = int((x1 - x0) / cell) + 1, int((y1 - y0) / cell) + 1
+    while nx * ny > MAX_CROP_BINS:
+        cell *= 2.0
+        nx, ny = int((x1 - x0) / cell) + 1, int((y1 - y0) / cell) + 1
+    bin_of = np.empty(n, dtype=np.int64)
+    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    for i in range(n):
+        fx, fy = (points[i, 0] - x0) / cell, (points[i, 1] - y0) / cell
+        if fx >= 0 and fx < nx and fy >= 0 and fy < ny:  # NaN fails every comparison: no bin
+            b = int(fy) * nx + int(fx)
+            bin_of[i] = b
+            start[b + 1] += 1
+        else:
+            bin_of[i] = -1
+    for b in range(nx * ny):
+        start[b + 1] += start[b]
+    order = np.empty(start[nx * ny], dtype=np.int64)
+    fill = start[:-1].copy()
+    for i in range(n):  # in point order, so each bin lists its points in point order
+        b = bin_of[i]
+        if b >= 0:
+            order[fill[b]] = i
+            fill[b] += 1
+    idx = np.empty(max(1024, 4 * k), dtype=np.int64)
+    t = 0
+    for j in range(k):
         cx, cy, cz, w, l, h, yaw = boxes[j, 0], boxes[j, 1], boxes[j, 2], boxes[j, 3], boxes[j, 4], boxes[j, 5], \
             boxes[j, 6]
-        c, s, radius = np.cos(yaw), np.sin(yaw), 0.5 * np.sqrt(w * w + l * l)
-        m = 0
-        for i in range(n):
-            if _inside(points, i, cx, cy, cz, w / 2, l / 2, h / 2, c, s, radius):
-                m += 1
-        counts[j + 1] = m
-    ptr = np.cumsum(counts)
-    idx = np.empty(ptr[k], dtype=np.int64)
-    for j in nb.prange(k):
-        cx, cy, cz, w, l, h, yaw = boxes[j, 0], boxes[j, 1], boxes[j, 2], boxes[j, 3], boxes[j, 4], boxes[j, 5], \
-            boxes[j, 6]
-        c, s, radius = np.cos(yaw), np.sin(yaw), 0.5 * np.sqrt(w * w + l * l)
-        t = ptr[j]
-        for i in range(n):
-            if _inside(points, i, cx, cy, cz, w / 2, l / 2, h / 2, c, s, radius):
-                idx[t] = i
-                t += 1
-    return ptr, idx
+        c, s, r = np.cos(yaw), np.sin(yaw), radius[j]
+        bx0, bx1 = max(0, int((cx - r - x0) / cell) - 1), min(nx - 1, int((cx + r - x0) / cell) + 1)
+        by0, by1 = max(0, int((cy - r - y0) / cell) - 1), min(ny - 1, int((cy + r - y0) / cell) + 1)
+        first = t
+        for by in range(by0, by1 + 1):
+            for bx in range(bx0, bx1 + 1):
+                b = by * nx + bx
+                for q in range(start[b], start[b + 1]):
+                    i = order[q]
+                    if _inside(points, i, cx, cy, cz, w / 2, l / 2, h / 2, c, s, r):
+                        if t == idx.shape[0]:
+                            grown = np.empty(2 * t, dtype=np.int64)
+                            grown[:t] = idx
+                            idx = grown
+                        idx[t] = i
+                        t += 1
+        idx[first:t] = np.sort(idx[first:t])  # the bins' lists, merged back into point order
+        ptr[j + 1] = t
+    return ptr, idx[:t]
 
 
 def extract_objects(sample: SampleSweeps, boxes: Boxes) -> SampleObjects:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import itertools
 import time
+import uuid
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,6 +63,7 @@ class JobSettings:
     sweeps: SweepConfig
     logodds: LogOddsConfig
     threads: int = 1
+    run: str = ""  # one preprocess call's id: a worker opens the store once per call (open_store)
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,18 @@ def compute_volumes(sweeps: list[np.ndarray], origins: np.ndarray, grid: Grid, l
     return inst, raycast.temporal_codes(*oldest_first, grid, HIT_STEP, MISS_STEP, threads)
 
 
+_open_stores: dict[str, tuple[str, VisibilityStore]] = {}
+
+
+def open_store(path: str, run: str = "") -> VisibilityStore:
+    """The store for writing, opened once per process and preprocess call (a worker runs many
+    samples into it; another call may have made the store anew at the same path)."""
+    held = _open_stores.get(path)
+    if held is None or held[0] != run or not run:
+        held = _open_stores[path] = (run, VisibilityStore.open(Path(path), mode="r+"))
+    return held[1]
+
+
 def run_job(job: Job, settings: JobSettings) -> JobResult:
     """Worker side: read, compute and write one sample."""
     import numba
@@ -108,7 +122,7 @@ def run_job(job: Job, settings: JobSettings) -> JobResult:
     except SweepError as err:
         return JobResult(job.index, job.token, BAD, str(err), 0, 0, time.perf_counter() - start)
     inst, temporal = compute_volumes(sample.points, sample.origins, settings.grid, settings.logodds, settings.threads)
-    store = VisibilityStore.open(Path(settings.store), mode="r+")
+    store = open_store(settings.store, settings.run)
     part = object_db.extract_objects(sample, job.boxes) if job.boxes is not None else None
     n_objects = int((part.num_points > 0).sum()) if part is not None else 0
     store.write_sample(job.index, inst, temporal, sample.dropped, part)
@@ -227,7 +241,7 @@ def preprocess(dataroot: Path, split: str, cfg: Config, store_path: Path | None 
     jobs = plan(index, todo, dataroot, with_objects)
     if on_start:
         on_start(len(index), len(jobs))
-    settings = JobSettings(str(store_path.resolve()), cfg.grid, cfg.sweeps, cfg.logodds)
+    settings = JobSettings(str(store_path.resolve()), cfg.grid, cfg.sweeps, cfg.logodds, run=uuid.uuid4().hex)
     bad: dict[str, str] = {}
     for result in executor(jobs, settings):
         if result.status == BAD:

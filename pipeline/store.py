@@ -173,6 +173,14 @@ class VisibilityStore:
         self.path = Path(path)
         self.group = group
         self._index: SampleIndex | None = None
+        self._arrays: dict[str, zarr.Array] = {}
+
+    def array(self, name: str) -> zarr.Array:
+        """The store's array of that name, opened once (each ``group[name]`` reads its metadata
+        from disk again)."""
+        if name not in self._arrays:
+            self._arrays[name] = self.group[name]
+        return self._arrays[name]
 
     @classmethod
     def create(cls, path: Path, spec: StoreSpec, index: SampleIndex) -> VisibilityStore:
@@ -260,13 +268,13 @@ class VisibilityStore:
             if sample_objects is None:
                 raise StoreError(f"{self.path} holds an object database: sample {i} needs its objects")
             objects.write_sample(self.group, i, sample_objects)
-        self.group["instantaneous"][i] = instantaneous
-        self.group["temporal"][i] = temporal
-        self.group["nonfinite"][i] = nonfinite
-        self.group["status"][i] = COMPLETE
+        self.array("instantaneous")[i] = instantaneous
+        self.array("temporal")[i] = temporal
+        self.array("nonfinite")[i] = nonfinite
+        self.array("status")[i] = COMPLETE
 
     def mark_bad(self, i: int) -> None:
-        self.group["status"][i] = BAD
+        self.array("status")[i] = BAD
 
     def record_bad(self, reasons: dict[str, str]) -> None:
         """Client only: remembers why samples were skipped."""
@@ -275,10 +283,10 @@ class VisibilityStore:
         self.group.attrs["bad_samples"] = bad
 
     def instantaneous(self, i: int) -> np.ndarray:
-        return self.group["instantaneous"][i]
+        return self.array("instantaneous")[i]
 
     def temporal_raw(self, i: int) -> np.ndarray:
-        return self.group["temporal"][i]
+        return self.array("temporal")[i]
 
     def logodds(self, i: int) -> np.ndarray:
         return decode_logodds(self.temporal_raw(i), self.spec.logodds)

@@ -1,0 +1,50 @@
+"""The object crop kernel (`objects._in_boxes`, binned on the BEV grid) against the obvious
+reference: each box's mask over every point (`points_in_box`), in point order."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from wysiwyg.pipeline.objects import _in_boxes, points_in_box
+
+
+def reference(points: np.ndarray, boxes: np.ndarray) -> list[np.ndarray]:
+    return [np.flatnonzero(points_in_box(points, b)) for b in boxes]
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 3000), k=st.integers(0, 30),
+       spread=st.sampled_from([3.0, 30.0, 300.0]), on_edges=st.booleans())
+def test_the_binned_crop_equals_every_box_against_every_point(seed: int, n: int, k: int, spread: float,
+                                                               on_edges: bool) -> None:
+    rng = np.random.default_rng(seed)
+    boxes = np.column_stack([rng.uniform(-spread, spread, (k, 2)), rng.uniform(-2, 1, k),
+                             rng.uniform(0.3, 3.0, k), rng.uniform(0.3, 16.0, k), rng.uniform(0.5, 4.0, k),
+                             rng.uniform(-np.pi, np.pi, k)])
+    # points around the boxes and anywhere, some on the boxes' faces and on the bins' edges
+    near = boxes[rng.integers(0, k, n)] if k else np.zeros((n, 7))
+    points = np.column_stack([near[:, :3] + rng.normal(0, 2.0, (n, 3)), rng.uniform(0, 1, (n, 2))])
+    points[: n // 4, :2] = rng.uniform(-2 * spread, 2 * spread, (n // 4, 2))
+    if on_edges and k and n:
+        j = rng.integers(0, k, n // 3)
+        c, s = np.cos(boxes[j, 6]), np.sin(boxes[j, 6])
+        half_l = boxes[j, 4] / 2
+        points[: n // 3, 0] = boxes[j, 0] + c * half_l
+        points[: n // 3, 1] = boxes[j, 1] + s * half_l
+        points[n // 3: n // 2, :2] = np.round(points[n // 3: n // 2, :2])  # whole metres: the bins' edges
+    points = points.astype(np.float32)
+    ptr, idx = _in_boxes(points, boxes)
+    want = reference(points, boxes)
+    assert len(ptr) == k + 1
+    for j in range(k):
+        np.testing.assert_array_equal(idx[ptr[j]:ptr[j + 1]], want[j])
+
+
+def test_a_box_far_from_the_others_and_no_points() -> None:
+    boxes = np.array([[0, 0, 0, 2, 4, 2, 0.3], [5000, -5000, 0, 2, 4, 2, 1.0]])
+    points = np.array([[0.1, 0.2, 0.0, 0, 0], [5000.5, -5000.2, 0.1, 0, 0], [2500, 0, 0, 0, 0]], np.float32)
+    ptr, idx = _in_boxes(points, boxes)
+    assert idx[ptr[0]:ptr[1]].tolist() == [0] and idx[ptr[1]:ptr[2]].tolist() == [1]
+    ptr, idx = _in_boxes(points[:0], boxes)
+    assert ptr.tolist() == [0, 0, 0] and idx.size == 0
