@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 DATAROOT ?= data/nuscenes
 OUT ?= outputs
 
-.PHONY: install demo result test lint clean
+.PHONY: install demo demo-center result test lint clean
 
 install: $(VENV)/.installed
 
@@ -46,6 +46,17 @@ demo: install
 	@echo "evaluation:     runs/demo/eval-mini_val (results_nusc.json, metrics.json, metrics_table.txt, visibility.json)"
 	@echo "inspect:        $(OUT)/inspect/ (predictions.png, instantaneous.png, temporal.png, bev.png, summary.txt)"
 	@echo "README pictures: $(BIN)/python docs/make_pictures.py $(OUT)/inspect"
+
+# The center head trained as the demo trains the anchor heads, on the demo's stores (made first
+# by `make demo` when they are missing), then the two side by side.
+demo-center: install
+	@test -f $(STORE_VAL)/zarr.json || $(MAKE) -f $(THIS_MAKEFILE) demo
+	rm -rf runs/demo-center
+	$(BIN)/wysiwyg train --config center_$(CONFIG) --store $(STORE_TRAIN) --out runs/demo-center \
+		--epochs $(DEMO_EPOCHS) --workers 1 --quiet
+	$(BIN)/wysiwyg evaluate --run runs/demo-center --store $(STORE_VAL) --no-curves
+	@test -d runs/demo/eval-mini_val && $(BIN)/wysiwyg compare runs/demo runs/demo-center --name "anchor (tiny)" \
+		--name "center (center_tiny)" --out $(OUT)/demo_center_compare.png || true
 
 # The README's result, a protocol: five rows on a synthetic trainval set, three of the tiny
 # config's anchor heads, (a) two-stream (paper Table 4 row a: early fusion, drilling), (k) vanilla

@@ -78,105 +78,116 @@ def points_in_box(points: np.ndarray, box: np.ndarray, margin: float = 0.0) -> n
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _inside(points, i, cx, cy, cz, half_w, half_l, half_h, c, s, radius):
-    dx = points[i, 0] - cx
+def _inside(x, y, z, cx, cy, cz, half_w, half_l, half_h, c, s, radius):
+    """points_in_box's test of one point (float32 coordinates, float64 arithmetic)."""
+    dx = x - cx
     if abs(dx) > radius:
         return False
-    dy = points[i, 1] - cy
-    if abs(dy) > radius or abs(points[i, 2] - cz) > half_h:
+    dy = y - cy
+    if abs(dy) > radius or abs(z - cz) > half_h:
         return False
     return abs(c * dx + s * dy) <= half_l and abs(-s * dx + c * dy) <= half_w
 
 
-CROP_CELL = 1.0  # m: the BEV bins of the crop; a box tests the points of the bins its circle touches
-MAX_CROP_BINS = 1 << 22  # boxes spread wider than this many 1 m bins get coarser bins
+CROP_CELL = 0.5  # m: the BEV bins of the crop; a box tests the points of the bins its footprint touches
+MAX_CROP_BINS = 1 << 22  # boxes spread wider than this many bins get coarser bins
 
 
 @nb.njit(cache=True, nogil=True)
-def _in_boxes(points, boxes):
+def _in_moving_boxes(points, starts, dts, boxes, velocity):
     """The points (N, >=3) inside each box (K, 7) as CSR: box j's are idx[ptr[j]:ptr[j + 1]], in
-    point order. The points are binned once on a BEV grid over the boxes' circles (a counting sort,
-    stable), and each box tests only the points of the bins its circle's square covers, by the same
-    predicate as :func:`points_in_box`."""
-    n, k = points.shape[0], boxes.shape[0]
+    point order. The points come in G sweeps, sweep g the rows starts[g]:starts[g + 1], dts[g] s
+    before the keyframe; in sweep g box j stands where it was then, its centre moved back by
+    velocity[j] (K, 2) x dts[g] (a zero velocity: where it is).
+
+    The points are binned once on a BEV grid per sweep (a counting sort, stable, with the binned
+    coordinates copied bin after bin), and each box tests only the points of the bins its rotated
+    footprint's axis-aligned rectangle covers (one bin more on every side), by points_in_box's test."""
+    n, k, groups = points.shape[0], boxes.shape[0], dts.shape[0]
     ptr = np.zeros(k + 1, dtype=np.int64)
     if k == 0 or n == 0:
         return ptr, np.empty(0, dtype=np.int64)
     radius = 0.5 * np.sqrt(boxes[:, 3] ** 2 + boxes[:, 4] ** 2)
+    x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+    for j in range(k):
+        for g in range(groups):
+            cx, cy = boxes[j, 0] - velocity[j, 0] * dts[g], boxes[j, 1] - velocity[j, 1] * dts[g]
+            x0, x1 = min(x0, cx - radius[j]), max(x1, cx + radius[j])
+            y0, y1 = min(y0, cy - radius[j]), max(y1, cy + radius[j])
     cell = CROP_CELL
     # one bin of margin on every side: rounding at a bin's edge cannot drop a point
-    x0, y0 = np.min(boxes[:, 0] - radius) - cell, np.min(boxes[:, 1] - radius) - cell
-    x1, y1 = np.max(boxes[:, 0] + radius) + cell, np.max(boxes[:, 1] + radius) + cell
+    x0, y0, x1, y1 = x0 - cell, y0 - cell, x1 + cell, y1 + cell
     nx, ny = int((x1 - x0) / cell) + 1, int((y1 - y0) / cell) + 1
-    while nx * ny > MAX_CROP_BINS:
+    while nx * ny * groups > MAX_CROP_BINS:
         cell *= 2.0
         nx, ny = int((x1 - x0) / cell) + 1, int((y1 - y0) / cell) + 1
+    bins = nx * ny
     bin_of = np.empty(n, dtype=np.int64)
-    start = np.zeros(nx * ny + 1, dtype=np.int64)
-    for i in range(n):
-        fx, fy = (points[i, 0] - x0) / cell, (points[i, 1] - y0) / cell
-        if fx >= 0 and fx < nx and fy >= 0 and fy < ny:  # NaN fails every comparison: no bin
-            b = int(fy) * nx + int(fx)
-            bin_of[i] = b
-            start[b + 1] += 1
-        else:
-            bin_of[i] = -1
-    for b in range(nx * ny):
+    start = np.zeros(bins * groups + 1, dtype=np.int64)
+    for g in range(groups):
+        for i in range(starts[g], starts[g + 1]):
+            fx, fy = (points[i, 0] - x0) / cell, (points[i, 1] - y0) / cell
+            if fx >= 0 and fx < nx and fy >= 0 and fy < ny:  # NaN fails every comparison: no bin
+                b = g * bins + int(fy) * nx + int(fx)
+                bin_of[i] = b
+                start[b + 1] += 1
+            else:
+                bin_of[i] = -1
+    for b in range(bins * groups):
         start[b + 1] += start[b]
-    order = np.empty(start[nx * ny], dtype=np.int64)
+    binned = start[bins * groups]
+    order = np.empty(binned, dtype=np.int64)
+    xyz = np.empty((binned, 3), dtype=points.dtype)
     fill = start[:-1].copy()
     for i in range(n):  # in point order, so each bin lists its points in point order
         b = bin_of[i]
         if b >= 0:
-            order[fill[b]] = i
-            fill[b] += 1
+            q = fill[b]
+            order[q] = i
+            xyz[q, 0], xyz[q, 1], xyz[q, 2] = points[i, 0], points[i, 1], points[i, 2]
+            fill[b] = q + 1
     idx = np.empty(max(1024, 4 * k), dtype=np.int64)
     t = 0
     for j in range(k):
-        cx, cy, cz, w, l, h, yaw = boxes[j, 0], boxes[j, 1], boxes[j, 2], boxes[j, 3], boxes[j, 4], boxes[j, 5], \
-            boxes[j, 6]
-        c, s, r = np.cos(yaw), np.sin(yaw), radius[j]
-        bx0, bx1 = max(0, int((cx - r - x0) / cell) - 1), min(nx - 1, int((cx + r - x0) / cell) + 1)
-        by0, by1 = max(0, int((cy - r - y0) / cell) - 1), min(ny - 1, int((cy + r - y0) / cell) + 1)
-        first = t
-        for by in range(by0, by1 + 1):
-            for bx in range(bx0, bx1 + 1):
-                b = by * nx + bx
-                for q in range(start[b], start[b + 1]):
-                    i = order[q]
-                    if _inside(points, i, cx, cy, cz, w / 2, l / 2, h / 2, c, s, r):
-                        if t == idx.shape[0]:
-                            grown = np.empty(2 * t, dtype=np.int64)
-                            grown[:t] = idx
-                            idx = grown
-                        idx[t] = i
-                        t += 1
-        idx[first:t] = np.sort(idx[first:t])  # the bins' lists, merged back into point order
+        w, l, h, yaw, r = boxes[j, 3], boxes[j, 4], boxes[j, 5], boxes[j, 6], radius[j]
+        c, s = np.cos(yaw), np.sin(yaw)
+        hx, hy = 0.5 * (abs(c) * l + abs(s) * w), 0.5 * (abs(s) * l + abs(c) * w)  # the footprint's half extents
+        for g in range(groups):  # sweep after sweep: the box's points stay in point order
+            cx, cy, cz = boxes[j, 0] - velocity[j, 0] * dts[g], boxes[j, 1] - velocity[j, 1] * dts[g], boxes[j, 2]
+            bx0, bx1 = max(0, int((cx - hx - x0) / cell) - 1), min(nx - 1, int((cx + hx - x0) / cell) + 1)
+            by0, by1 = max(0, int((cy - hy - y0) / cell) - 1), min(ny - 1, int((cy + hy - y0) / cell) + 1)
+            first = t
+            for by in range(by0, by1 + 1):
+                for bx in range(bx0, bx1 + 1):
+                    b = g * bins + by * nx + bx
+                    for q in range(start[b], start[b + 1]):
+                        if _inside(xyz[q, 0], xyz[q, 1], xyz[q, 2], cx, cy, cz, w / 2, l / 2, h / 2, c, s, r):
+                            if t == idx.shape[0]:
+                                grown = np.empty(2 * t, dtype=np.int64)
+                                grown[:t] = idx
+                                idx = grown
+                            idx[t] = order[q]
+                            t += 1
+            idx[first:t] = np.sort(idx[first:t])  # the bins' lists, merged back into point order
         ptr[j + 1] = t
     return ptr, idx[:t]
 
 
+def _in_boxes(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The points (N, >=3) inside each box (K, 7), standing still: CSR (ptr, idx), in point order."""
+    return _in_moving_boxes(points, np.array([0, len(points)]), np.zeros(1), boxes, np.zeros((len(boxes), 2)))
+
+
 def extract_objects(sample: SampleSweeps, boxes: Boxes) -> SampleObjects:
-    """Crops every box of one sample from its sweeps."""
+    """Crops every box of one sample from its sweeps: a static box the points inside it in every
+    sweep, a moving one (faster than MOVING_SPEED) in each sweep where it stood then."""
     merged = sample.merged()
     velocity = np.nan_to_num(boxes.velocity)
-    everyone = np.arange(len(boxes))
-    moving = everyone[np.hypot(velocity[:, 0], velocity[:, 1]) > MOVING_SPEED]
-    static = np.setdiff1d(everyone, moving)
-    found: list[list[np.ndarray]] = [[] for _ in everyone]
-    if static.size:
-        ptr, idx = _in_boxes(merged, boxes.box[static])
-        for j, k in enumerate(static):
-            found[k].append(merged[idx[ptr[j]:ptr[j + 1]]])
-    for pts, dt in zip(sample.points, sample.dts, strict=True) if moving.size else []:
-        moved = boxes.box[moving].copy()
-        moved[:, :2] -= velocity[moving] * dt
-        ptr, idx = _in_boxes(pts, moved)
-        for j, k in enumerate(moving):
-            found[k].append(pts[idx[ptr[j]:ptr[j + 1]]])
-    chunks = [np.concatenate(f) if f else np.zeros((0, 5), np.float32) for f in found]
-    return SampleObjects(np.concatenate(chunks).astype(np.float32) if chunks else np.zeros((0, 5), np.float32),
-                         np.array([len(c) for c in chunks], np.int32))
+    moving = np.hypot(velocity[:, 0], velocity[:, 1]) > MOVING_SPEED
+    starts = np.concatenate([[0], np.cumsum([len(p) for p in sample.points])]).astype(np.int64)
+    ptr, idx = _in_moving_boxes(merged, starts, np.asarray(sample.dts, np.float64), boxes.box,
+                                np.where(moving[:, None], velocity, 0.0))
+    return SampleObjects(merged[idx].astype(np.float32), np.diff(ptr).astype(np.int32))
 
 
 def create_arrays(root: zarr.Group, n_samples: int, max_boxes: int) -> None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from wysiwyg.pipeline.objects import _in_boxes, points_in_box
+from wysiwyg.pipeline.objects import _in_boxes, _in_moving_boxes, points_in_box
 
 
 def reference(points: np.ndarray, boxes: np.ndarray) -> list[np.ndarray]:
@@ -48,3 +48,26 @@ def test_a_box_far_from_the_others_and_no_points() -> None:
     assert idx[ptr[0]:ptr[1]].tolist() == [0] and idx[ptr[1]:ptr[2]].tolist() == [1]
     ptr, idx = _in_boxes(points[:0], boxes)
     assert ptr.tolist() == [0, 0, 0] and idx.size == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), sizes=st.lists(st.integers(0, 400), min_size=1, max_size=11),
+       k=st.integers(0, 12))
+def test_moving_boxes_crop_each_sweep_where_the_box_stood(seed: int, sizes: list[int], k: int) -> None:
+    rng = np.random.default_rng(seed)
+    boxes = np.column_stack([rng.uniform(-20, 20, (k, 2)), rng.uniform(-2, 1, k), rng.uniform(0.5, 3.0, k),
+                             rng.uniform(0.5, 12.0, k), rng.uniform(0.5, 4.0, k), rng.uniform(-np.pi, np.pi, k)])
+    velocity = rng.uniform(-15, 15, (k, 2)) * (rng.random((k, 1)) < 0.6)  # some standing still
+    dts = np.sort(rng.uniform(0, 0.5, len(sizes)))
+    starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    n = int(starts[-1])
+    near = boxes[rng.integers(0, k, n)] if k else np.zeros((n, 7))
+    points = np.column_stack([near[:, :3] + rng.normal(0, 2.5, (n, 3)), np.zeros((n, 2))]).astype(np.float32)
+    ptr, idx = _in_moving_boxes(points, starts, dts, boxes, velocity)
+    for j in range(k):
+        want = []
+        for g in range(len(sizes)):
+            moved = boxes[j].copy()
+            moved[:2] -= velocity[j] * dts[g]
+            want.append(starts[g] + np.flatnonzero(points_in_box(points[starts[g]:starts[g + 1]], moved)))
+        np.testing.assert_array_equal(idx[ptr[j]:ptr[j + 1]], np.concatenate(want))
