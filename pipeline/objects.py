@@ -33,6 +33,7 @@ import numba as nb
 import numcodecs
 import numpy as np
 import zarr
+from wysiwyg.pipeline.chunks import write_chunk
 from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex
 from wysiwyg.pipeline.sweeps import SampleSweeps
 from zarr.core.sync import sync
@@ -197,13 +198,19 @@ def create_arrays(root: zarr.Group, n_samples: int, max_boxes: int) -> None:
     root.create_group(POINTS_GROUP)
 
 
-def write_sample(root: zarr.Group, i: int, part: SampleObjects) -> None:
-    """Worker side: sample i's objects (points first, then the counts that point at them)."""
+def write_sample(root: zarr.Group, counts: zarr.Array, folder: Path, i: int, part: SampleObjects) -> None:
+    """Worker side: sample i's objects (points first, then the counts that point at them), the
+    chunks straight to their files (``folder`` holds the store)."""
     if len(part.points):
         arr = root[POINTS_GROUP].create_array(str(i), shape=part.points.shape, dtype="float32",
                                               chunks=(ROWS_PER_CHUNK, 5), compressors=None, overwrite=True)
-        arr[...] = part.points
-    root[COUNTS_ARRAY][i, :len(part.num_points)] = part.num_points
+        padded = np.zeros((-(-len(part.points) // ROWS_PER_CHUNK) * ROWS_PER_CHUNK, 5), np.float32)
+        padded[:len(part.points)] = part.points  # the edge chunk is stored whole, as zarr stores it
+        for c, chunk in enumerate(padded.reshape(-1, ROWS_PER_CHUNK, 5)):
+            write_chunk(arr, folder / POINTS_GROUP / str(i), (c, 0), chunk)
+    row = np.zeros(counts.metadata.chunk_grid.chunk_shape, np.int32)
+    row[0, :len(part.num_points)] = part.num_points
+    write_chunk(counts, folder / COUNTS_ARRAY, (i, 0), row)
 
 
 def read_counts(root: zarr.Group) -> np.ndarray:

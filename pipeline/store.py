@@ -31,6 +31,7 @@ import numba as nb
 import numpy as np
 import zarr
 from wysiwyg.pipeline import objects
+from wysiwyg.pipeline.chunks import write_chunk
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import Grid, LogOddsConfig, SweepConfig
 from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex
@@ -263,15 +264,16 @@ class VisibilityStore:
 
     def write_sample(self, i: int, instantaneous: np.ndarray, temporal: np.ndarray, nonfinite: int,
                      sample_objects: objects.SampleObjects | None = None) -> None:
-        """Writes one sample's volumes (and objects), then marks it complete (so a killed write is redone)."""
+        """Writes one sample's volumes (and objects), then marks it complete (so a killed write is
+        redone); each chunk straight to its file (:func:`chunks.write_chunk`: zarr's bytes)."""
         if self.spec.objects:
             if sample_objects is None:
                 raise StoreError(f"{self.path} holds an object database: sample {i} needs its objects")
-            objects.write_sample(self.group, i, sample_objects)
-        self.array("instantaneous")[i] = instantaneous
-        self.array("temporal")[i] = temporal
-        self.array("nonfinite")[i] = nonfinite
-        self.array("status")[i] = COMPLETE
+            objects.write_sample(self.group, self.array(objects.COUNTS_ARRAY), self.path, i, sample_objects)
+        for name, volume in (("instantaneous", instantaneous), ("temporal", temporal)):
+            write_chunk(self.array(name), self.path / name, (i, 0, 0, 0), volume[None])
+        write_chunk(self.array("nonfinite"), self.path / "nonfinite", (i,), np.array([nonfinite], np.int32))
+        write_chunk(self.array("status"), self.path / "status", (i,), np.array([COMPLETE], np.int8))
 
     def mark_bad(self, i: int) -> None:
         self.array("status")[i] = BAD

@@ -246,3 +246,20 @@ def test_a_center_run_trains_evaluates_and_draws(small_store: Path, tmp_path: Pa
                               "--out", str(tmp_path / "pred")])
     assert res.exit_code == 0, res.output
     assert (tmp_path / "pred" / "predictions.png").exists()
+
+
+@pytest.mark.parametrize("fusion", ["early", "late", "none", "only"])
+def test_every_input_stream_trains_with_the_center_head(small_store: Path, tmp_path: Path, fusion: str) -> None:
+    cfg = dataclasses.replace(SMALL, detector=dataclasses.replace(SMALL.detector, fusion=fusion))
+    for sweeps in (None, 0):  # multi-frame (the store's sweeps) and single-frame
+        run = tmp_path / f"run{sweeps}"
+        logs = train(cfg, TrainOptions(small_store, run, epochs=1, batch_size=2, limit=2, sweeps=sweeps, max_steps=1))
+        assert len(logs) == 1 and np.isfinite(logs[0].loss) and logs[0].dir == 0.0
+
+
+@pytest.mark.parametrize("mode", ["naive", "culling", "drilling"])
+def test_every_augmentation_mode_trains_with_the_center_head(tiny_train_store: Path, tmp_path: Path,
+                                                             mode: str) -> None:
+    cfg = dataclasses.replace(CENTER, augment=dataclasses.replace(CENTER.augment, mode=mode))
+    logs = train(cfg, TrainOptions(tiny_train_store, tmp_path / "run", epochs=1, batch_size=2, max_steps=2))
+    assert len(logs) == 2 and all(np.isfinite(s.loss) for s in logs) and sum(s.pasted for s in logs) > 0

@@ -1,0 +1,58 @@
+"""The store's writes straight to the chunk files leave the bytes zarr's own writes leave."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import zarr
+from wysiwyg.pipeline import objects
+from wysiwyg.pipeline.store import COMPLETE, VisibilityStore
+
+
+def zarr_write(path: Path, i: int, inst, temporal, nonfinite: int, part: objects.SampleObjects) -> None:
+    """The reference: the same sample written through zarr's __setitem__."""
+    root = zarr.open_group(str(path), mode="r+")
+    if len(part.points):
+        arr = root[objects.POINTS_GROUP].create_array(str(i), shape=part.points.shape, dtype="float32",
+                                                      chunks=(objects.ROWS_PER_CHUNK, 5), compressors=None,
+                                                      overwrite=True)
+        arr[...] = part.points
+    root[objects.COUNTS_ARRAY][i, :len(part.num_points)] = part.num_points
+    root["instantaneous"][i] = inst
+    root["temporal"][i] = temporal
+    root["nonfinite"][i] = nonfinite
+    root["status"][i] = COMPLETE
+
+
+def files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_direct_chunk_writes_equal_zarrs_bytes(tiny_train_store: Path, tmp_path: Path) -> None:
+    ours, theirs = tmp_path / "ours.zarr", tmp_path / "theirs.zarr"
+    source = VisibilityStore.open(tiny_train_store)
+    for path in (ours, theirs):  # two new stores of the same split, as preprocess makes them
+        VisibilityStore.create(path, source.spec, source.index)
+    store = VisibilityStore.open(ours, mode="r+")
+    shape = store.spec.grid.shape
+    max_boxes = zarr.open_group(str(ours))[objects.COUNTS_ARRAY].shape[1]
+    rng = np.random.default_rng(0)
+    cases = [  # an ordinary sample, one whose points span chunks with a partial edge, an empty one
+        (3, rng.integers(-1, 2, shape).astype(np.int8), rng.integers(0, 256, shape).astype(np.uint8), 5,
+         np.array([7, 0, 12][:max_boxes], np.int32)),
+        (5, rng.integers(-1, 2, shape).astype(np.int8), rng.integers(0, 256, shape).astype(np.uint8), 0,
+         np.array([objects.ROWS_PER_CHUNK + 17, 3][:max_boxes], np.int32)),
+        (6, np.zeros(shape, np.int8), np.zeros(shape, np.uint8), 0, np.zeros(2, np.int32)),
+    ]
+    for i, inst, temporal, nonfinite, counts in cases:
+        points = rng.normal(0, 10, (int(counts.sum()), 5)).astype(np.float32)
+        part = objects.SampleObjects(points, counts)
+        store.write_sample(i, inst, temporal, nonfinite, part)
+        zarr_write(theirs, i, inst, temporal, nonfinite, part)
+    mine, reference = files(ours), files(theirs)
+    assert sorted(mine) == sorted(reference)
+    assert [k for k in mine if mine[k] != reference[k]] == []
+    again = VisibilityStore.open(ours)
+    np.testing.assert_array_equal(again.instantaneous(3), cases[0][1])
+    assert again.status()[[3, 5, 6]].tolist() == [COMPLETE] * 3
