@@ -132,14 +132,16 @@ def test_encode_then_decode_returns_the_boxes(rows) -> None:
     det = decode(oracle_output(targets, k), None, dataclasses.replace(
         DecodeSettings.from_config(CENTER.detector), iou_threshold=1.0, post_center_range=()))[0]
     assert len(det.scores) == k
-    # each box against the decoded box nearest it (the centres lie in distinct cells)
-    order = np.array([np.hypot(*(det.boxes[:, :2] - b[:2]).T).argmin() for b in boxes])
-    assert len(set(order.tolist())) == k
-    got, ref, want = det.boxes[order], boxes, np.arange(k)
-    np.testing.assert_allclose(got[:, [0, 1, 2, 3, 4, 5, 7, 8]], ref[:, [0, 1, 2, 3, 4, 5, 7, 8]], atol=1e-4, rtol=1e-5)
-    dyaw = np.remainder(got[:, 6] - ref[:, 6] + math.pi, 2 * math.pi) - math.pi
-    assert np.abs(dyaw).max() < 1e-4
-    assert np.array_equal(det.labels[order], labels[want])
+    # each box against an unused decoded box equal to it within 1e-4 (yaw modulo 2 pi, same class):
+    # boxes of neighbouring cells may lie closer together than the tolerance, so nearest is not enough
+    cols = [0, 1, 2, 3, 4, 5, 7, 8]
+    unused = set(range(k))
+    for box, label in zip(boxes, labels, strict=True):
+        dyaw = np.abs(np.remainder(det.boxes[:, 6] - box[6] + math.pi, 2 * math.pi) - math.pi)
+        close = np.isclose(det.boxes[:, cols], box[cols], atol=1e-4, rtol=1e-5).all(axis=1) & (dyaw < 1e-4)
+        match = [j for j in np.flatnonzero(close & (det.labels == label)) if j in unused]
+        assert match, f"no decoded box equals {box} (class {label})"
+        unused.remove(match[0])
 
 
 def test_two_objects_in_one_cell_decode_to_one() -> None:
