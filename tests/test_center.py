@@ -14,6 +14,7 @@ import torch
 from click.testing import CliRunner
 from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
+from recall import recall_at
 from wysiwyg.cli.main import cli
 from wysiwyg.model.augment import flip
 from wysiwyg.model.center import (
@@ -215,15 +216,7 @@ def test_overfits_two_samples(small_store: Path, tmp_path: Path) -> None:
     with torch.no_grad():
         detections = decode(model(batch.pillars, batch.visibility, 2), None,
                             DecodeSettings.from_config(SMALL.detector))
-    found = total = 0
-    for b, det in enumerate(detections):
-        gt, labels = batch.boxes[b], batch.labels[b]
-        points = dataset.index.boxes(int(dataset.samples[b])).num_points
-        visible = (np.abs(gt[:, :2]) < 15).all(axis=1) & (points >= 10)
-        for box, label in zip(gt[visible], labels[visible], strict=True):
-            mine = (det.labels == label) & (det.scores > 0.3)
-            total += 1
-            found += bool(mine.any() and np.hypot(*(det.boxes[mine, :2] - box[:2]).T).min() < 1.0)
+    found, total = recall_at(detections, batch, dataset)
     assert total >= 20 and found / total >= 0.9, f"recall at 1 m: {found}/{total}"
 
 
