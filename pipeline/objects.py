@@ -123,13 +123,13 @@ def _in_moving_boxes(points, starts, dts, boxes, velocity):
         cell *= 2.0
         nx, ny = int((x1 - x0) / cell) + 1, int((y1 - y0) / cell) + 1
     bins = nx * ny
-    bin_of = np.empty(n, dtype=np.int64)
-    start = np.zeros(bins * groups + 1, dtype=np.int64)
+    bin_of = np.empty(n, dtype=np.int32)  # int32: half the memory traffic of the passes over the points
+    start = np.zeros(bins * groups + 1, dtype=np.int32)
     for g in range(groups):
         for i in range(starts[g], starts[g + 1]):
             fx, fy = (points[i, 0] - x0) / cell, (points[i, 1] - y0) / cell
             if fx >= 0 and fx < nx and fy >= 0 and fy < ny:  # NaN fails every comparison: no bin
-                b = g * bins + int(fy) * nx + int(fx)
+                b = np.int32(g * bins + int(fy) * nx + int(fx))
                 bin_of[i] = b
                 start[b + 1] += 1
             else:
@@ -137,7 +137,7 @@ def _in_moving_boxes(points, starts, dts, boxes, velocity):
     for b in range(bins * groups):
         start[b + 1] += start[b]
     binned = start[bins * groups]
-    order = np.empty(binned, dtype=np.int64)
+    order = np.empty(binned, dtype=np.int32)
     xyz = np.empty((binned, 3), dtype=points.dtype)
     fill = start[:-1].copy()
     for i in range(n):  # in point order, so each bin lists its points in point order
