@@ -41,7 +41,7 @@ def step_time(cfg, items, steps: int) -> float:
     torch.manual_seed(0)
     model = build_model(cfg)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    anchors = head_anchors(cfg.grid, cfg.detector) if cfg.detector.head == "anchor" else None
+    anchors = head_anchors(cfg.grid, cfg.detector)
     batch = Collate(cfg, anchors, train=True)(items)
     times = []
     for _ in range(steps + 1):

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 from wysiwyg.model.boxes import BoxCoder, nearest_bev
-from wysiwyg.pipeline.config import DetectorConfig, Grid
+from wysiwyg.pipeline.config import DetectorConfig, Grid, HeadKind
 from wysiwyg.pipeline.traversal import JIT, ngjit
 
 IGNORE, NEGATIVE = -1, 0  # label sentinels; positives are 1 + class index within the head
@@ -250,10 +250,13 @@ class HeadAnchors:
     small_class: Tensor
 
 
-def head_anchors(grid: Grid, cfg: DetectorConfig) -> HeadAnchors:
-    """The anchors the network's heads predict for, from the grid and the strides alone."""
+def head_anchors(grid: Grid, cfg: DetectorConfig) -> HeadAnchors | None:
+    """The anchors the network's heads predict for, from the grid and the strides alone; None for
+    the center head, which has none."""
+    if cfg.head != HeadKind.ANCHOR.value:
+        return None
     _, ny, nx = grid.shape
-    stride = cfg.layer_strides[0] / cfg.upsample_strides[0]  # every block is resampled to this stride
+    stride = cfg.map_stride
     large, large_class = anchor_grid(LARGE_HEAD, (grid.x_min, grid.x_max), (grid.y_min, grid.y_max),
                                      (int(round(ny / stride)), int(round(nx / stride))))
     rows, cols, x_range, y_range = small_head_window(grid, cfg)

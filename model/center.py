@@ -15,8 +15,9 @@ positives; L1 on the regression at the centre cells, velocity codes weighted 0.2
 the task's objects; the regression weighted 0.25 against the heatmap. Pasted objects' regression
 carries their box weight (the anchor heads' sample_importance).
 
-Decoding: per task, the top 500 heatmap scores above the threshold, boxes from the regression,
-centres within the post-centre range, a rotated BEV NMS (``[detector] nms_box = "rotated"``).
+Decoding (:func:`wysiwyg.model.predict.decode_center`): per task, the top 500 heatmap scores above
+the threshold, boxes from the regression, centres within the post-centre range, a rotated BEV NMS
+(``[detector] nms_box = "rotated"``).
 """
 
 from __future__ import annotations
@@ -48,20 +49,6 @@ VELOCITY_WEIGHT = 0.2
 LOC_WEIGHT = 0.25
 
 
-def regression_dims(det: DetectorConfig) -> int:
-    return 10 if det.regress_velocity else 8
-
-
-def map_stride(det: DetectorConfig) -> int:
-    """Pillar cells per cell of the backbone's concatenated map (every block is resampled to the
-    first block's stride divided by its upsampling)."""
-    stride = det.layer_strides[0] / det.upsample_strides[0]
-    if abs(stride - round(stride)) > 1e-9 or round(stride) < 1:
-        raise ValueError(f"[detector] layer_strides[0] / upsample_strides[0] = {stride}: the map must be a whole "
-                         "number of pillar cells per cell")
-    return int(round(stride))
-
-
 @dataclass(frozen=True)
 class MapGeometry:
     """Where the head's map lies: cell (m), origin (x_min, y_min) and shape (H, W)."""
@@ -73,7 +60,7 @@ class MapGeometry:
 
     @classmethod
     def of(cls, grid: Grid, det: DetectorConfig) -> MapGeometry:
-        s = map_stride(det)
+        s = det.map_stride
         _, ny, nx = grid.shape
         return cls(grid.voxel * s, grid.x_min, grid.y_min, (ny // s, nx // s))
 

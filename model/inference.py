@@ -16,7 +16,6 @@ from wysiwyg.model.anchors import head_anchors
 from wysiwyg.model.dataset import StoreDataset, collate_inputs
 from wysiwyg.model.predict import DecodeSettings, Detections, decode
 from wysiwyg.model.run import Run
-from wysiwyg.pipeline.config import HeadKind
 
 
 def predict_store(run: Run, store: Path, batch_size: int = 2, device: str = "cpu",
@@ -29,7 +28,7 @@ def predict_store(run: Run, store: Path, batch_size: int = 2, device: str = "cpu
     if samples is not None:
         position = {int(i): k for k, i in enumerate(dataset.samples)}
         dataset = Subset(dataset, [position[int(i)] for i in samples])
-    anchors = head_anchors(cfg.grid, cfg.detector) if cfg.detector.head == HeadKind.ANCHOR.value else None
+    anchors = head_anchors(cfg.grid, cfg.detector)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False,
                         collate_fn=partial(collate_inputs, cfg=cfg, train=False))
     dev = torch.device(device)

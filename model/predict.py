@@ -86,7 +86,7 @@ MAX_BOXES = 500  # per sample: the nuScenes result format's limit
 def decode_center(output: CenterOutput, s: DecodeSettings) -> list[Detections]:
     """The center head's detections per sample, as CenterPoint decodes: per task the topk heatmap
     peaks (any class of the task) above the score threshold, centres within the post-centre range,
-    then NMS per task (pre_max before, post_max after); at most 500 per sample, best first."""
+    then NMS per task (pre_max candidates in, post_max out); at most 500 per sample, best first."""
     b, _, h, w = output.heatmap.shape
     scores_all = torch.sigmoid(output.heatmap)
     task_of_channel = torch.as_tensor(TASK_OF_CHANNEL, device=scores_all.device)

@@ -43,7 +43,7 @@ from wysiwyg.model.run import (
     save_checkpoint,
     write_settings,
 )
-from wysiwyg.pipeline.config import Config, HeadKind
+from wysiwyg.pipeline.config import Config
 
 FINAL_LR = 3e-7
 KEEP_EPOCH_CHECKPOINTS = 3  # checkpoint_epoch<N>.pt of the last epochs kept beside checkpoint_last.pt
@@ -154,7 +154,7 @@ def train(cfg: Config, opts: TrainOptions, on_step: Callable[[StepLog], None] | 
                            f"(see {out / 'config.json'}), or pass another --out")
     elif rank == 0:
         write_settings(out, settings)
-    anchors = head_anchors(cfg.grid, cfg.detector) if cfg.detector.head == HeadKind.ANCHOR.value else None
+    anchors = head_anchors(cfg.grid, cfg.detector)
     collate = Collate(cfg, anchors, train=True, recycle=True)  # each batch released after its step
     model = build_model(cfg).to(device)
     net = model

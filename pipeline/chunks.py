@@ -1,10 +1,10 @@
 """Writing one chunk of a zarr array straight to its file, as zarr would write it.
 
 A sample's write is a handful of chunks; zarr's ``__setitem__`` spends more on its per-call path
-(the async machinery, a thread hop per codec) than the encoding costs. For the store's arrays
+(its event loop, a thread hop per codec) than the encoding costs. For the store's arrays
 (the bytes codec, then zstd or nothing) the chunk's bytes are the same written here: the array's
 own codecs on a chunk of the array's chunk shape, at the key zarr derives, and no file for a chunk
-of the fill value alone (zarr's ``write_empty_chunks = false``). Other codecs go through zarr.
+of the fill value alone (zarr's ``write_empty_chunks = false``).
 """
 
 from __future__ import annotations
@@ -18,12 +18,11 @@ from zarr.codecs import BytesCodec, ZstdCodec
 
 
 def _encoders(arr: zarr.Array):
-    """(byte order, zstd or None) of an array coded as bytes [+ zstd]; None for any other codecs."""
+    """(byte order, zstd or None) of an array coded as bytes [+ zstd], the store's only codecs."""
     codecs = arr.metadata.codecs
-    if not codecs or not isinstance(codecs[0], BytesCodec) or len(codecs) > 2:
-        return None
-    if len(codecs) == 2 and not isinstance(codecs[1], ZstdCodec):
-        return None
+    if not (1 <= len(codecs) <= 2 and isinstance(codecs[0], BytesCodec)
+            and all(isinstance(c, ZstdCodec) for c in codecs[1:])):
+        raise ValueError(f"{arr.path}: codecs {codecs} are not the store's (bytes, then zstd or none)")
     order = "<" if codecs[0].endian is None or codecs[0].endian.value == "little" else ">"
     zstd = Zstd(level=codecs[1].level, checksum=codecs[1].checksum) if len(codecs) == 2 else None
     return order, zstd
@@ -35,17 +34,12 @@ def write_chunk(arr: zarr.Array, folder: Path, coords: tuple[int, ...], data: np
     chunk_shape = arr.metadata.chunk_grid.chunk_shape
     if tuple(data.shape) != tuple(chunk_shape):
         raise ValueError(f"a chunk of {arr.path} is {tuple(chunk_shape)}, got {data.shape}")
-    encoders = _encoders(arr)
-    if encoders is None:
-        region = tuple(slice(c * s, (c + 1) * s) for c, s in zip(coords, chunk_shape, strict=True))
-        arr[region] = data
-        return
+    order, zstd = _encoders(arr)
     path = Path(folder) / arr.metadata.encode_chunk_key(coords)
     fill = arr.metadata.fill_value
     if np.all(data == fill):
         path.unlink(missing_ok=True)
         return
-    order, zstd = encoders
     raw = np.ascontiguousarray(data, dtype=arr.dtype.newbyteorder(order)).tobytes()
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(zstd.encode(raw) if zstd is not None else raw)

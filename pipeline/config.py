@@ -209,8 +209,8 @@ class DetectorConfig:
     score_threshold: float = 0.05
     nms_pre_max: int = 1000
     nms_post_max: int = 300
-    # centres kept within (x_min, y_min, z_min, x_max, y_max, z_max), after NMS for the anchor
-    # heads (the release), before it for the center head (CenterPoint); empty: all kept
+    # centres kept within (x_min, y_min, z_min, x_max, y_max, z_max): the anchor heads filter NMS's
+    # output (the release), the center head its input (CenterPoint); empty: all kept
     post_center_range: tuple[float, ...] = ()
     head: str = HeadKind.ANCHOR.value
     center_channels: int = 64  # the center head's shared 3x3 conv
@@ -220,8 +220,18 @@ class DetectorConfig:
     center_max_objects: int = 500  # per sample
     center_topk: int = 500  # heatmap peaks per task decoded
 
+    @property
+    def map_stride(self) -> int:
+        """Pillar cells per cell of the backbone's concatenated map, which the heads read (every
+        block is resampled to the first block's stride divided by its upsampling)."""
+        return round(self.layer_strides[0] / self.upsample_strides[0])
+
     def __post_init__(self) -> None:
         _choice(HeadKind, self.head, "[detector] head")
+        stride = self.layer_strides[0] / self.upsample_strides[0]
+        if abs(stride - round(stride)) > 1e-9 or round(stride) < 1:
+            raise ConfigError(f"[detector] layer_strides[0] / upsample_strides[0] = {stride}: the map must be a "
+                              "whole number of pillar cells per cell")
         if self.head == HeadKind.CENTER.value and self.nms != Nms.PER_TASK.value:
             raise ConfigError(f'[detector] head = "center" decodes per task group: set nms = "per_task", '
                               f'got {self.nms!r}')

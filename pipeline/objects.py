@@ -98,7 +98,7 @@ MAX_CROP_BINS = 1 << 22  # boxes spread wider than this many bins get coarser bi
 def _in_moving_boxes(points, starts, dts, boxes, velocity):
     """The points (N, >=3) inside each box (K, 7) as CSR: box j's are idx[ptr[j]:ptr[j + 1]], in
     point order. The points come in G sweeps, sweep g the rows starts[g]:starts[g + 1], dts[g] s
-    before the keyframe; in sweep g box j stands where it was then, its centre moved back by
+    older than the keyframe; in sweep g box j stands where it was then, its centre moved back by
     velocity[j] (K, 2) x dts[g] (a zero velocity: where it is).
 
     The points are binned once on a BEV grid per sweep (a counting sort, stable, with the binned
@@ -174,11 +174,6 @@ def _in_moving_boxes(points, starts, dts, boxes, velocity):
     return ptr, idx[:t]
 
 
-def _in_boxes(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The points (N, >=3) inside each box (K, 7), standing still: CSR (ptr, idx), in point order."""
-    return _in_moving_boxes(points, np.array([0, len(points)]), np.zeros(1), boxes, np.zeros((len(boxes), 2)))
-
-
 def extract_objects(sample: SampleSweeps, boxes: Boxes) -> SampleObjects:
     """Crops every box of one sample from its sweeps: a static box the points inside it in every
     sweep, a moving one (faster than MOVING_SPEED) in each sweep where it stood then."""
@@ -198,11 +193,11 @@ def create_arrays(root: zarr.Group, n_samples: int, max_boxes: int) -> None:
     root.create_group(POINTS_GROUP)
 
 
-def write_sample(root: zarr.Group, counts: zarr.Array, folder: Path, i: int, part: SampleObjects) -> None:
+def write_sample(points: zarr.Group, counts: zarr.Array, folder: Path, i: int, part: SampleObjects) -> None:
     """Worker side: sample i's objects (points first, then the counts that point at them), the
-    chunks straight to their files (``folder`` holds the store)."""
+    chunks straight to their files (``folder`` holds the store; points is its POINTS_GROUP)."""
     if len(part.points):
-        arr = root[POINTS_GROUP].create_array(str(i), shape=part.points.shape, dtype="float32",
+        arr = points.create_array(str(i), shape=part.points.shape, dtype="float32",
                                               chunks=(ROWS_PER_CHUNK, 5), compressors=None, overwrite=True)
         padded = np.zeros((-(-len(part.points) // ROWS_PER_CHUNK) * ROWS_PER_CHUNK, 5), np.float32)
         padded[:len(part.points)] = part.points  # the edge chunk is stored whole, as zarr stores it

@@ -174,14 +174,14 @@ class VisibilityStore:
         self.path = Path(path)
         self.group = group
         self._index: SampleIndex | None = None
-        self._arrays: dict[str, zarr.Array] = {}
+        self._nodes: dict[str, zarr.Array | zarr.Group] = {}
 
-    def array(self, name: str) -> zarr.Array:
-        """The store's array of that name, opened once (each ``group[name]`` reads its metadata
-        from disk again)."""
-        if name not in self._arrays:
-            self._arrays[name] = self.group[name]
-        return self._arrays[name]
+    def node(self, name: str) -> zarr.Array | zarr.Group:
+        """The store's array or group of that name, opened once (each ``group[name]`` reads its
+        metadata from disk again)."""
+        if name not in self._nodes:
+            self._nodes[name] = self.group[name]
+        return self._nodes[name]
 
     @classmethod
     def create(cls, path: Path, spec: StoreSpec, index: SampleIndex) -> VisibilityStore:
@@ -269,14 +269,15 @@ class VisibilityStore:
         if self.spec.objects:
             if sample_objects is None:
                 raise StoreError(f"{self.path} holds an object database: sample {i} needs its objects")
-            objects.write_sample(self.group, self.array(objects.COUNTS_ARRAY), self.path, i, sample_objects)
+            objects.write_sample(self.node(objects.POINTS_GROUP), self.node(objects.COUNTS_ARRAY), self.path, i,
+                                 sample_objects)
         for name, volume in (("instantaneous", instantaneous), ("temporal", temporal)):
-            write_chunk(self.array(name), self.path / name, (i, 0, 0, 0), volume[None])
-        write_chunk(self.array("nonfinite"), self.path / "nonfinite", (i,), np.array([nonfinite], np.int32))
-        write_chunk(self.array("status"), self.path / "status", (i,), np.array([COMPLETE], np.int8))
+            write_chunk(self.node(name), self.path / name, (i, 0, 0, 0), volume[None])
+        write_chunk(self.node("nonfinite"), self.path / "nonfinite", (i,), np.array([nonfinite], np.int32))
+        write_chunk(self.node("status"), self.path / "status", (i,), np.array([COMPLETE], np.int8))
 
     def mark_bad(self, i: int) -> None:
-        self.array("status")[i] = BAD
+        self.node("status")[i] = BAD
 
     def record_bad(self, reasons: dict[str, str]) -> None:
         """Client only: remembers why samples were skipped."""
@@ -285,10 +286,10 @@ class VisibilityStore:
         self.group.attrs["bad_samples"] = bad
 
     def instantaneous(self, i: int) -> np.ndarray:
-        return self.array("instantaneous")[i]
+        return self.node("instantaneous")[i]
 
     def temporal_raw(self, i: int) -> np.ndarray:
-        return self.array("temporal")[i]
+        return self.node("temporal")[i]
 
     def logodds(self, i: int) -> np.ndarray:
         return decode_logodds(self.temporal_raw(i), self.spec.logodds)

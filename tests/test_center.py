@@ -28,7 +28,6 @@ from wysiwyg.model.center import (
     draw_gaussian,
     encode_targets,
     gaussian_radius,
-    map_stride,
 )
 from wysiwyg.model.dataset import Collate, StoreDataset
 from wysiwyg.model.predict import DecodeSettings, decode
@@ -48,7 +47,7 @@ SMALL = dataclasses.replace(
 
 
 def test_the_configs_geometry() -> None:
-    assert map_stride(CENTER.detector) == 2 and GEOMETRY.cell == 1.0 and GEOMETRY.shape == (64, 64)
+    assert CENTER.detector.map_stride == 2 and GEOMETRY.cell == 1.0 and GEOMETRY.shape == (64, 64)
     center = load_config("center")
     assert MapGeometry.of(center.grid, center.detector).shape == (200, 200)  # 0.5 m cells on the paper grid
     assert HEATMAP_CLASSES == tuple(c for t in TASKS for c in t)

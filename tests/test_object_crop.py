@@ -1,4 +1,4 @@
-"""The object crop kernel (`objects._in_boxes`, binned on the BEV grid) against the obvious
+"""The object crop kernel (`objects._in_moving_boxes`, binned on the BEV grid) against the obvious
 reference: each box's mask over every point (`points_in_box`), in point order."""
 
 from __future__ import annotations
@@ -6,7 +6,12 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from wysiwyg.pipeline.objects import _in_boxes, _in_moving_boxes, points_in_box
+from wysiwyg.pipeline.objects import _in_moving_boxes, points_in_box
+
+
+def _in_boxes(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel on boxes standing still, the points one sweep."""
+    return _in_moving_boxes(points, np.array([0, len(points)]), np.zeros(1), boxes, np.zeros((len(boxes), 2)))
 
 
 def reference(points: np.ndarray, boxes: np.ndarray) -> list[np.ndarray]:
