@@ -1,4 +1,4 @@
-"""The paper config trains as the authors' release does: targets, pasting, schedule (the README's
+"""The paper config trains as the authors' release does: targets, pasting, schedule (docs/recipe.md's
 recipe table)."""
 
 from __future__ import annotations
