@@ -1,7 +1,7 @@
 """Preprocess per stage, throughput with 1 and 2 dask workers, store size, the trainval projection.
 
     .venv/bin/python bench/preprocess_bench.py [--dataroot data/nuscenes] [--split train] [--config paper]
-        [--json PATH]
+        [--repeats 2] [--json PATH]
 
 The stages (one process, one thread, medians per sample over --samples samples, timed around the
 calls `preprocess.run_job` makes): reading the sweeps, the raycast (both volumes), the object crop
@@ -11,14 +11,14 @@ samples_per_s_2_workers).
 
 Needs a dataset (`make demo` writes the synthetic mini set to data/nuscenes). Each run writes a
 fresh store in a temporary folder; the local cluster's start and the devkit index (built once on
-the client) are not timed, the workers' first compile (or numba cache load) is.
+the client) are not timed, the workers' first compile (or numba cache load) is. The one- and
+two-worker runs alternate, --repeats times each, and each size's best rate counts.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import logging
 import statistics
 import sys
 import tempfile
@@ -28,20 +28,16 @@ from pathlib import Path
 from common import machine, table
 from wysiwyg.pipeline import objects as object_db
 from wysiwyg.pipeline.config import load_config
-from wysiwyg.pipeline.preprocess import compute_volumes, execute_dask, open_store, preprocess
+from wysiwyg.pipeline.preprocess import compute_volumes, execute_dask, local_cluster, open_store, preprocess
 from wysiwyg.pipeline.store import VisibilityStore
 from wysiwyg.pipeline.sweeps import load_sample_sweeps
 
 TRAINVAL_SAMPLES = 34_149
 
 
-def run(dataroot: Path, split: str, cfg, workers: int, folder: Path) -> tuple[float, int, dict]:
-    from distributed import Client, LocalCluster
-
-    store = folder / f"w{workers}.zarr"
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
-                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
-        client.wait_for_workers(workers)
+def run(dataroot: Path, split: str, cfg, workers: int, folder: Path, repeat: int) -> tuple[float, int, dict]:
+    store = folder / f"w{workers}-{repeat}.zarr"
+    with local_cluster(workers) as client:
         started: list[float] = []  # timed from the plan on: the devkit index is built once per split
         summary = preprocess(dataroot, split, cfg, store_path=store,
                              executor=lambda jobs, settings: execute_dask(jobs, settings, client),
@@ -83,6 +79,7 @@ def main() -> None:
     parser.add_argument("--split", default="train")
     parser.add_argument("--config", default="paper")
     parser.add_argument("--samples", type=int, default=20, help="samples timed per stage")
+    parser.add_argument("--repeats", type=int, default=2, help="runs of each cluster size, alternated; the best counts")
     parser.add_argument("--json", type=Path, default=None, help="write the figures to this JSON file")
     args = parser.parse_args()
     if not args.dataroot.exists():
@@ -91,12 +88,15 @@ def main() -> None:
     rows, rates = [], {}
     with tempfile.TemporaryDirectory() as tmp:
         per_stage = stages(args.dataroot, args.split, cfg, args.samples, Path(tmp))
-        for workers in (1, 2):
-            seconds, samples, size = run(args.dataroot, args.split, cfg, workers, Path(tmp))
-            rates[workers] = samples / seconds
-            rows.append((workers, samples, f"{seconds:.1f}", f"{rates[workers]:.2f}",
-                         f"{size['instantaneous'] / 1e3:.0f}", f"{size['temporal'] / 1e3:.0f}",
-                         f"{(size['instantaneous'] + size['temporal']) / 1e3:.0f}"))
+        # alternated and the best of each kept: the two rates then see the same machine, whose
+        # speed drifts by a tenth over a minute on shared hosts
+        for repeat in range(args.repeats):
+            for workers in (1, 2):
+                seconds, samples, size = run(args.dataroot, args.split, cfg, workers, Path(tmp), repeat)
+                rates[workers] = max(rates.get(workers, 0.0), samples / seconds)
+                rows.append((workers, samples, f"{seconds:.1f}", f"{samples / seconds:.2f}",
+                             f"{size['instantaneous'] / 1e3:.0f}", f"{size['temporal'] / 1e3:.0f}",
+                             f"{(size['instantaneous'] + size['temporal']) / 1e3:.0f}"))
     total_kb = float(rows[-1][-1])
     print(f"machine: {machine()}")
     print(f"dataset: {args.dataroot} {args.split}, config {cfg.name} (grid {cfg.grid.shape}, "
@@ -107,7 +107,7 @@ def main() -> None:
     print()
     print(table(rows, ("workers", "samples", "s", "samples/s", "KB instantaneous", "KB temporal", "KB both")))
     print()
-    print(f"scaling 1 -> 2 workers: {rates[2] / rates[1]:.2f}x (target >= 1.8x)")
+    print(f"scaling 1 -> 2 workers, best of {args.repeats} each: {rates[2] / rates[1]:.2f}x (target >= 1.8x)")
     print(f"store per sample: {total_kb:.0f} KB (target <= 500 KB at the paper grid)")
     print(f"projection for nuScenes trainval ({TRAINVAL_SAMPLES} samples) on this machine, 2 workers: "
           f"{TRAINVAL_SAMPLES / rates[2] / 3600:.1f} h, {TRAINVAL_SAMPLES * total_kb / 1e6:.1f} GB")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import logging
 from pathlib import Path
 
 import click
@@ -59,14 +58,12 @@ def preprocess(split: str, workers: int, dataroot: Path, version: str | None, co
         if workers == 0 and scheduler is None:
             executor = stage.execute_serial
         else:
-            from distributed import Client, LocalCluster
-
             if scheduler is not None:
+                from distributed import Client
+
                 client = stack.enter_context(Client(scheduler))
             else:
-                cluster = stack.enter_context(LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                                           dashboard_address=":0", silence_logs=logging.ERROR))
-                client = stack.enter_context(Client(cluster))
+                client = stack.enter_context(stage.local_cluster(workers))
             click.echo(f"dask dashboard: {client.dashboard_link}")
 
             def executor(jobs, settings):

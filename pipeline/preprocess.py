@@ -11,10 +11,12 @@ finished run writes nothing.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+import logging
 import time
 import uuid
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -134,28 +136,81 @@ def execute_serial(jobs: Iterable[Job], settings: JobSettings) -> Iterable[JobRe
         yield run_job(job, settings)
 
 
-def execute_dask(jobs: list[Job], settings: JobSettings, client, per_thread: int = 4) -> Iterable[JobResult]:
+def run_jobs(jobs: list[Job], settings: JobSettings) -> list[JobResult]:
+    """Worker side: several samples in one task (each is still marked complete on its own)."""
+    return [run_job(job, settings) for job in jobs]
+
+
+def guided_chunks(jobs: list[Job], threads: int, in_flight: int, largest: int = 8) -> Iterator[list[Job]]:
+    """The jobs in consecutive chunks, as OpenMP's guided schedule sizes them: a share of what is
+    left, at most ``largest``, so the tasks are few while there is much to do and single samples
+    at the end, where a large chunk would keep one worker busy while the others idle."""
+    start = 0
+    while start < len(jobs):
+        size = max(1, min(largest, (len(jobs) - start) // (2 * threads * in_flight)))
+        yield jobs[start:start + size]
+        start += size
+
+
+def execute_dask(jobs: list[Job], settings: JobSettings, client, per_thread: int = 2) -> Iterable[JobResult]:
     """Runs the jobs on a dask.distributed client, yielding results as they finish.
 
-    At most ``per_thread`` jobs per worker thread are in flight: the scheduler never holds the
-    whole split's records (tens of MB on trainval), and a stopped run leaves little queued work.
+    The jobs travel in chunks of up to 8 samples (:func:`guided_chunks`): a task costs the
+    scheduler and the worker a few ms of CPU, which on a machine whose every core runs a worker is
+    taken from the raycasts. At most ``per_thread`` chunks per worker thread are in flight: the
+    scheduler never holds the whole split's records (tens of MB on trainval), and a stopped run
+    leaves little queued work.
     """
     from distributed import as_completed
 
     threads = sum(client.nthreads().values()) or 1
-    pending = iter(jobs)
+    chunks = guided_chunks(jobs, threads, per_thread)
 
     def submit(n: int) -> list:
-        return [client.submit(run_job, job, settings, pure=False) for job in itertools.islice(pending, n)]
+        return [client.submit(run_jobs, chunk, settings, pure=False) for chunk in itertools.islice(chunks, n)]
 
     running = as_completed(submit(per_thread * threads))
     try:
         for future in running:
-            result = future.result()
+            results = future.result()
             running.update(submit(1))
-            yield result
+            yield from results
     finally:
         client.cancel(list(running.futures))
+
+
+# dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which also turns off glibc's
+# sliding mmap threshold: then every array over 128 kB (a sample allocates tens of them, the
+# volumes 5 MB each) is a fresh mmap whose pages fault in on first touch, a third of a worker's
+# time. Arrays up to 32 MB come from the heap instead, and free heap above 64 MB still goes back
+# to the system. A variable set in the environment wins.
+WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": 32 << 20, "MALLOC_TRIM_THRESHOLD_": 64 << 20}
+
+# dask's periodic work, at intervals for long CPU-bound tasks: the workers' stack sampler (every
+# 10 ms), the event loops' tick (20 ms), the nannies' memory poll (100 ms) and the system monitor
+# (500 ms) take a tenth of a core on a machine of two workers, all of it from the raycasts.
+# Figures: bench/README.md.
+QUIET_CLUSTER = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "500ms",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
+}
+
+
+@contextlib.contextmanager
+def local_cluster(workers: int) -> Iterator:
+    """A client of a local dask cluster of ``workers`` single-threaded worker processes, set up
+    for long CPU-bound tasks (:data:`WORKER_MALLOC`, :data:`QUIET_CLUSTER`)."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    settings = {**QUIET_CLUSTER, **{f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in WORKER_MALLOC.items()}}
+    with dask.config.set(settings), LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                                 dashboard_address=":0", silence_logs=logging.ERROR) as cluster, \
+            Client(cluster) as client:
+        client.wait_for_workers(workers)
+        yield client
 
 
 @dataclass(frozen=True)

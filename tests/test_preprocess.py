@@ -14,12 +14,21 @@ import numpy as np
 import pytest
 import zarr
 from click.testing import CliRunner
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from wysiwyg.cli.main import cli
 from wysiwyg.pipeline import raycast
 from wysiwyg.pipeline.config import LogOddsConfig, load_config
 from wysiwyg.pipeline.nuscenes_index import as_text
 from wysiwyg.pipeline.objects import ROWS_PER_CHUNK, ObjectDatabaseError, open_objects, points_in_box
-from wysiwyg.pipeline.preprocess import compute_volumes, preprocess
+from wysiwyg.pipeline.preprocess import (
+    WORKER_MALLOC,
+    compute_volumes,
+    execute_dask,
+    guided_chunks,
+    local_cluster,
+    preprocess,
+)
 from wysiwyg.pipeline.simulate.writer import simulate_dataset
 from wysiwyg.pipeline.store import BAD, COMPLETE, StoreError, VisibilityStore
 from wysiwyg.pipeline.sweeps import drop_near_sensor, load_sweep, read_sample
@@ -259,6 +268,42 @@ def test_external_scheduler(mini_dataroot: Path, tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     assert "dask dashboard" in res.output and "8 computed now" in res.output
     assert (VisibilityStore.open(tmp_path / "ext.zarr").status() == COMPLETE).all()
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 400), st.integers(1, 16), st.integers(1, 4), st.integers(1, 10))
+def test_guided_chunks_cover_the_jobs_in_order_and_shrink_to_single_samples(
+        n: int, threads: int, in_flight: int, largest: int) -> None:
+    chunks = list(guided_chunks(list(range(n)), threads, in_flight, largest))
+    assert [j for chunk in chunks for j in chunk] == list(range(n))
+    sizes = [len(c) for c in chunks]
+    assert all(1 <= k <= largest for k in sizes)
+    assert sizes == sorted(sizes, reverse=True)
+    left = n
+    for k in sizes:  # single samples once fewer than two rounds of chunks are left
+        assert k == 1 or left >= 2 * threads * in_flight
+        left -= k
+
+
+def test_the_local_cluster_runs_chunks_with_the_heap_settings(train_store: Path, mini_dataroot: Path,
+                                                              tmp_path: Path, monkeypatch) -> None:
+    import dask
+
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "12345")  # the environment wins over ours
+
+    def worker_settings() -> tuple:
+        names = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
+        return tuple(os.environ.get(k) for k in names), dask.config.get("distributed.worker.profile.enabled")
+
+    with local_cluster(2) as client:
+        assert len(client.nthreads()) == 2
+        for environ, profiled in client.run(worker_settings).values():
+            assert environ == (str(WORKER_MALLOC["MALLOC_MMAP_THRESHOLD_"]), "12345") and not profiled
+        path = tmp_path / "chunked.zarr"
+        summary = preprocess(mini_dataroot, "train", TINY, store_path=path,
+                             executor=lambda jobs, s: execute_dask(jobs, s, client))
+    assert summary.computed == 32
+    _assert_same_store(train_store, path)
 
 
 def test_object_database(train_store: Path) -> None:
