@@ -1,45 +1,67 @@
-"""Writing one chunk of a zarr array straight to its file, as zarr would write it.
+"""Writing zarr arrays' chunks and metadata straight to their files, as zarr would write them.
 
-A sample's write is a handful of chunks; zarr's ``__setitem__`` spends more on its per-call path
-(its event loop, a thread hop per codec) than the encoding costs. For the store's arrays
-(the bytes codec, then zstd or nothing) the chunk's bytes are the same written here: the array's
-own codecs on a chunk of the array's chunk shape, at the key zarr derives, and no file for a chunk
-of the fill value alone (zarr's ``write_empty_chunks = false``).
+A sample's write is a handful of chunks and one new array; zarr's ``__setitem__`` and
+``create_array`` spend more on their per-call path (the event loop, a thread hop per codec or
+store call) than the encoding costs. For the store's arrays (the bytes codec, then zstd or
+nothing) the bytes are the same written here: the array's own codecs on a chunk of the array's
+chunk shape, at the key zarr derives, no file for a chunk of the fill value alone (zarr's
+``write_empty_chunks = false``), and the metadata document zarr writes for the array.
 """
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
-import zarr
 from numcodecs import Zstd
 from zarr.codecs import BytesCodec, ZstdCodec
+from zarr.core.buffer import default_buffer_prototype
+from zarr.core.metadata.v3 import ArrayV3Metadata
 
 
-def _encoders(arr: zarr.Array):
+def _encoders(meta: ArrayV3Metadata):
     """(byte order, zstd or None) of an array coded as bytes [+ zstd], the store's only codecs."""
-    codecs = arr.metadata.codecs
+    codecs = meta.codecs
     if not (1 <= len(codecs) <= 2 and isinstance(codecs[0], BytesCodec)
             and all(isinstance(c, ZstdCodec) for c in codecs[1:])):
-        raise ValueError(f"{arr.path}: codecs {codecs} are not the store's (bytes, then zstd or none)")
+        raise ValueError(f"codecs {codecs} are not the store's (bytes, then zstd or none)")
     order = "<" if codecs[0].endian is None or codecs[0].endian.value == "little" else ">"
     zstd = Zstd(level=codecs[1].level, checksum=codecs[1].checksum) if len(codecs) == 2 else None
     return order, zstd
 
 
-def write_chunk(arr: zarr.Array, folder: Path, coords: tuple[int, ...], data: np.ndarray) -> None:
+def _write_file(path: Path, data) -> None:
+    """Writes a file, making its folder on the first chunk there (a mkdir per chunk costs more)."""
+    try:
+        path.write_bytes(data)
+    except FileNotFoundError:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+
+
+def write_chunk(meta: ArrayV3Metadata, folder: Path, coords: tuple[int, ...], data: np.ndarray) -> None:
     """Writes ``data`` (exactly one chunk's shape, the edge chunks padded with the fill value) as
-    chunk ``coords`` of the array stored in ``folder``."""
-    chunk_shape = arr.metadata.chunk_grid.chunk_shape
+    chunk ``coords`` of the array of metadata ``meta`` stored in ``folder``."""
+    chunk_shape = meta.chunk_grid.chunk_shape
     if tuple(data.shape) != tuple(chunk_shape):
-        raise ValueError(f"a chunk of {arr.path} is {tuple(chunk_shape)}, got {data.shape}")
-    order, zstd = _encoders(arr)
-    path = Path(folder) / arr.metadata.encode_chunk_key(coords)
-    fill = arr.metadata.fill_value
-    if np.all(data == fill):
+        raise ValueError(f"a chunk of {folder} is {tuple(chunk_shape)}, got {data.shape}")
+    order, zstd = _encoders(meta)
+    path = Path(folder) / meta.encode_chunk_key(coords)
+    if np.all(data == meta.fill_value):
         path.unlink(missing_ok=True)
         return
-    raw = np.ascontiguousarray(data, dtype=arr.dtype.newbyteorder(order)).tobytes()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(zstd.encode(raw) if zstd is not None else raw)
+    raw = np.ascontiguousarray(data, dtype=meta.dtype.to_native_dtype().newbyteorder(order))
+    _write_file(path, zstd.encode(raw) if zstd is not None else raw.data)
+
+
+def write_array(like: ArrayV3Metadata, folder: Path, shape: tuple[int, ...]) -> ArrayV3Metadata:
+    """Makes ``folder`` an empty array of ``like``'s kind (data type, chunks, codecs) and
+    ``shape``, replacing what was there, as ``create_array(..., overwrite=True)`` does; returns
+    its metadata, for :func:`write_chunk`."""
+    meta = like.update_shape(shape)
+    if folder.exists():
+        shutil.rmtree(folder)
+    document = meta.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
+    _write_file(Path(folder) / "zarr.json", document)
+    return meta

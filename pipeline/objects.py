@@ -25,6 +25,7 @@ points of the objects chosen for pasting on demand.
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import os
 from dataclasses import dataclass
@@ -34,9 +35,10 @@ import numba as nb
 import numcodecs
 import numpy as np
 import zarr
-from wysiwyg.pipeline.chunks import write_chunk
+from wysiwyg.pipeline.chunks import write_array, write_chunk
 from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex
 from wysiwyg.pipeline.sweeps import SampleSweeps
+from zarr.core.metadata.v3 import ArrayV3Metadata
 from zarr.core.sync import sync
 
 MOVING_SPEED = 0.5  # m/s: above it an object is cropped per sweep
@@ -229,17 +231,24 @@ def create_arrays(root: zarr.Group, n_samples: int, max_boxes: int) -> None:
     root.create_group(POINTS_GROUP)
 
 
-def write_sample(points: zarr.Group, counts: zarr.Array, folder: Path, i: int, part: SampleObjects) -> None:
+@functools.cache
+def _points_layout() -> ArrayV3Metadata:
+    """The metadata zarr gives a sample's array of object points (its shape aside)."""
+    return zarr.create_array(store=zarr.storage.MemoryStore(), shape=(1, 5), dtype="float32",
+                             chunks=(ROWS_PER_CHUNK, 5), compressors=None).metadata
+
+
+def write_sample(counts: ArrayV3Metadata, folder: Path, i: int, part: SampleObjects) -> None:
     """Worker side: sample i's objects (points first, then the counts that point at them), the
-    chunks straight to their files (``folder`` holds the store; points is its POINTS_GROUP)."""
+    array and its chunks straight to their files (``folder`` holds the store, ``counts`` is the
+    metadata of its COUNTS_ARRAY)."""
     if len(part.points):
-        arr = points.create_array(str(i), shape=part.points.shape, dtype="float32",
-                                              chunks=(ROWS_PER_CHUNK, 5), compressors=None, overwrite=True)
+        meta = write_array(_points_layout(), folder / POINTS_GROUP / str(i), part.points.shape)
         padded = np.zeros((-(-len(part.points) // ROWS_PER_CHUNK) * ROWS_PER_CHUNK, 5), np.float32)
         padded[:len(part.points)] = part.points  # the edge chunk is stored whole, as zarr stores it
         for c, chunk in enumerate(padded.reshape(-1, ROWS_PER_CHUNK, 5)):
-            write_chunk(arr, folder / POINTS_GROUP / str(i), (c, 0), chunk)
-    row = np.zeros(counts.metadata.chunk_grid.chunk_shape, np.int32)
+            write_chunk(meta, folder / POINTS_GROUP / str(i), (c, 0), chunk)
+    row = np.zeros(counts.chunk_grid.chunk_shape, np.int32)
     row[0, :len(part.num_points)] = part.num_points
     write_chunk(counts, folder / COUNTS_ARRAY, (i, 0), row)
 

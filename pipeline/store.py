@@ -22,6 +22,7 @@ sample's status is written last, so a sample is complete with all of its arrays 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from importlib.metadata import version as package_version
 from pathlib import Path
@@ -225,6 +226,11 @@ class VisibilityStore:
     def spec(self) -> StoreSpec:
         return StoreSpec.from_attrs(dict(self.group.attrs))
 
+    @functools.cached_property
+    def holds_objects(self) -> bool:
+        """Whether the store holds the object database (train split)."""
+        return self.spec.objects
+
     def check_compatible(self, spec: StoreSpec) -> None:
         """Refuses a store made with another grid, sweeps, log-odds rule or dataset."""
         mine = self.spec
@@ -266,15 +272,14 @@ class VisibilityStore:
                      sample_objects: objects.SampleObjects | None = None) -> None:
         """Writes one sample's volumes (and objects), then marks it complete (so a killed write is
         redone); each chunk straight to its file (:func:`chunks.write_chunk`: zarr's bytes)."""
-        if self.spec.objects:
+        if self.holds_objects:
             if sample_objects is None:
                 raise StoreError(f"{self.path} holds an object database: sample {i} needs its objects")
-            objects.write_sample(self.node(objects.POINTS_GROUP), self.node(objects.COUNTS_ARRAY), self.path, i,
-                                 sample_objects)
+            objects.write_sample(self.node(objects.COUNTS_ARRAY).metadata, self.path, i, sample_objects)
         for name, volume in (("instantaneous", instantaneous), ("temporal", temporal)):
-            write_chunk(self.node(name), self.path / name, (i, 0, 0, 0), volume[None])
-        write_chunk(self.node("nonfinite"), self.path / "nonfinite", (i,), np.array([nonfinite], np.int32))
-        write_chunk(self.node("status"), self.path / "status", (i,), np.array([COMPLETE], np.int8))
+            write_chunk(self.node(name).metadata, self.path / name, (i, 0, 0, 0), volume[None])
+        write_chunk(self.node("nonfinite").metadata, self.path / "nonfinite", (i,), np.array([nonfinite], np.int32))
+        write_chunk(self.node("status").metadata, self.path / "status", (i,), np.array([COMPLETE], np.int8))
 
     def mark_bad(self, i: int) -> None:
         self.node("status")[i] = BAD

@@ -44,6 +44,9 @@ def test_direct_chunk_writes_equal_zarrs_bytes(tiny_train_store: Path, tmp_path:
         (5, rng.integers(-1, 2, shape).astype(np.int8), rng.integers(0, 256, shape).astype(np.uint8), 0,
          np.array([objects.ROWS_PER_CHUNK + 17, 3][:max_boxes], np.int32)),
         (6, np.zeros(shape, np.int8), np.zeros(shape, np.uint8), 0, np.zeros(2, np.int32)),
+        # sample 5 written again, smaller (a rebuilt database): its old chunks go, as zarr's overwrite
+        (5, rng.integers(-1, 2, shape).astype(np.int8), rng.integers(0, 256, shape).astype(np.uint8), 1,
+         np.array([9, 0][:max_boxes], np.int32)),
     ]
     for i, inst, temporal, nonfinite, counts in cases:
         points = rng.normal(0, 10, (int(counts.sum()), 5)).astype(np.float32)
@@ -56,3 +59,4 @@ def test_direct_chunk_writes_equal_zarrs_bytes(tiny_train_store: Path, tmp_path:
     again = VisibilityStore.open(ours)
     np.testing.assert_array_equal(again.instantaneous(3), cases[0][1])
     assert again.status()[[3, 5, 6]].tolist() == [COMPLETE] * 3
+    assert again.group[objects.POINTS_GROUP]["5"].shape == (9, 5) and not (ours / "objects" / "5" / "c" / "1").exists()
