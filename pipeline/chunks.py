@@ -1,4 +1,5 @@
-"""Writing zarr arrays' chunks and metadata straight to their files, as zarr would write them.
+"""Writing zarr arrays' chunks and metadata straight to their files, as zarr would write them,
+and reading the store's per-sample records back the same way.
 
 A sample's write is a handful of chunks and one new array; zarr's ``__setitem__`` and
 ``create_array`` spend more on their per-call path (the event loop, a thread hop per codec or
@@ -14,6 +15,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import zarr
 from numcodecs import Zstd
 from zarr.codecs import BytesCodec, ZstdCodec
 from zarr.core.buffer import default_buffer_prototype
@@ -65,3 +67,38 @@ def write_array(like: ArrayV3Metadata, folder: Path, shape: tuple[int, ...]) -> 
     document = meta.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
     _write_file(Path(folder) / "zarr.json", document)
     return meta
+
+
+def read_chunk(meta: ArrayV3Metadata, folder: Path, coords: tuple[int, ...]) -> np.ndarray:
+    """Chunk ``coords`` of the array of metadata ``meta`` stored in ``folder``, decoded by the
+    array's own codecs (the fill value where no file was written)."""
+    order, zstd = _encoders(meta)
+    chunk_shape = tuple(meta.chunk_grid.chunk_shape)
+    dtype = meta.dtype.to_native_dtype()
+    try:
+        raw = (Path(folder) / meta.encode_chunk_key(coords)).read_bytes()
+    except FileNotFoundError:
+        return np.full(chunk_shape, meta.fill_value, dtype)
+    data = zstd.decode(raw) if zstd is not None else raw
+    if len(data) != int(np.prod(chunk_shape)) * dtype.itemsize:
+        raise ValueError(f"{folder}: chunk {coords} holds {len(data)} bytes, not a chunk of {chunk_shape} {dtype}")
+    return np.frombuffer(data, dtype.newbyteorder(order)).reshape(chunk_shape).astype(dtype, copy=False)
+
+
+def read_rows(arr: zarr.Array, folder: Path) -> np.ndarray:
+    """The whole of an array stored in ``folder``. One chunked a row a chunk (the store's
+    per-sample records) is read chunk after chunk here, a tenth of zarr's time for tens of
+    thousands of small chunks; any other, and one with other codecs, through zarr."""
+    meta = arr.metadata
+    try:
+        _encoders(meta)
+    except ValueError:
+        return arr[...]
+    shape, chunk_shape = tuple(meta.shape), tuple(meta.chunk_grid.chunk_shape)
+    if chunk_shape[0] != 1 or chunk_shape[1:] != shape[1:]:
+        return arr[...]
+    out = np.empty(shape, meta.dtype.to_native_dtype())
+    rest = (0,) * (len(shape) - 1)
+    for i in range(shape[0]):
+        out[i] = read_chunk(meta, folder, (i, *rest))[0]
+    return out

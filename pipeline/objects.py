@@ -35,7 +35,7 @@ import numba as nb
 import numcodecs
 import numpy as np
 import zarr
-from wysiwyg.pipeline.chunks import write_array, write_chunk
+from wysiwyg.pipeline.chunks import read_rows, write_array, write_chunk
 from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex
 from wysiwyg.pipeline.sweeps import SampleSweeps
 from zarr.core.metadata.v3 import ArrayV3Metadata
@@ -253,9 +253,10 @@ def write_sample(counts: ArrayV3Metadata, folder: Path, i: int, part: SampleObje
     write_chunk(counts, folder / COUNTS_ARRAY, (i, 0), row)
 
 
-def read_counts(root: zarr.Group) -> np.ndarray:
-    """(N, M) the per-box point counts of every sample (one read of N one-sample chunks)."""
-    return root[COUNTS_ARRAY][...]
+def read_counts(root: zarr.Group, folder: Path) -> np.ndarray:
+    """(N, M) the per-box point counts of every sample (N one-sample chunks; ``folder`` holds the
+    store)."""
+    return read_rows(root[COUNTS_ARRAY], Path(folder) / COUNTS_ARRAY)
 
 
 def missing_samples(counts: np.ndarray, path: Path, samples: np.ndarray) -> np.ndarray:
@@ -458,7 +459,7 @@ def open_objects(root: zarr.Group, index: SampleIndex, samples: np.ndarray, stor
     if COUNTS_ARRAY not in root or not root.attrs.get("objects", False):
         raise ObjectDatabaseError(f"{store_path} has no object database (it was preprocessed with --no-objects, "
                                   f"or is not a train split); rebuild it with: {rebuild}")
-    counts = read_counts(root)
+    counts = read_counts(root, store_path)
     lost = missing_samples(counts, store_path, samples)
     if len(lost):
         raise ObjectDatabaseError(f"{store_path}: the object points of {len(lost)} samples are missing (first: "

@@ -290,7 +290,7 @@ def preprocess(dataroot: Path, split: str, cfg: Config, store_path: Path | None 
     status = store.status()
     todo = np.flatnonzero(status != COMPLETE)
     if with_objects:
-        lost = object_db.missing_samples(object_db.read_counts(store.group), store_path,
+        lost = object_db.missing_samples(object_db.read_counts(store.group, store_path), store_path,
                                          np.flatnonzero(status == COMPLETE))
         todo = np.union1d(todo, lost).astype(np.int64)
     jobs = plan(index, todo, dataroot, with_objects)
@@ -311,7 +311,7 @@ def preprocess(dataroot: Path, split: str, cfg: Config, store_path: Path | None 
         store.record_bad(bad)
     n_objects = 0
     if with_objects:
-        n_objects = int((object_db.read_counts(store.group)[store.status() == COMPLETE] > 0).sum())
+        n_objects = int((object_db.read_counts(store.group, store_path)[store.status() == COMPLETE] > 0).sum())
     return PreprocessSummary(store_path, version, split_name, len(index), len(jobs),
                              dict(store.group.attrs.get("bad_samples", {})),
-                             int(store.group["nonfinite"][...].sum()), n_objects, time.perf_counter() - start)
+                             int(store.nonfinite().sum()), n_objects, time.perf_counter() - start)

@@ -32,7 +32,7 @@ import numba as nb
 import numpy as np
 import zarr
 from wysiwyg.pipeline import objects
-from wysiwyg.pipeline.chunks import write_chunk
+from wysiwyg.pipeline.chunks import read_rows, write_chunk
 from wysiwyg.pipeline.classes import DETECTION_CLASSES
 from wysiwyg.pipeline.config import COUNT_BITS, COUNTS_MAX_SWEEPS, Grid, LogOddsConfig, SweepConfig
 from wysiwyg.pipeline.nuscenes_index import Boxes, SampleIndex
@@ -266,7 +266,12 @@ class VisibilityStore:
         return int(self.group["status"].shape[0])
 
     def status(self) -> np.ndarray:
-        return self.group["status"][...]
+        """(N,) int8 each sample's PENDING, COMPLETE or BAD."""
+        return read_rows(self.node("status"), self.path / "status")
+
+    def nonfinite(self) -> np.ndarray:
+        """(N,) int32 the non-finite points dropped from each sample."""
+        return read_rows(self.node("nonfinite"), self.path / "nonfinite")
 
     def write_sample(self, i: int, instantaneous: np.ndarray, temporal: np.ndarray, nonfinite: int,
                      sample_objects: objects.SampleObjects | None = None) -> None:

@@ -60,3 +60,25 @@ def test_direct_chunk_writes_equal_zarrs_bytes(tiny_train_store: Path, tmp_path:
     np.testing.assert_array_equal(again.instantaneous(3), cases[0][1])
     assert again.status()[[3, 5, 6]].tolist() == [COMPLETE] * 3
     assert again.group[objects.POINTS_GROUP]["5"].shape == (9, 5) and not (ours / "objects" / "5" / "c" / "1").exists()
+
+
+def test_the_per_sample_records_read_directly_equal_zarrs_reads(tiny_train_store: Path, tmp_path: Path) -> None:
+    from wysiwyg.pipeline.chunks import read_rows
+    from wysiwyg.pipeline.store import BAD
+
+    path = tmp_path / "records.zarr"
+    source = VisibilityStore.open(tiny_train_store)
+    VisibilityStore.create(path, source.spec, source.index)
+    store = VisibilityStore.open(path, mode="r+")
+    shape = store.spec.grid.shape
+    empty = objects.SampleObjects(np.zeros((0, 5), np.float32), np.zeros(0, np.int32))
+    store.write_sample(2, np.zeros(shape, np.int8), np.zeros(shape, np.uint8), 7, empty)
+    store.mark_bad(4)  # through zarr; the other samples were never written (the fill value)
+    root = zarr.open_group(str(path))
+    for name in ("status", "nonfinite", objects.COUNTS_ARRAY, "index/sweep_count"):
+        np.testing.assert_array_equal(read_rows(root[name], path / name), root[name][...], err_msg=name)
+    assert store.status()[[2, 4, 5]].tolist() == [COMPLETE, BAD, 0] and store.nonfinite()[2] == 7
+    # an array chunked otherwise is read through zarr
+    other = root.create_array("other", shape=(10, 3), dtype="int32", chunks=(4, 3))
+    other[...] = np.arange(30).reshape(10, 3)
+    np.testing.assert_array_equal(read_rows(other, path / "other"), np.arange(30).reshape(10, 3))
