@@ -11,8 +11,11 @@ samples_per_s_2_workers).
 
 Needs a dataset (`make demo` writes the synthetic mini set to data/nuscenes). Each run writes a
 fresh store in a temporary folder; the local cluster's start and the devkit index (built once on
-the client) are not timed, the workers' first compile (or numba cache load) is. The one- and
-two-worker runs alternate, --repeats times each, and each size's best rate counts.
+the client) are not timed. What a worker's first sample pays once (the imports, the kernels' load
+from numba's cache) is timed apart, before the samples, and the rates are those of the samples:
+the rate a split of tens of thousands of samples runs at. The table also gives each run's rate
+with that start added. The one- and two-worker runs alternate, --repeats times each, and each
+size's best rate counts.
 """
 
 from __future__ import annotations
@@ -35,15 +38,38 @@ from wysiwyg.pipeline.sweeps import load_sample_sweeps
 TRAINVAL_SAMPLES = 34_149
 
 
-def run(dataroot: Path, split: str, cfg, workers: int, folder: Path, repeat: int) -> tuple[float, int, dict]:
+def start_worker(grid, logodds) -> float:
+    """Worker side: what a worker's first sample pays once, timed apart: the imports and the
+    kernels' load from numba's cache (or their compile), here on a two-point sample of the grid."""
+    t0 = time.perf_counter()
+    import numpy as np
+    from numcodecs import Zstd
+    from wysiwyg.pipeline import objects, preprocess, sweeps
+    from wysiwyg.pipeline.nuscenes_index import Boxes
+
+    raw = np.array([[3.0, 1.0, 0.0, 0.0, 0.0], [-3.0, 2.0, 0.5, 0.0, 0.0]], np.float32)
+    points = np.empty_like(raw)
+    sweeps._prepare_sweep(raw, np.eye(4), 0.0, 1.0, points)
+    preprocess.compute_volumes([points, points], np.zeros((2, 3)), grid, logodds, 1)
+    one = np.zeros(1, np.int64)
+    boxes = Boxes(np.array([[3.0, 1.0, 0.0, 2.0, 4.0, 2.0, 0.0]]), np.zeros((1, 2)), one, one, one,
+                  np.array([b""]), np.array([b""]))
+    objects.extract_objects(sweeps.SampleSweeps([points, points], np.zeros((2, 3)), np.zeros(2)), boxes)
+    Zstd(level=3).encode(points)
+    return time.perf_counter() - t0
+
+
+def run(dataroot: Path, split: str, cfg, workers: int, folder: Path, repeat: int) -> tuple[float, float, int, dict]:
+    """(seconds of the samples, seconds of the workers' start, samples, bytes per sample)."""
     store = folder / f"w{workers}-{repeat}.zarr"
     with local_cluster(workers) as client:
+        start = max(client.run(start_worker, cfg.grid, cfg.logodds).values())  # in parallel on every worker
         started: list[float] = []  # timed from the plan on: the devkit index is built once per split
         summary = preprocess(dataroot, split, cfg, store_path=store,
                              executor=lambda jobs, settings: execute_dask(jobs, settings, client),
                              on_start=lambda total, todo: started.append(time.perf_counter()))
         seconds = time.perf_counter() - started[0]
-    return seconds, summary.samples, VisibilityStore.open(store).bytes_per_sample()
+    return seconds, start, summary.samples, VisibilityStore.open(store).bytes_per_sample()
 
 
 def stages(dataroot: Path, split: str, cfg, samples: int, folder: Path) -> dict[str, float]:
@@ -85,17 +111,20 @@ def main() -> None:
     if not args.dataroot.exists():
         sys.exit(f"{args.dataroot} not found: run `make demo` or `wysiwyg simulate --dataroot {args.dataroot}`")
     cfg = load_config(args.config)
-    rows, rates = [], {}
+    rows, rates, with_start, starts = [], {}, {}, []
     with tempfile.TemporaryDirectory() as tmp:
         per_stage = stages(args.dataroot, args.split, cfg, args.samples, Path(tmp))
         # alternated and the best of each kept: the two rates then see the same machine, whose
         # speed drifts by a tenth over a minute on shared hosts
         for repeat in range(args.repeats):
             for workers in (1, 2):
-                seconds, samples, size = run(args.dataroot, args.split, cfg, workers, Path(tmp), repeat)
+                seconds, start, samples, size = run(args.dataroot, args.split, cfg, workers, Path(tmp), repeat)
                 rates[workers] = max(rates.get(workers, 0.0), samples / seconds)
-                rows.append((workers, samples, f"{seconds:.1f}", f"{samples / seconds:.2f}",
-                             f"{size['instantaneous'] / 1e3:.0f}", f"{size['temporal'] / 1e3:.0f}",
+                with_start[workers] = max(with_start.get(workers, 0.0), samples / (seconds + start))
+                starts.append(start)
+                rows.append((workers, samples, f"{seconds:.1f}", f"{samples / seconds:.2f}", f"{start:.2f}",
+                             f"{samples / (seconds + start):.2f}", f"{size['instantaneous'] / 1e3:.0f}",
+                             f"{size['temporal'] / 1e3:.0f}",
                              f"{(size['instantaneous'] + size['temporal']) / 1e3:.0f}"))
     total_kb = float(rows[-1][-1])
     print(f"machine: {machine()}")
@@ -105,15 +134,19 @@ def main() -> None:
     print(table([(k.removesuffix("_ms"), f"{v:.1f}", f"{v / per_stage['raycast_ms']:.2f}")
                  for k, v in per_stage.items()], ("stage", "ms per sample", "x raycast")))
     print()
-    print(table(rows, ("workers", "samples", "s", "samples/s", "KB instantaneous", "KB temporal", "KB both")))
+    print(table(rows, ("workers", "samples", "s", "samples/s", "worker start s", "samples/s with start",
+                       "KB instantaneous", "KB temporal", "KB both")))
     print()
-    print(f"scaling 1 -> 2 workers, best of {args.repeats} each: {rates[2] / rates[1]:.2f}x (target >= 1.8x)")
+    print(f"scaling 1 -> 2 workers, best of {args.repeats} each: {rates[2] / rates[1]:.2f}x (target >= 1.8x); "
+          f"with the workers' start: {with_start[2] / with_start[1]:.2f}x")
     print(f"store per sample: {total_kb:.0f} KB (target <= 500 KB at the paper grid)")
     print(f"projection for nuScenes trainval ({TRAINVAL_SAMPLES} samples) on this machine, 2 workers: "
           f"{TRAINVAL_SAMPLES / rates[2] / 3600:.1f} h, {TRAINVAL_SAMPLES * total_kb / 1e6:.1f} GB")
     print(f"on 16 workers at one worker's rate each: {TRAINVAL_SAMPLES / (16 * rates[1]) / 3600:.2f} h")
     if args.json:
         figures = {**per_stage, "samples_per_s_1_worker": rates[1], "samples_per_s_2_workers": rates[2],
+                   "worker_start_s": statistics.median(starts), "samples_per_s_1_worker_with_start": with_start[1],
+                   "samples_per_s_2_workers_with_start": with_start[2],
                    "split": args.split, "config": cfg.name, "machine": machine()}
         args.json.write_text(json.dumps(figures, indent=1) + "\n")
         print(f"figures: {args.json}")
