@@ -167,7 +167,15 @@ def _in_moving_boxes(points, starts, dts, boxes, velocity):
             order[q] = i
             xyz[q, 0], xyz[q, 1], xyz[q, 2] = points[i, 0], points[i, 1], points[i, 2]
             fill[b] = q + 1
-    hits = np.empty(max(1024, n // 2), dtype=np.int64)  # each box's points, in the bins' order (room for most)
+    # room for every candidate (a rectangle's row of bins is a run of consecutive bins, its points
+    # one run of the binned), so the loop of the tests never grows the list
+    room = 0
+    for j in range(k):
+        for g in range(groups):
+            for by in range(rects[j, g, 2], rects[j, g, 3] + 1):
+                row = g * bins + by * nx
+                room += start[row + rects[j, g, 1] + 1] - start[row + rects[j, g, 0]]
+    hits = np.empty(room, dtype=np.int64)  # each box's points, in the bins' order
     t = 0
     for j in range(k):
         w, l, h, yaw, r = boxes[j, 3], boxes[j, 4], boxes[j, 5], boxes[j, 6], radius[j]
@@ -176,16 +184,11 @@ def _in_moving_boxes(points, starts, dts, boxes, velocity):
             cx, cy, cz = boxes[j, 0] - velocity[j, 0] * dts[g], boxes[j, 1] - velocity[j, 1] * dts[g], boxes[j, 2]
             bx0, bx1, by0, by1 = rects[j, g, 0], rects[j, g, 1], rects[j, g, 2], rects[j, g, 3]
             for by in range(by0, by1 + 1):
-                for bx in range(bx0, bx1 + 1):
-                    b = g * bins + by * nx + bx
-                    for q in range(start[b], start[b + 1]):
-                        if _inside(xyz[q, 0], xyz[q, 1], xyz[q, 2], cx, cy, cz, w / 2, l / 2, h / 2, c, s, r):
-                            if t == hits.shape[0]:
-                                grown = np.empty(2 * t, dtype=np.int64)
-                                grown[:t] = hits
-                                hits = grown
-                            hits[t] = order[q]
-                            t += 1
+                row = g * bins + by * nx
+                for q in range(start[row + bx0], start[row + bx1 + 1]):
+                    if _inside(xyz[q, 0], xyz[q, 1], xyz[q, 2], cx, cy, cz, w / 2, l / 2, h / 2, c, s, r):
+                        hits[t] = order[q]
+                        t += 1
         ptr[j + 1] = t
     # back into point order within each box: one stable counting sort of all the hits by point,
     # then each hit to its box's next slot (sorting each box's list alone cost more)
