@@ -61,18 +61,19 @@ def write_array(like: ArrayV3Metadata, folder: Path, shape: tuple[int, ...]) -> 
     """Makes ``folder`` an empty array of ``like``'s kind (data type, chunks, codecs) and
     ``shape``, replacing what was there, as ``create_array(..., overwrite=True)`` does; returns
     its metadata, for :func:`write_chunk`."""
-    meta = like.update_shape(shape)
+    meta, folder = like.update_shape(shape), Path(folder)
     if folder.exists():
         shutil.rmtree(folder)
     document = meta.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
-    _write_file(Path(folder) / "zarr.json", document)
+    _write_file(folder / "zarr.json", document)
     return meta
 
 
-def read_chunk(meta: ArrayV3Metadata, folder: Path, coords: tuple[int, ...]) -> np.ndarray:
+def read_chunk(meta: ArrayV3Metadata, folder: Path, coords: tuple[int, ...], encoders=None) -> np.ndarray:
     """Chunk ``coords`` of the array of metadata ``meta`` stored in ``folder``, decoded by the
-    array's own codecs (the fill value where no file was written)."""
-    order, zstd = _encoders(meta)
+    array's own codecs (the fill value where no file was written); ``encoders`` is
+    ``_encoders(meta)`` when the caller has it."""
+    order, zstd = encoders or _encoders(meta)
     chunk_shape = tuple(meta.chunk_grid.chunk_shape)
     dtype = meta.dtype.to_native_dtype()
     try:
@@ -90,8 +91,10 @@ def read_rows(arr: zarr.Array, folder: Path) -> np.ndarray:
     per-sample records) is read chunk after chunk here, a tenth of zarr's time for tens of
     thousands of small chunks; any other, and one with other codecs, through zarr."""
     meta = arr.metadata
+    if not isinstance(meta, ArrayV3Metadata):
+        return arr[...]
     try:
-        _encoders(meta)
+        encoders = _encoders(meta)
     except ValueError:
         return arr[...]
     shape, chunk_shape = tuple(meta.shape), tuple(meta.chunk_grid.chunk_shape)
@@ -100,5 +103,5 @@ def read_rows(arr: zarr.Array, folder: Path) -> np.ndarray:
     out = np.empty(shape, meta.dtype.to_native_dtype())
     rest = (0,) * (len(shape) - 1)
     for i in range(shape[0]):
-        out[i] = read_chunk(meta, folder, (i, *rest))[0]
+        out[i] = read_chunk(meta, folder, (i, *rest), encoders)[0]
     return out

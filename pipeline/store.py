@@ -277,9 +277,12 @@ class VisibilityStore:
                      sample_objects: objects.SampleObjects | None = None) -> None:
         """Writes one sample's volumes (and objects), then marks it complete (so a killed write is
         redone); each chunk straight to its file (:func:`chunks.write_chunk`: zarr's bytes)."""
+        if self.holds_objects and sample_objects is None:
+            raise StoreError(f"{self.path} holds an object database: sample {i} needs its objects")
+        # a sample written again (a task retried after its worker died) is not complete until its
+        # last chunk is back: a kill in between leaves it to be redone, not half-written and marked
+        write_chunk(self.node("status").metadata, self.path / "status", (i,), np.array([PENDING], np.int8))
         if self.holds_objects:
-            if sample_objects is None:
-                raise StoreError(f"{self.path} holds an object database: sample {i} needs its objects")
             objects.write_sample(self.node(objects.COUNTS_ARRAY).metadata, self.path, i, sample_objects)
         for name, volume in (("instantaneous", instantaneous), ("temporal", temporal)):
             write_chunk(self.node(name).metadata, self.path / name, (i, 0, 0, 0), volume[None])

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zarr
 from wysiwyg.pipeline import objects
 from wysiwyg.pipeline.store import COMPLETE, VisibilityStore
@@ -82,3 +83,27 @@ def test_the_per_sample_records_read_directly_equal_zarrs_reads(tiny_train_store
     other = root.create_array("other", shape=(10, 3), dtype="int32", chunks=(4, 3))
     other[...] = np.arange(30).reshape(10, 3)
     np.testing.assert_array_equal(read_rows(other, path / "other"), np.arange(30).reshape(10, 3))
+
+
+def test_a_sample_written_again_is_not_complete_until_its_last_chunk(tiny_train_store: Path, tmp_path: Path,
+                                                                      monkeypatch) -> None:
+    """A task retried after its worker died writes its finished samples again; a kill in the
+    middle of such a rewrite must leave the sample to be redone, not marked complete."""
+    from wysiwyg.pipeline.store import PENDING
+
+    path = tmp_path / "rewrite.zarr"
+    source = VisibilityStore.open(tiny_train_store)
+    VisibilityStore.create(path, source.spec, source.index)
+    store = VisibilityStore.open(path, mode="r+")
+    shape = store.spec.grid.shape
+    part = objects.SampleObjects(np.ones((9, 5), np.float32), np.array([9], np.int32))
+    store.write_sample(1, np.ones(shape, np.int8), np.ones(shape, np.uint8), 0, part)
+    assert store.status()[1] == COMPLETE
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(objects, "write_sample", killed)  # the rewrite stops inside the objects' write
+    with pytest.raises(KeyboardInterrupt):
+        store.write_sample(1, np.ones(shape, np.int8), np.ones(shape, np.uint8), 0, part)
+    assert store.status()[1] == PENDING
