@@ -48,12 +48,14 @@ demo: install
 	@echo "README pictures: $(BIN)/python docs/make_pictures.py $(OUT)/inspect"
 
 # The center head trained as the demo trains the anchor heads, on the demo's stores (made first
-# by `make demo` when they are missing), then the two side by side.
+# by `make demo` when they are missing), then the two side by side. DEMO_CENTER_FLAGS: more
+# `wysiwyg train` options, e.g. --release-recipe.
+DEMO_CENTER_FLAGS ?=
 demo-center: install
 	@test -f $(STORE_VAL)/zarr.json || $(MAKE) -f $(THIS_MAKEFILE) demo
 	rm -rf runs/demo-center
 	$(BIN)/wysiwyg train --config center_$(CONFIG) --store $(STORE_TRAIN) --out runs/demo-center \
-		--epochs $(DEMO_EPOCHS) --workers 1 --quiet
+		--epochs $(DEMO_EPOCHS) --workers 1 --quiet $(DEMO_CENTER_FLAGS)
 	$(BIN)/wysiwyg evaluate --run runs/demo-center --store $(STORE_VAL) --no-curves
 	@test -d runs/demo/eval-mini_val && $(BIN)/wysiwyg compare runs/demo runs/demo-center --name "anchor (tiny)" \
 		--name "center (center_tiny)" --out $(OUT)/demo_center_compare.png || true

@@ -10,8 +10,8 @@ the two throughputs (read_ms, raycast_ms, objects_ms, write_ms, total_ms, sample
 samples_per_s_2_workers).
 
 Needs a dataset (`make demo` writes the synthetic mini set to data/nuscenes). Each run writes a
-fresh store in a temporary folder; the local cluster's start and the devkit index (built once on
-the client) are not timed. What a worker's first sample pays once (the imports, the kernels' load
+fresh store in a temporary folder; the local cluster's start and the devkit index (built once for
+all runs) are not timed. What a worker's first sample pays once (the imports, the kernels' load
 from numba's cache) is timed apart, before the samples, and the rates are those of the samples:
 the rate a split of tens of thousands of samples runs at. The table also gives each run's rate
 with that start added. The one- and two-worker runs alternate, --repeats times each, and each
@@ -28,51 +28,57 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 from common import machine, table
 from wysiwyg.pipeline import objects as object_db
 from wysiwyg.pipeline.config import load_config
-from wysiwyg.pipeline.preprocess import compute_volumes, execute_dask, local_cluster, open_store, preprocess
+from wysiwyg.pipeline.preprocess import (
+    TRAIN_SPLITS,
+    Job,
+    Prepared,
+    compute_volumes,
+    execute_dask,
+    local_cluster,
+    open_store,
+    plan,
+    prepare,
+    preprocess,
+)
 from wysiwyg.pipeline.store import VisibilityStore
 from wysiwyg.pipeline.sweeps import load_sample_sweeps
 
 TRAINVAL_SAMPLES = 34_149
 
 
-def start_worker(grid, logodds) -> float:
-    """Worker side: what a worker's first sample pays once, timed apart: the imports and the
-    kernels' load from numba's cache (or their compile), here on a two-point sample of the grid."""
-    t0 = time.perf_counter()
-    import numpy as np
+def start_worker(job: Job, cfg) -> None:
+    """Worker side: what a worker's first sample pays once (the imports, the kernels' load from
+    numba's cache or their compile), paid here on the split's first sample, the write aside."""
     from numcodecs import Zstd
-    from wysiwyg.pipeline import objects, preprocess, sweeps
-    from wysiwyg.pipeline.nuscenes_index import Boxes
 
-    raw = np.array([[3.0, 1.0, 0.0, 0.0, 0.0], [-3.0, 2.0, 0.5, 0.0, 0.0]], np.float32)
-    points = np.empty_like(raw)
-    sweeps._prepare_sweep(raw, np.eye(4), 0.0, 1.0, points)
-    preprocess.compute_volumes([points, points], np.zeros((2, 3)), grid, logodds, 1)
-    one = np.zeros(1, np.int64)
-    boxes = Boxes(np.array([[3.0, 1.0, 0.0, 2.0, 4.0, 2.0, 0.0]]), np.zeros((1, 2)), one, one, one,
-                  np.array([b""]), np.array([b""]))
-    objects.extract_objects(sweeps.SampleSweeps([points, points], np.zeros((2, 3)), np.zeros(2)), boxes)
-    Zstd(level=3).encode(points)
-    return time.perf_counter() - t0
+    sample = load_sample_sweeps(list(job.files), job.transforms, job.dts, cfg.sweeps.near_radius)
+    inst, _ = compute_volumes(sample.points, sample.origins, cfg.grid, cfg.logodds, 1)
+    if job.boxes is not None:
+        object_db.extract_objects(sample, job.boxes)
+    Zstd(level=3).encode(inst)
 
 
-def run(dataroot: Path, split: str, cfg, workers: int, folder: Path, repeat: int) -> tuple[float, float, int, dict]:
+def run(prepared: Prepared, cfg, workers: int, folder: Path, repeat: int) -> tuple[float, float, int, dict]:
     """(seconds of the samples, seconds of the workers' start, samples, bytes per sample)."""
     store = folder / f"w{workers}-{repeat}.zarr"
+    first = plan(prepared.index, np.arange(1), prepared.dataroot, prepared.split in TRAIN_SPLITS)[0]
     with local_cluster(workers) as client:
-        start = max(client.run(start_worker, cfg.grid, cfg.logodds).values())  # in parallel on every worker
-        started: list[float] = []  # timed from the plan on: the devkit index is built once per split
-        summary = preprocess(dataroot, split, cfg, store_path=store,
+        t0 = time.perf_counter()
+        client.run(start_worker, first, cfg)  # on every worker at once
+        start = time.perf_counter() - t0
+        started: list[float] = []  # timed from the plan on
+        summary = preprocess(prepared.dataroot, prepared.split, cfg, store_path=store, prepared=prepared,
                              executor=lambda jobs, settings: execute_dask(jobs, settings, client),
                              on_start=lambda total, todo: started.append(time.perf_counter()))
         seconds = time.perf_counter() - started[0]
     return seconds, start, summary.samples, VisibilityStore.open(store).bytes_per_sample()
 
 
-def stages(dataroot: Path, split: str, cfg, samples: int, folder: Path) -> dict[str, float]:
+def stages(prepared: Prepared, cfg, samples: int, folder: Path) -> dict[str, float]:
     """Median ms per sample of each stage of run_job, in this process on one thread."""
     import numba
 
@@ -95,7 +101,8 @@ def stages(dataroot: Path, split: str, cfg, samples: int, folder: Path) -> dict[
                     times[key].append(1e3 * seconds)
         return iter(())
 
-    preprocess(dataroot, split, cfg, store_path=folder / "stages.zarr", executor=executor)
+    preprocess(prepared.dataroot, prepared.split, cfg, store_path=folder / "stages.zarr", executor=executor,
+               prepared=prepared)
     return {key: statistics.median(v) for key, v in times.items()}
 
 
@@ -111,14 +118,15 @@ def main() -> None:
     if not args.dataroot.exists():
         sys.exit(f"{args.dataroot} not found: run `make demo` or `wysiwyg simulate --dataroot {args.dataroot}`")
     cfg = load_config(args.config)
+    prepared = prepare(args.dataroot, args.split, cfg)  # the devkit index, once for every run
     rows, rates, with_start, starts = [], {}, {}, []
     with tempfile.TemporaryDirectory() as tmp:
-        per_stage = stages(args.dataroot, args.split, cfg, args.samples, Path(tmp))
+        per_stage = stages(prepared, cfg, args.samples, Path(tmp))
         # alternated and the best of each kept: the two rates then see the same machine, whose
         # speed drifts by a tenth over a minute on shared hosts
         for repeat in range(args.repeats):
             for workers in (1, 2):
-                seconds, start, samples, size = run(args.dataroot, args.split, cfg, workers, Path(tmp), repeat)
+                seconds, start, samples, size = run(prepared, cfg, workers, Path(tmp), repeat)
                 rates[workers] = max(rates.get(workers, 0.0), samples / seconds)
                 with_start[workers] = max(with_start.get(workers, 0.0), samples / (seconds + start))
                 starts.append(start)

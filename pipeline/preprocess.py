@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import logging
+import os
 import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
@@ -206,10 +207,16 @@ def local_cluster(workers: int) -> Iterator:
     from distributed import Client, LocalCluster
 
     settings = {**QUIET_CLUSTER, **{f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in WORKER_MALLOC.items()}}
+    environ = dict(os.environ)
     with dask.config.set(settings), LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                                  dashboard_address=":0", silence_logs=logging.ERROR) as cluster, \
             Client(cluster) as client:
         client.wait_for_workers(workers)
+        # the nannies set the workers' variables in this process's environment too, and leave them
+        # there (a nanny restarting a worker sets them again)
+        for name in set(os.environ) - set(environ):
+            del os.environ[name]
+        os.environ.update(environ)
         yield client
 
 

@@ -187,16 +187,6 @@ def _sweep_bits(points, origin, grid, bit, free, occ):
     walk_marking(origin, points, None, 0, points.shape[0], grid, free, bit)
 
 
-@ngjit
-def _add_counts(free, occ, hits, misses):
-    """hits += occ's bits, misses += the bits of free that occ lacks, element by element (1-d
-    slices of one length; a loop LLVM vectorises)."""
-    for v in range(free.shape[0]):
-        o = occ[v]
-        hits[v] += popcount(o)
-        misses[v] += popcount(free[v] & ~o)
-
-
 @nb.njit(**JIT, inline="always")
 def _labels_code(free, occ, hit_step, miss_step):
     """A voxel's code of its words of label bits, a bit a sweep: hit_step a bit of occ (occupied),
@@ -205,10 +195,13 @@ def _labels_code(free, occ, hit_step, miss_step):
 
 
 @ngjit
-def _add_codes(free, occ, codes, hit_step, miss_step):
-    """codes += the code of each voxel's words of free and occ (a loop LLVM vectorises)."""
+def _flush_codes_added(free, occ, codes, hit_step, miss_step):
+    """codes += the code of each voxel's words of free and occ (as :func:`_flush_codes` makes
+    it); both are zeroed (a loop LLVM vectorises)."""
     for v in range(free.shape[0]):
         codes[v] += _labels_code(free[v], occ[v], hit_step, miss_step)
+        free[v] = 0
+        occ[v] = 0
 
 
 @ngjit_parallel
@@ -234,9 +227,7 @@ def _planes_into_counts(free, occ, hits, misses):
     for b in nb.prange((n_vox + _FLUSH_STEP - 1) // _FLUSH_STEP):
         start, stop = b * _FLUSH_STEP, min(n_vox, (b + 1) * _FLUSH_STEP)
         for c in range(n_chunks):
-            _add_counts(free[c, start:stop], occ[c, start:stop], hits[start:stop], misses[start:stop])
-            free[c, start:stop] = 0
-            occ[c, start:stop] = 0
+            _flush_planes(free[c, start:stop], occ[c, start:stop], hits[start:stop], misses[start:stop])
 
 
 @ngjit_parallel
@@ -246,9 +237,7 @@ def _planes_into_codes(free, occ, codes, hit_step, miss_step):
     for b in nb.prange((n_vox + _FLUSH_STEP - 1) // _FLUSH_STEP):
         start, stop = b * _FLUSH_STEP, min(n_vox, (b + 1) * _FLUSH_STEP)
         for c in range(n_chunks):
-            _add_codes(free[c, start:stop], occ[c, start:stop], codes[start:stop], hit_step, miss_step)
-            free[c, start:stop] = 0
-            occ[c, start:stop] = 0
+            _flush_codes_added(free[c, start:stop], occ[c, start:stop], codes[start:stop], hit_step, miss_step)
 
 
 @ngjit

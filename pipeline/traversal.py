@@ -347,7 +347,7 @@ def _visit(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
     and buf are None; as bits (free_mark) or'ed onto marks when occ_mark is None, or onto the
     marks that have one of occ_mark's bits when misses and blocker are None; or, with blocker (an
     array), as bits onto marks unless the voxel's blocker entry is set; or not at all, when marks,
-    misses and buf are None (walk_rays then lists the voxels in its rows). Returns whether the
+    misses and buf are None (_walk_rays then lists the voxels in its rows). Returns whether the
     walk stops there (only the blocker's kind ever does, at a blocked voxel).
 
     Specialised at compile time on which of marks / occ_mark / blocker / buf are None (see the
@@ -360,7 +360,7 @@ def _visit_overload(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
     if isinstance(marks, types.NoneType):
         if isinstance(buf, types.NoneType) and isinstance(misses, types.NoneType):
             def nothing(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
-                return False  # nothing to mark (walk_rays' rows list the voxels instead)
+                return False  # nothing to mark (_walk_rays' rows list the voxels instead)
             return nothing
         if isinstance(buf, types.NoneType):
             def stamp(idx, n, marks, occ_mark, free_mark, misses, blocker, buf):
@@ -642,7 +642,7 @@ LANE_SIGNS = (1 << (LANE_FIELD - 1)) | (1 << (2 * LANE_FIELD - 1)) | (1 << (3 * 
 @nb.njit(**JIT, inline="always")
 def lanes_fit(dims):
     """Whether the lane walk's state word holds a grid of these dims (x, y, z): each axis' budget
-    in a field, the voxel's index in the bits above them (positive). Else walk_rays walks each ray
+    in a field, the voxel's index in the bits above them (positive). Else _walk_rays walks each ray
     alone."""
     return (max(dims[0], max(dims[1], dims[2])) <= LANE_FAR + 1
             and dims[0] * dims[1] * dims[2] < 1 << (63 - LANE_INDEX_SHIFT))
@@ -760,8 +760,8 @@ def _flat_rows_overload(rows):
 def _walk_each(ox, oy, oz, points, rays, start, stop, res, inv_res, lo, dims, marks, occ_mark, free_mark, misses,
                blocker, blocked, rows):
     """:func:`_walk_rays` by :func:`walk`, ray by ray, to points[rays[k]] for k in [start, stop)
-    (rays an array here, the bounds int64: see walk_rays). A call, not inlined: the kernels that
-    inline walk_rays compile faster without a second copy of the walk."""
+    (rays an array here, the bounds int64: see _walk_rays). A call, not inlined: the kernels that
+    inline _walk_rays compile faster without a second copy of the walk."""
     total = 0
     for k in range(start, stop):
         i = rays[k]

@@ -12,6 +12,7 @@ from wysiwyg.pipeline import online, raycast
 from wysiwyg.pipeline.config import Grid
 from wysiwyg.pipeline.online import OnlineScratch
 from wysiwyg.pipeline.raycast import AugmentInputs, AugmentScratch
+from wysiwyg.pipeline.store import HIT_STEP, MISS_STEP
 from wysiwyg.pipeline.traversal import CULLING, DRILLING, NO_BLOCKER, SEVERAL_OBJECTS, kernel_grid
 
 GRID = Grid(x_min=0.0, x_max=4.0, y_min=-1.0, y_max=1.0, z_min=-1.0, z_max=1.0, voxel=1.0)
@@ -121,7 +122,7 @@ def test_the_online_passs_last_step_moves_each_code_from_the_old_label_to_the_ne
     """Voxel 13: free before, occupied after (a pasted endpoint): a miss becomes a hit. Voxel 14:
     free before (a window ray) and unobserved after: the miss goes. Voxel 15: a real endpoint
     whose ray Alg. 1 stopped (its only one): the hit becomes a miss where a pasted ray crosses it."""
-    hit, miss = raycast_steps = (16, 1)
+    hit, miss = raycast_steps = (HIT_STEP, MISS_STEP)
     scratch = OnlineScratch(GRID).arrays
     codes = np.zeros(16, np.uint8)
     codes[[13, 14, 15]] = [2 * miss, miss, hit + miss]

@@ -299,6 +299,7 @@ def test_the_local_cluster_runs_chunks_with_the_heap_settings(train_store: Path,
         assert len(client.nthreads()) == 2
         for environ, profiled in client.run(worker_settings).values():
             assert environ == (str(WORKER_MALLOC["MALLOC_MMAP_THRESHOLD_"]), "12345") and not profiled
+        assert "MALLOC_MMAP_THRESHOLD_" not in os.environ  # this process's environment is left as it was
         path = tmp_path / "chunked.zarr"
         summary = preprocess(mini_dataroot, "train", TINY, store_path=path,
                              executor=lambda jobs, s: execute_dask(jobs, s, client))
