@@ -11,6 +11,7 @@ chunk shape, at the key zarr derives, no file for a chunk of the fill value alon
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -34,12 +35,17 @@ def _encoders(meta: ArrayV3Metadata):
 
 
 def _write_file(path: Path, data) -> None:
-    """Writes a file, making its folder on the first chunk there (a mkdir per chunk costs more)."""
+    """Writes a file whole or not at all, as zarr's local store does: into a temporary file beside
+    it, then renamed over it, so a kill mid-write leaves the old file or none, never a cut chunk
+    that the next run cannot decode. Its folder is made on the first chunk there (a mkdir per
+    chunk costs more)."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.partial")
     try:
-        path.write_bytes(data)
+        tmp.write_bytes(data)
     except FileNotFoundError:
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(data)
+        tmp.write_bytes(data)
+    os.replace(tmp, path)
 
 
 def write_chunk(meta: ArrayV3Metadata, folder: Path, coords: tuple[int, ...], data: np.ndarray) -> None:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import zarr
 from wysiwyg.pipeline import objects
-from wysiwyg.pipeline.store import COMPLETE, VisibilityStore
+from wysiwyg.pipeline.store import BAD, COMPLETE, VisibilityStore
 
 
 def zarr_write(path: Path, i: int, inst, temporal, nonfinite: int, part: objects.SampleObjects) -> None:
@@ -65,7 +65,6 @@ def test_direct_chunk_writes_equal_zarrs_bytes(tiny_train_store: Path, tmp_path:
 
 def test_the_per_sample_records_read_directly_equal_zarrs_reads(tiny_train_store: Path, tmp_path: Path) -> None:
     from wysiwyg.pipeline.chunks import read_rows
-    from wysiwyg.pipeline.store import BAD
 
     path = tmp_path / "records.zarr"
     source = VisibilityStore.open(tiny_train_store)
@@ -107,3 +106,30 @@ def test_a_sample_written_again_is_not_complete_until_its_last_chunk(tiny_train_
     with pytest.raises(KeyboardInterrupt):
         store.write_sample(1, np.ones(shape, np.int8), np.ones(shape, np.uint8), 0, part)
     assert store.status()[1] == PENDING
+
+
+def test_a_write_killed_midway_leaves_no_cut_chunk(tiny_train_store: Path, tmp_path: Path, monkeypatch) -> None:
+    """A chunk's file is whole or absent: a write stopped halfway (here, by a raise after half the
+    bytes) leaves the old chunk, and the records still read (a cut zstd chunk would not decode)."""
+    from wysiwyg.pipeline.chunks import write_chunk
+
+    path = tmp_path / "cut.zarr"
+    source = VisibilityStore.open(tiny_train_store)
+    VisibilityStore.create(path, source.spec, source.index)
+    store = VisibilityStore.open(path, mode="r+")
+    shape = store.spec.grid.shape
+    part = objects.SampleObjects(np.ones((9, 5), np.float32), np.array([9], np.int32))
+    store.write_sample(1, np.ones(shape, np.int8), np.ones(shape, np.uint8), 3, part)
+    whole = Path.write_bytes
+
+    def cut(self, data):
+        data = bytes(memoryview(data).cast("B"))
+        whole(self, data[: len(data) // 2])
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Path, "write_bytes", cut)
+    for name, value in (("nonfinite", np.array([5], np.int32)), ("status", np.array([BAD], np.int8))):
+        with pytest.raises(KeyboardInterrupt):
+            write_chunk(store.node(name).metadata, path / name, (1,), value)
+    monkeypatch.undo()
+    assert store.nonfinite()[1] == 3 and store.status()[1] == COMPLETE
