@@ -3,9 +3,10 @@
     .venv/bin/python bench/preprocess_bench.py [--dataroot data/nuscenes] [--split train] [--config paper]
         [--repeats 2] [--json PATH]
 
-The stages (one process, one thread, medians per sample over --samples samples, timed around the
-calls `preprocess.run_job` makes): reading the sweeps, the raycast (both volumes), the object crop
-(train split) and the store's write (both volumes, the objects, the marks). --json writes them and
+The stages (one worker process of the pipeline's cluster, one thread, medians per sample over
+--samples samples, timed around the calls `preprocess.run_job` makes): reading the sweeps, the
+raycast (both volumes), the object crop (train split) and the store's write (both volumes, the
+objects, the marks). --json writes them and
 the two throughputs (read_ms, raycast_ms, objects_ms, write_ms, total_ms, samples_per_s_1_worker,
 samples_per_s_2_workers).
 
@@ -14,14 +15,18 @@ fresh store in a temporary folder; the local cluster's start and the devkit inde
 all runs) are not timed. What a worker's first sample pays once (the imports, the kernels' load
 from numba's cache) is timed apart, before the samples, and the rates are those of the samples:
 the rate a split of tens of thousands of samples runs at. The table also gives each run's rate
-with that start added. The one- and two-worker runs alternate, --repeats times each, and each
-size's best rate counts.
+with that start added. The one- and two-worker runs alternate (1 2 2 1 1 2 ...), --repeats times
+each, and each size's best rate counts; the scaling of each pair is printed too. After each run
+its store is flushed to disk (`flush s`, not in the rate: the kernel's writeback, which a long run
+pays alongside) and deleted, so that no run is charged with an earlier run's writeback.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import statistics
 import sys
 import tempfile
@@ -44,7 +49,7 @@ from wysiwyg.pipeline.preprocess import (
     prepare,
     preprocess,
 )
-from wysiwyg.pipeline.store import VisibilityStore
+from wysiwyg.pipeline.store import COMPRESSOR, VisibilityStore
 from wysiwyg.pipeline.sweeps import load_sample_sweeps
 
 TRAINVAL_SAMPLES = 34_149
@@ -59,11 +64,14 @@ def start_worker(job: Job, cfg) -> None:
     inst, _ = compute_volumes(sample.points, sample.origins, cfg.grid, cfg.logodds, 1)
     if job.boxes is not None:
         object_db.extract_objects(sample, job.boxes)
-    Zstd(level=3).encode(inst)
+    Zstd(level=COMPRESSOR.level).encode(inst)
 
 
-def run(prepared: Prepared, cfg, workers: int, folder: Path, repeat: int) -> tuple[float, float, int, dict]:
-    """(seconds of the samples, seconds of the workers' start, samples, bytes per sample)."""
+def run(prepared: Prepared, cfg, workers: int, folder: Path, repeat: int) -> tuple[float, float, float, int, dict]:
+    """(seconds of the samples, seconds of the workers' start, seconds to flush the store to disk,
+    samples, bytes per sample). The store is flushed and deleted after its run: the kernel writes
+    dirty pages back once they pass a tenth of the memory, and a store left in the page cache
+    would be written back during a later run, on the cores it measures."""
     store = folder / f"w{workers}-{repeat}.zarr"
     first = plan(prepared.index, np.arange(1), prepared.dataroot, prepared.split in TRAIN_SPLITS)[0]
     with local_cluster(workers) as client:
@@ -75,34 +83,52 @@ def run(prepared: Prepared, cfg, workers: int, folder: Path, repeat: int) -> tup
                              executor=lambda jobs, settings: execute_dask(jobs, settings, client),
                              on_start=lambda total, todo: started.append(time.perf_counter()))
         seconds = time.perf_counter() - started[0]
-    return seconds, start, summary.samples, VisibilityStore.open(store).bytes_per_sample()
+    size = VisibilityStore.open(store).bytes_per_sample()
+    t0 = time.perf_counter()
+    os.sync()
+    flush = time.perf_counter() - t0
+    shutil.rmtree(store)
+    return seconds, start, flush, summary.samples, size
 
 
-def stages(prepared: Prepared, cfg, samples: int, folder: Path) -> dict[str, float]:
-    """Median ms per sample of each stage of run_job, in this process on one thread."""
+def timed_stages(jobs: list[Job], settings) -> dict[str, list[float]]:
+    """Worker side: ms of each stage of run_job for each job but the first (which loads the
+    kernels), the jobs' sweep files read once before (the page cache as a split's later samples
+    find it)."""
     import numba
 
     numba.set_num_threads(1)
+    for job in jobs:
+        for f in job.files:
+            Path(f).read_bytes()
     times: dict[str, list[float]] = {"read_ms": [], "raycast_ms": [], "objects_ms": [], "write_ms": [], "total_ms": []}
+    for n, job in enumerate(jobs):
+        t0 = time.perf_counter()
+        sample = load_sample_sweeps(list(job.files), job.transforms, job.dts, settings.sweeps.near_radius)
+        t1 = time.perf_counter()
+        inst, temporal = compute_volumes(sample.points, sample.origins, settings.grid, settings.logodds, 1)
+        t2 = time.perf_counter()
+        part = object_db.extract_objects(sample, job.boxes) if job.boxes is not None else None
+        t3 = time.perf_counter()
+        open_store(settings.store, settings.run).write_sample(job.index, inst, temporal, sample.dropped, part)
+        t4 = time.perf_counter()
+        if n:
+            for key, seconds in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0), strict=True):
+                times[key].append(1e3 * seconds)
+    return times
 
-    def executor(jobs, settings):
-        for n, job in enumerate(jobs[: samples + 1]):
-            t0 = time.perf_counter()
-            sample = load_sample_sweeps(list(job.files), job.transforms, job.dts, settings.sweeps.near_radius)
-            t1 = time.perf_counter()
-            inst, temporal = compute_volumes(sample.points, sample.origins, settings.grid, settings.logodds, 1)
-            t2 = time.perf_counter()
-            part = object_db.extract_objects(sample, job.boxes) if job.boxes is not None else None
-            t3 = time.perf_counter()
-            open_store(settings.store, settings.run).write_sample(job.index, inst, temporal, sample.dropped, part)
-            t4 = time.perf_counter()
-            if n:  # the first sample compiles (or loads the numba cache)
-                for key, seconds in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0), strict=True):
-                    times[key].append(1e3 * seconds)
-        return iter(())
 
-    preprocess(prepared.dataroot, prepared.split, cfg, store_path=folder / "stages.zarr", executor=executor,
-               prepared=prepared)
+def stages(prepared: Prepared, cfg, samples: int, folder: Path) -> dict[str, float]:
+    """Median ms per sample of each stage of run_job, on one thread of a worker process of the
+    pipeline's own cluster (its heap set as the workers' is: :data:`preprocess.WORKER_MALLOC`)."""
+    times: dict[str, list[float]] = {}
+    with local_cluster(1) as client:
+        def executor(jobs, settings):
+            times.update(client.submit(timed_stages, jobs[: samples + 1], settings, pure=False).result())
+            return iter(())
+
+        preprocess(prepared.dataroot, prepared.split, cfg, store_path=folder / "stages.zarr", executor=executor,
+                   prepared=prepared)
     return {key: statistics.median(v) for key, v in times.items()}
 
 
@@ -122,16 +148,20 @@ def main() -> None:
     rows, rates, with_start, starts = [], {}, {}, []
     with tempfile.TemporaryDirectory() as tmp:
         per_stage = stages(prepared, cfg, args.samples, Path(tmp))
-        # alternated and the best of each kept: the two rates then see the same machine, whose
-        # speed drifts by a tenth over a minute on shared hosts
+        # alternated, 1 2 2 1 1 2 ..., and the best of each kept: the two rates then see the same
+        # machine, whose speed drifts by a tenth over a minute on shared hosts, and a steady drift
+        # favours neither (1 2 1 2 would give the first of every pair the faster machine)
+        pair_rates: list[dict[int, float]] = []
         for repeat in range(args.repeats):
-            for workers in (1, 2):
-                seconds, start, samples, size = run(prepared, cfg, workers, Path(tmp), repeat)
+            pair_rates.append({})
+            for workers in ((1, 2) if repeat % 2 == 0 else (2, 1)):
+                seconds, start, flush, samples, size = run(prepared, cfg, workers, Path(tmp), repeat)
+                pair_rates[-1][workers] = samples / seconds
                 rates[workers] = max(rates.get(workers, 0.0), samples / seconds)
                 with_start[workers] = max(with_start.get(workers, 0.0), samples / (seconds + start))
                 starts.append(start)
                 rows.append((workers, samples, f"{seconds:.1f}", f"{samples / seconds:.2f}", f"{start:.2f}",
-                             f"{samples / (seconds + start):.2f}", f"{size['instantaneous'] / 1e3:.0f}",
+                             f"{samples / (seconds + start):.2f}", f"{flush:.1f}", f"{size['instantaneous'] / 1e3:.0f}",
                              f"{size['temporal'] / 1e3:.0f}",
                              f"{(size['instantaneous'] + size['temporal']) / 1e3:.0f}"))
     total_kb = float(rows[-1][-1])
@@ -143,16 +173,19 @@ def main() -> None:
                  for k, v in per_stage.items()], ("stage", "ms per sample", "x raycast")))
     print()
     print(table(rows, ("workers", "samples", "s", "samples/s", "worker start s", "samples/s with start",
-                       "KB instantaneous", "KB temporal", "KB both")))
+                       "flush s", "KB instantaneous", "KB temporal", "KB both")))
     print()
+    pairs = [p[2] / p[1] for p in pair_rates]
     print(f"scaling 1 -> 2 workers, best of {args.repeats} each: {rates[2] / rates[1]:.2f}x (target >= 1.8x); "
-          f"with the workers' start: {with_start[2] / with_start[1]:.2f}x")
+          f"with the workers' start: {with_start[2] / with_start[1]:.2f}x; each pair: "
+          + ", ".join(f"{p:.2f}x" for p in pairs))
     print(f"store per sample: {total_kb:.0f} KB (target <= 500 KB at the paper grid)")
     print(f"projection for nuScenes trainval ({TRAINVAL_SAMPLES} samples) on this machine, 2 workers: "
           f"{TRAINVAL_SAMPLES / rates[2] / 3600:.1f} h, {TRAINVAL_SAMPLES * total_kb / 1e6:.1f} GB")
     print(f"on 16 workers at one worker's rate each: {TRAINVAL_SAMPLES / (16 * rates[1]) / 3600:.2f} h")
     if args.json:
         figures = {**per_stage, "samples_per_s_1_worker": rates[1], "samples_per_s_2_workers": rates[2],
+                   "scaling_each_pair": pairs,
                    "worker_start_s": statistics.median(starts), "samples_per_s_1_worker_with_start": with_start[1],
                    "samples_per_s_2_workers_with_start": with_start[2],
                    "split": args.split, "config": cfg.name, "machine": machine()}

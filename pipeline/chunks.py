@@ -48,6 +48,17 @@ def _write_file(path: Path, data) -> None:
     os.replace(tmp, path)
 
 
+FILL_BLOCK = 1 << 16  # elements compared at a time by _all_fill
+
+
+def _all_fill(data: np.ndarray, fill) -> bool:
+    """Whether every element of ``data`` is ``fill``, a block at a time, so that a chunk that is
+    not (nearly every one) is known after its first blocks, without a comparison of the whole
+    (5 MB of booleans for a volume)."""
+    flat = data.reshape(-1)
+    return all(np.all(flat[start:start + FILL_BLOCK] == fill) for start in range(0, flat.size, FILL_BLOCK))
+
+
 def write_chunk(meta: ArrayV3Metadata, folder: Path, coords: tuple[int, ...], data: np.ndarray) -> None:
     """Writes ``data`` (exactly one chunk's shape, the edge chunks padded with the fill value) as
     chunk ``coords`` of the array of metadata ``meta`` stored in ``folder``."""
@@ -56,7 +67,7 @@ def write_chunk(meta: ArrayV3Metadata, folder: Path, coords: tuple[int, ...], da
         raise ValueError(f"a chunk of {folder} is {tuple(chunk_shape)}, got {data.shape}")
     order, zstd = _encoders(meta)
     path = Path(folder) / meta.encode_chunk_key(coords)
-    if np.all(data == meta.fill_value):
+    if _all_fill(data, meta.fill_value):
         path.unlink(missing_ok=True)
         return
     raw = np.ascontiguousarray(data, dtype=meta.dtype.to_native_dtype().newbyteorder(order))

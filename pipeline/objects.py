@@ -82,137 +82,183 @@ def points_in_box(points: np.ndarray, box: np.ndarray, margin: float = 0.0) -> n
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _inside(x, y, z, cx, cy, cz, half_w, half_l, half_h, c, s, radius):
-    """points_in_box's test of one point (float32 coordinates, float64 arithmetic)."""
-    dx = x - cx
-    if abs(dx) > radius:
-        return False
-    dy = y - cy
-    if abs(dy) > radius or abs(z - cz) > half_h:
-        return False
-    return abs(c * dx + s * dy) <= half_l and abs(-s * dx + c * dy) <= half_w
+def _inside(x, y, z, cx, cy, cz, half_w, half_l, half_h, c, s):
+    """points_in_box's test of one point (float32 coordinates, float64 arithmetic, as numpy's
+    promotion does it), without branches: the crop's tests fail too often for a branch to be
+    predicted."""
+    dx, dy = x - cx, y - cy
+    return (abs(z - cz) <= half_h) & (abs(c * dx + s * dy) <= half_l) & (abs(-s * dx + c * dy) <= half_w)
 
 
-CROP_CELL = 0.5  # m: the BEV bins of the crop; a box tests the points of the bins its footprint touches
+CROP_CELL = 1.0  # m: the BEV bins of the crop; a box tests the points of the bins its footprint crosses
+CROP_MARGIN = 1e-3  # m: the footprint grown by this much before its bins are listed, far above rounding
 MAX_CROP_BINS = 1 << 22  # boxes spread wider than this many bins get coarser bins
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _edge_x(x1, y1, x2, y2, ya, yb, lo, hi):
+    """lo, hi widened by the x of the segment (x1, y1)-(x2, y2) within ya <= y <= yb, as far as
+    its first end (when inside the strip) and its crossings of the strip's two lines reach."""
+    if ya <= y1 <= yb:
+        lo, hi = min(lo, x1), max(hi, x1)
+    if (y1 < ya) != (y2 < ya):
+        x = x1 + (ya - y1) * (x2 - x1) / (y2 - y1)
+        lo, hi = min(lo, x), max(hi, x)
+    if (y1 < yb) != (y2 < yb):
+        x = x1 + (yb - y1) * (x2 - x1) / (y2 - y1)
+        lo, hi = min(lo, x), max(hi, x)
+    return lo, hi
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _strip_x_range(cx, cy, c, s, half_l, half_w, ya, yb):
+    """The x extent (lo, hi) of a rotated rectangle (centre, heading (c, s), half length along it,
+    half width across it) within the strip ya <= y <= yb; lo > hi when they do not meet. A convex
+    polygon's part in a strip reaches no further than its corners inside and its edges' crossings."""
+    ax, ay = half_l * c, half_l * s
+    bx, by = -half_w * s, half_w * c
+    x1, y1, x2, y2 = cx + ax + bx, cy + ay + by, cx + ax - bx, cy + ay - by
+    x3, y3, x4, y4 = cx - ax - bx, cy - ay - by, cx - ax + bx, cy - ay + by
+    lo, hi = _edge_x(x1, y1, x2, y2, ya, yb, np.inf, -np.inf)
+    lo, hi = _edge_x(x2, y2, x3, y3, ya, yb, lo, hi)
+    lo, hi = _edge_x(x3, y3, x4, y4, ya, yb, lo, hi)
+    return _edge_x(x4, y4, x1, y1, ya, yb, lo, hi)
 
 
 @nb.njit(cache=True, nogil=True)
 def _in_moving_boxes(points, starts, dts, boxes, velocity):
-    """The points (N, >=3) inside each box (K, 7) as CSR: box j's are idx[ptr[j]:ptr[j + 1]], in
-    point order. The points come in G sweeps, sweep g the rows starts[g]:starts[g + 1], dts[g] s
-    older than the keyframe; in sweep g box j stands where it was then, its centre moved back by
-    velocity[j] (K, 2) x dts[g] (a zero velocity: where it is).
+    """The points (N, C >= 3) inside each box (K, 7) as CSR: box j's are idx[ptr[j]:ptr[j + 1]], in
+    point order, and rows[ptr[j]:ptr[j + 1]] their rows (float32 (P, C): points[idx]). The points
+    come in G sweeps, sweep g the rows starts[g]:starts[g + 1], dts[g] s older than the keyframe;
+    in sweep g box j stands where it was then, its centre moved back by velocity[j] (K, 2) x dts[g]
+    (a zero velocity: where it is).
 
-    The points are binned once on a BEV grid per sweep (a counting sort, stable, with the binned
-    coordinates copied bin after bin), only those in a bin that some box's rectangle covers (its
-    rotated footprint's axis-aligned rectangle, one bin more on every side), and each box tests the
-    points of its rectangle's bins by points_in_box's test."""
+    Each box lists, per sweep and per row of a BEV grid, the run of bins its footprint crosses
+    (grown by CROP_MARGIN, so that rounding at a bin's edge cannot drop a point). The points of the
+    bins some run covers are picked in one pass and binned (a stable counting sort, coordinates
+    copied bin after bin); each box then tests the points of its runs by points_in_box's test."""
     n, k, groups = points.shape[0], boxes.shape[0], dts.shape[0]
     ptr = np.zeros(k + 1, dtype=np.int64)
     if k == 0 or n == 0:
-        return ptr, np.empty(0, dtype=np.int64)
+        return ptr, np.empty(0, dtype=np.int64), np.empty((0, points.shape[1]), dtype=np.float32)
     radius = 0.5 * np.sqrt(boxes[:, 3] ** 2 + boxes[:, 4] ** 2)
+    centre = np.empty((k, groups, 2), dtype=np.float64)  # where box j stood in sweep g
     x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
     for j in range(k):
         for g in range(groups):
             cx, cy = boxes[j, 0] - velocity[j, 0] * dts[g], boxes[j, 1] - velocity[j, 1] * dts[g]
+            centre[j, g, 0], centre[j, g, 1] = cx, cy
             x0, x1 = min(x0, cx - radius[j]), max(x1, cx + radius[j])
             y0, y1 = min(y0, cy - radius[j]), max(y1, cy + radius[j])
     cell = CROP_CELL
-    # one bin of margin on every side: rounding at a bin's edge cannot drop a point
     x0, y0, x1, y1 = x0 - cell, y0 - cell, x1 + cell, y1 + cell
     nx, ny = int((x1 - x0) / cell) + 1, int((y1 - y0) / cell) + 1
     while nx * ny * groups > MAX_CROP_BINS:
         cell *= 2.0
         nx, ny = int((x1 - x0) / cell) + 1, int((y1 - y0) / cell) + 1
     bins = nx * ny
-    # each box's rectangle of bins per sweep: its rotated footprint's axis-aligned rectangle, one
-    # bin more on every side; only the points of the bins some rectangle covers are binned
-    rects = np.empty((k, groups, 4), dtype=np.int64)
-    wanted = np.zeros(bins * groups, dtype=np.bool_)
+    inv_cell = 1.0 / cell
+    # the runs: box j in sweep g crosses bins run_lo[r]..run_hi[r] (grid row and sweep included) for
+    # r in run_at[j, g]..run_at[j, g + 1]; a point's bin is computed as these bounds are, by the
+    # same monotone arithmetic, so a point inside the footprint falls in one of its runs
+    half_l, half_w = 0.5 * boxes[:, 4] + CROP_MARGIN, 0.5 * boxes[:, 3] + CROP_MARGIN
+    cos, sin = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    most = 0  # rows a footprint spans: at most its extent in bins and two, one more against rounding
     for j in range(k):
-        c, s = np.cos(boxes[j, 6]), np.sin(boxes[j, 6])
-        hx = 0.5 * (abs(c) * boxes[j, 4] + abs(s) * boxes[j, 3])  # the footprint's half extents
-        hy = 0.5 * (abs(s) * boxes[j, 4] + abs(c) * boxes[j, 3])
+        most += groups * (int(2 * (abs(sin[j]) * half_l[j] + abs(cos[j]) * half_w[j]) * inv_cell) + 3)
+    run_lo = np.empty(most, dtype=np.int64)
+    run_hi = np.empty(most, dtype=np.int64)
+    run_at = np.zeros((k, groups + 1), dtype=np.int64)
+    wanted = np.zeros(bins * groups + 1, dtype=np.bool_)  # the last one: off the grid
+    r = 0
+    for j in range(k):
+        half_y = abs(sin[j]) * half_l[j] + abs(cos[j]) * half_w[j]  # the footprint's half extent in y
+        run_at[j, 0] = r
         for g in range(groups):
-            cx, cy = boxes[j, 0] - velocity[j, 0] * dts[g], boxes[j, 1] - velocity[j, 1] * dts[g]
-            bx0, bx1 = max(0, int((cx - hx - x0) / cell) - 1), min(nx - 1, int((cx + hx - x0) / cell) + 1)
-            by0, by1 = max(0, int((cy - hy - y0) / cell) - 1), min(ny - 1, int((cy + hy - y0) / cell) + 1)
-            rects[j, g, 0], rects[j, g, 1], rects[j, g, 2], rects[j, g, 3] = bx0, bx1, by0, by1
-            for by in range(by0, by1 + 1):
-                wanted[g * bins + by * nx + bx0:g * bins + by * nx + bx1 + 1] = True
-    bin_of = np.empty(n, dtype=np.int32)  # int32: half the memory traffic of the passes over the points
+            cx, cy = centre[j, g, 0], centre[j, g, 1]
+            for row in range(max(0, int((cy - half_y - y0) * inv_cell)),
+                             min(ny - 1, int((cy + half_y - y0) * inv_cell)) + 1):
+                ya = y0 + row * cell - CROP_MARGIN
+                lo, hi = _strip_x_range(cx, cy, cos[j], sin[j], half_l[j], half_w[j], ya, ya + cell + 2 * CROP_MARGIN)
+                if lo <= hi:
+                    first = g * bins + row * nx
+                    run_lo[r] = first + max(0, int((lo - x0) * inv_cell))
+                    run_hi[r] = first + min(nx - 1, int((hi - x0) * inv_cell))
+                    wanted[run_lo[r]:run_hi[r] + 1] = True
+                    r += 1
+            run_at[j, g + 1] = r
+    # the points of wanted bins, in point order, as ranks into `picked`; one branch-free pass (the
+    # loop runs over every point, the sweep found as it goes, which compiles to faster code than
+    # a loop per sweep)
+    picked = np.empty(n, dtype=np.int32)
+    picked_bin = np.empty(n, dtype=np.int32)
+    off_grid = bins * groups
+    m, g, base, sweep_end = 0, 0, 0, starts[1]
+    for i in range(n):
+        while i >= sweep_end:
+            g += 1
+            base, sweep_end = g * bins, starts[g + 1]
+        fx, fy = (points[i, 0] - x0) * inv_cell, (points[i, 1] - y0) * inv_cell
+        on_grid = (fx >= 0) & (fx < nx) & (fy >= 0) & (fy < ny)  # NaN fails every comparison
+        b = base + int(fy) * nx + int(fx) if on_grid else off_grid
+        picked[m] = i
+        picked_bin[m] = b
+        m += wanted[b]
     start = np.zeros(bins * groups + 1, dtype=np.int32)
-    inv_cell = 1.0 / cell  # (a bin off by one at an edge is still inside the rectangles' margin)
-    for g in range(groups):
-        for i in range(starts[g], starts[g + 1]):
-            fx, fy = (points[i, 0] - x0) * inv_cell, (points[i, 1] - y0) * inv_cell
-            bin_of[i] = -1
-            if fx >= 0 and fx < nx and fy >= 0 and fy < ny:  # NaN fails every comparison: no bin
-                b = np.int32(g * bins + int(fy) * nx + int(fx))
-                if wanted[b]:
-                    bin_of[i] = b
-                    start[b + 1] += 1
+    for u in range(m):
+        start[picked_bin[u] + 1] += 1
     for b in range(bins * groups):
         start[b + 1] += start[b]
-    binned = start[bins * groups]
-    order = np.empty(binned, dtype=np.int32)
-    xyz = np.empty((binned, 3), dtype=points.dtype)
+    rank = np.empty(m, dtype=np.int32)  # bin after bin, each bin in point order
+    xyz = np.empty((m, 3), dtype=points.dtype)
     fill = start[:-1].copy()
-    for i in range(n):  # in point order, so each bin lists its points in point order
-        b = bin_of[i]
-        if b >= 0:
-            q = fill[b]
-            order[q] = i
-            xyz[q, 0], xyz[q, 1], xyz[q, 2] = points[i, 0], points[i, 1], points[i, 2]
-            fill[b] = q + 1
-    # room for every candidate (a rectangle's row of bins is a run of consecutive bins, its points
-    # one run of the binned), so the loop of the tests never grows the list
+    for u in range(m):
+        q, i = fill[picked_bin[u]], picked[u]
+        rank[q] = u
+        xyz[q, 0], xyz[q, 1], xyz[q, 2] = points[i, 0], points[i, 1], points[i, 2]
+        fill[picked_bin[u]] = q + 1
+    # room for every candidate (each run's points are one run of the binned), so the tests never
+    # grow the list
     room = 0
-    for j in range(k):
-        for g in range(groups):
-            for by in range(rects[j, g, 2], rects[j, g, 3] + 1):
-                row = g * bins + by * nx
-                room += start[row + rects[j, g, 1] + 1] - start[row + rects[j, g, 0]]
-    hits = np.empty(room, dtype=np.int64)  # each box's points, in the bins' order
+    for q in range(r):
+        room += start[run_hi[q] + 1] - start[run_lo[q]]
+    hits = np.empty(room, dtype=np.int32)  # ranks, box after box, each box's in the bins' order
     t = 0
     for j in range(k):
-        w, l, h, yaw, r = boxes[j, 3], boxes[j, 4], boxes[j, 5], boxes[j, 6], radius[j]
-        c, s = np.cos(yaw), np.sin(yaw)
+        c, s, cz = cos[j], sin[j], boxes[j, 2]
+        hw, hl, hh = boxes[j, 3] / 2, boxes[j, 4] / 2, boxes[j, 5] / 2
         for g in range(groups):
-            cx, cy, cz = boxes[j, 0] - velocity[j, 0] * dts[g], boxes[j, 1] - velocity[j, 1] * dts[g], boxes[j, 2]
-            bx0, bx1, by0, by1 = rects[j, g, 0], rects[j, g, 1], rects[j, g, 2], rects[j, g, 3]
-            for by in range(by0, by1 + 1):
-                row = g * bins + by * nx
-                for q in range(start[row + bx0], start[row + bx1 + 1]):
-                    if _inside(xyz[q, 0], xyz[q, 1], xyz[q, 2], cx, cy, cz, w / 2, l / 2, h / 2, c, s, r):
-                        hits[t] = order[q]
-                        t += 1
+            cx, cy = centre[j, g, 0], centre[j, g, 1]
+            for q in range(run_at[j, g], run_at[j, g + 1]):
+                for v in range(start[run_lo[q]], start[run_hi[q] + 1]):
+                    hits[t] = rank[v]  # kept when inside: the next hit overwrites it otherwise
+                    t += _inside(xyz[v, 0], xyz[v, 1], xyz[v, 2], cx, cy, cz, hw, hl, hh, c, s)
         ptr[j + 1] = t
-    # back into point order within each box: one stable counting sort of all the hits by point,
+    # back into point order within each box: one stable counting sort of all the hits by rank,
     # then each hit to its box's next slot (sorting each box's list alone cost more)
     box_of = np.empty(t, dtype=np.int32)
     for j in range(k):
         box_of[ptr[j]:ptr[j + 1]] = j
-    at = np.zeros(n + 1, dtype=np.int32)
+    at = np.zeros(m + 1, dtype=np.int32)
     for u in range(t):
         at[hits[u] + 1] += 1
-    for i in range(n):
-        at[i + 1] += at[i]
-    by_point = np.empty(t, dtype=np.int64)  # hit numbers in point order
+    for u in range(m):
+        at[u + 1] += at[u]
+    by_rank = np.empty(t, dtype=np.int32)  # hit numbers in point order
     for u in range(t):
-        i = hits[u]
-        by_point[at[i]] = u
-        at[i] += 1
+        by_rank[at[hits[u]]] = u
+        at[hits[u]] += 1
     idx = np.empty(t, dtype=np.int64)
+    rows = np.empty((t, points.shape[1]), dtype=np.float32)
     fill = ptr[:-1].copy()
-    for v in range(t):
-        u = by_point[v]
-        j = box_of[u]
-        idx[fill[j]] = hits[u]
-        fill[j] += 1
-    return ptr, idx
+    for v in range(t):  # the points read in point order, each row to its box's next slot
+        u = by_rank[v]
+        i, w = picked[hits[u]], fill[box_of[u]]
+        idx[w] = i
+        for col in range(points.shape[1]):
+            rows[w, col] = points[i, col]
+        fill[box_of[u]] = w + 1
+    return ptr, idx, rows
 
 
 def extract_objects(sample: SampleSweeps, boxes: Boxes) -> SampleObjects:
@@ -222,9 +268,9 @@ def extract_objects(sample: SampleSweeps, boxes: Boxes) -> SampleObjects:
     velocity = np.nan_to_num(boxes.velocity)
     moving = np.hypot(velocity[:, 0], velocity[:, 1]) > MOVING_SPEED
     starts = np.concatenate([[0], np.cumsum([len(p) for p in sample.points])]).astype(np.int64)
-    ptr, idx = _in_moving_boxes(merged, starts, np.asarray(sample.dts, np.float64), boxes.box,
-                                np.where(moving[:, None], velocity, 0.0))
-    return SampleObjects(np.take(merged, idx, axis=0).astype(np.float32, copy=False), np.diff(ptr).astype(np.int32))
+    ptr, _, rows = _in_moving_boxes(merged, starts, np.asarray(sample.dts, np.float64), boxes.box,
+                                    np.where(moving[:, None], velocity, 0.0))
+    return SampleObjects(rows, np.diff(ptr).astype(np.int32))
 
 
 def create_arrays(root: zarr.Group, n_samples: int, max_boxes: int) -> None:
@@ -246,11 +292,16 @@ def write_sample(counts: ArrayV3Metadata, folder: Path, i: int, part: SampleObje
     array and its chunks straight to their files (``folder`` holds the store, ``counts`` is the
     metadata of its COUNTS_ARRAY)."""
     if len(part.points):
-        meta = write_array(_points_layout(), folder / POINTS_GROUP / str(i), part.points.shape)
-        padded = np.zeros((-(-len(part.points) // ROWS_PER_CHUNK) * ROWS_PER_CHUNK, 5), np.float32)
-        padded[:len(part.points)] = part.points  # the edge chunk is stored whole, as zarr stores it
-        for c, chunk in enumerate(padded.reshape(-1, ROWS_PER_CHUNK, 5)):
-            write_chunk(meta, folder / POINTS_GROUP / str(i), (c, 0), chunk)
+        array = folder / POINTS_GROUP / str(i)
+        meta = write_array(_points_layout(), array, part.points.shape)
+        n_chunks = -(-len(part.points) // ROWS_PER_CHUNK)
+        for c in range(n_chunks):  # the chunks' folders, made here rather than on a failed first write
+            (array / meta.encode_chunk_key((c, 0))).parent.mkdir(parents=True, exist_ok=True)
+        for c in range(n_chunks):
+            chunk = part.points[c * ROWS_PER_CHUNK:(c + 1) * ROWS_PER_CHUNK]
+            if len(chunk) < ROWS_PER_CHUNK:  # the edge chunk is stored whole, as zarr stores it
+                chunk = np.concatenate([chunk, np.zeros((ROWS_PER_CHUNK - len(chunk), 5), np.float32)])
+            write_chunk(meta, array, (c, 0), chunk)
     row = np.zeros(counts.chunk_grid.chunk_shape, np.int32)
     row[0, :len(part.num_points)] = part.num_points
     write_chunk(counts, folder / COUNTS_ARRAY, (i, 0), row)

@@ -41,7 +41,9 @@ from zarr.codecs import ZstdCodec
 
 STORE_FORMAT = 2  # 2: the object database written per sample, no join
 PENDING, COMPLETE, BAD = 0, 1, -1
-COMPRESSOR = ZstdCodec(level=3)
+# zstd's level 1: a sixth faster than level 3 on the volumes and no larger (they are mostly
+# unknown voxels); a store made at another level is read and resumed at its own
+COMPRESSOR = ZstdCodec(level=1)
 
 
 class StoreError(ValueError):

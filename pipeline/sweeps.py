@@ -101,12 +101,17 @@ class SampleSweeps:
     origins: np.ndarray  # (S, 3) float64: each sweep's sensor position
     dts: np.ndarray  # (S,) float64, s: t_keyframe - t_sweep
     dropped: int = 0  # non-finite points dropped while reading
+    # all sweeps' points in one array, when ``points`` are its consecutive parts (as
+    # load_sample_sweeps reads them): merged() is then this array, not a copy
+    packed: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.points)
 
     def merged(self) -> np.ndarray:
-        """(N, 5) all sweeps' points, SAMPLE_COLUMNS."""
+        """(N, 5) all sweeps' points, SAMPLE_COLUMNS (read-only when it is ``packed``)."""
+        if self.packed is not None:
+            return self.packed
         return np.concatenate(self.points) if self.points else np.zeros((0, len(SAMPLE_COLUMNS)), np.float32)
 
     def network_points(self, keep: list[np.ndarray] | None = None, extra: np.ndarray | None = None) -> np.ndarray:
@@ -149,19 +154,24 @@ def load_sample_sweeps(files: list[str], transforms: np.ndarray, dts: np.ndarray
     """Reads the sweeps of one sample, each with its sweep -> keyframe transform and time lag.
 
     Points near the sensor are dropped in the sweep's own frame, non-finite ones everywhere (and
-    counted).
+    counted). The sweeps are consecutive parts of one array (``packed``), so the merged cloud costs
+    no copy.
     """
-    sweeps, origins, dropped = [], [], 0
-    for path, matrix, dt in zip(files, transforms, dts, strict=True):
-        raw = load_sweep(path)
-        out = np.empty(raw.shape, np.float32)  # the ring index is not used downstream; the time lag is
+    raws = [load_sweep(path) for path in files]
+    # the ring index is not used downstream; the time lag takes its column
+    out = np.empty((sum(len(raw) for raw in raws), len(SAMPLE_COLUMNS)), np.float32)
+    sweeps, origins, dropped, row = [], [], 0, 0
+    for raw, matrix, dt in zip(raws, transforms, dts, strict=True):
         kept, bad = _prepare_sweep(raw, np.ascontiguousarray(matrix, np.float64), float(dt), float(near_radius),
-                                   out)
+                                   out[row:row + len(raw)])
         dropped += bad
-        sweeps.append(out[:kept])
+        sweeps.append(out[row:row + kept])
         origins.append(matrix[:3, 3])
+        row += kept
+    packed = out[:row]
+    packed.flags.writeable = False  # merged() hands it out: no caller may change the sweeps through it
     return SampleSweeps(sweeps, np.asarray(origins, dtype=np.float64).reshape(-1, 3),
-                        np.asarray(dts, np.float64).reshape(-1), dropped)
+                        np.asarray(dts, np.float64).reshape(-1), dropped, packed)
 
 
 def read_sample(index: SampleIndex, i: int, dataroot: str | Path, near_radius: float,

@@ -7,7 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from wysiwyg.pipeline import objects
+from wysiwyg.pipeline import store as store_module
+from wysiwyg.pipeline.chunks import FILL_BLOCK, _all_fill
 from wysiwyg.pipeline.store import BAD, COMPLETE, VisibilityStore
 
 
@@ -45,6 +49,9 @@ def test_direct_chunk_writes_equal_zarrs_bytes(tiny_train_store: Path, tmp_path:
         (5, rng.integers(-1, 2, shape).astype(np.int8), rng.integers(0, 256, shape).astype(np.uint8), 0,
          np.array([objects.ROWS_PER_CHUNK + 17, 3][:max_boxes], np.int32)),
         (6, np.zeros(shape, np.int8), np.zeros(shape, np.uint8), 0, np.zeros(2, np.int32)),
+        # all the fill value but the last voxel: a chunk file all the same
+        (7, np.zeros(shape, np.int8), np.eye(1, int(np.prod(shape)), int(np.prod(shape)) - 1, np.uint8).reshape(shape),
+         0, np.zeros(2, np.int32)),
         # sample 5 written again, smaller (a rebuilt database): its old chunks go, as zarr's overwrite
         (5, rng.integers(-1, 2, shape).astype(np.int8), rng.integers(0, 256, shape).astype(np.uint8), 1,
          np.array([9, 0][:max_boxes], np.int32)),
@@ -133,3 +140,37 @@ def test_a_write_killed_midway_leaves_no_cut_chunk(tiny_train_store: Path, tmp_p
             write_chunk(store.node(name).metadata, path / name, (1,), value)
     monkeypatch.undo()
     assert store.nonfinite()[1] == 3 and store.status()[1] == COMPLETE
+
+
+@settings(max_examples=60, deadline=None)
+@given(size=st.integers(0, 3 * FILL_BLOCK + 5), where=st.floats(0, 1), differs=st.booleans(),
+       fill=st.sampled_from([0, -1, 7]))
+def test_the_blockwise_fill_check_equals_the_whole_comparison(size: int, where: float, differs: bool,
+                                                              fill: int) -> None:
+    data = np.full(size, fill, np.int8)
+    if differs and size:
+        data[min(size - 1, int(where * size))] = fill + 1
+    assert _all_fill(data.reshape(1, -1), fill) == bool(np.all(data == fill))
+
+
+def test_a_store_made_at_another_zstd_level_is_written_at_its_own(tiny_train_store: Path, tmp_path: Path,
+                                                                   monkeypatch) -> None:
+    """The writes take the codecs from the array's metadata: a store made at zstd level 3 (as
+    stores were before level 1) gets level-3 chunks when it is resumed."""
+    from numcodecs import Zstd
+    from zarr.codecs import ZstdCodec
+
+    source = VisibilityStore.open(tiny_train_store)
+    path = tmp_path / "level3.zarr"
+    monkeypatch.setattr(store_module, "COMPRESSOR", ZstdCodec(level=3))
+    VisibilityStore.create(path, source.spec, source.index)
+    monkeypatch.undo()
+    store = VisibilityStore.open(path, mode="r+")
+    shape = store.spec.grid.shape
+    temporal = np.random.default_rng(1).integers(0, 4, shape).astype(np.uint8)
+    store.write_sample(2, np.ones(shape, np.int8), temporal, 0, objects.SampleObjects(np.zeros((0, 5), np.float32),
+                                                                                      np.zeros(0, np.int32)))
+    chunk = path / "temporal" / store.node("temporal").metadata.encode_chunk_key((2, 0, 0, 0))
+    assert chunk.read_bytes() == Zstd(level=3).encode(temporal)
+    assert store.node("temporal").metadata.codecs[-1].level == 3
+    np.testing.assert_array_equal(store.temporal_raw(2), temporal)

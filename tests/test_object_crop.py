@@ -1,5 +1,5 @@
-"""The object crop kernel (`objects._in_moving_boxes`, binned on the BEV grid) against the obvious
-reference: each box's mask over every point (`points_in_box`), in point order."""
+"""The object crop kernel (`objects._in_moving_boxes`, the runs of BEV bins each footprint crosses)
+against the obvious reference: each box's mask over every point (`points_in_box`), in point order."""
 
 from __future__ import annotations
 
@@ -9,9 +9,18 @@ from hypothesis import strategies as st
 from wysiwyg.pipeline.objects import _in_moving_boxes, points_in_box
 
 
+def crop(points: np.ndarray, starts: np.ndarray, dts: np.ndarray, boxes: np.ndarray,
+         velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel's CSR (ptr, idx), its rows checked against the points it names."""
+    ptr, idx, rows = _in_moving_boxes(points, starts, dts, boxes, velocity)
+    assert rows.dtype == np.float32 and rows.shape == (len(idx), points.shape[1])
+    np.testing.assert_array_equal(rows, points[idx])
+    return ptr, idx
+
+
 def _in_boxes(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The kernel on boxes standing still, the points one sweep."""
-    return _in_moving_boxes(points, np.array([0, len(points)]), np.zeros(1), boxes, np.zeros((len(boxes), 2)))
+    return crop(points, np.array([0, len(points)]), np.zeros(1), boxes, np.zeros((len(boxes), 2)))
 
 
 def reference(points: np.ndarray, boxes: np.ndarray) -> list[np.ndarray]:
@@ -37,6 +46,14 @@ def test_the_binned_crop_equals_every_box_against_every_point(seed: int, n: int,
         half_l = boxes[j, 4] / 2
         points[: n // 3, 0] = boxes[j, 0] + c * half_l
         points[: n // 3, 1] = boxes[j, 1] + s * half_l
+        # the footprint's corners: the ends of the runs of bins the crop lists per row
+        corner = j[: n // 6]
+        sign = rng.choice([-1.0, 1.0], (len(corner), 2))
+        half_w = boxes[corner, 3] / 2
+        points[: len(corner), 0] = boxes[corner, 0] + sign[:, 0] * c[: len(corner)] * half_l[: len(corner)] \
+            - sign[:, 1] * s[: len(corner)] * half_w
+        points[: len(corner), 1] = boxes[corner, 1] + sign[:, 0] * s[: len(corner)] * half_l[: len(corner)] \
+            + sign[:, 1] * c[: len(corner)] * half_w
         points[n // 3: n // 2, :2] = np.round(points[n // 3: n // 2, :2])  # whole metres: the bins' edges
     points = points.astype(np.float32)
     ptr, idx = _in_boxes(points, boxes)
@@ -68,7 +85,7 @@ def test_moving_boxes_crop_each_sweep_where_the_box_stood(seed: int, sizes: list
     n = int(starts[-1])
     near = boxes[rng.integers(0, k, n)] if k else np.zeros((n, 7))
     points = np.column_stack([near[:, :3] + rng.normal(0, 2.5, (n, 3)), np.zeros((n, 2))]).astype(np.float32)
-    ptr, idx = _in_moving_boxes(points, starts, dts, boxes, velocity)
+    ptr, idx = crop(points, starts, dts, boxes, velocity)
     for j in range(k):
         want = []
         for g in range(len(sizes)):

@@ -92,3 +92,29 @@ def test_a_sweep_cut_anywhere_but_between_points_is_refused(tmp_path: Path) -> N
         else:
             with pytest.raises(SweepError, match="cut.pcd.bin"):
                 load_sweep(path)
+
+
+def test_a_samples_sweeps_are_parts_of_one_array_that_merged_hands_out_uncopied(tmp_path: Path) -> None:
+    """load_sample_sweeps reads the sweeps one after another into one array: merged() is that
+    array (read-only, the concatenation of the sweeps), each sweep still its own array; a sample
+    built from separate arrays is concatenated."""
+    rng = np.random.default_rng(3)
+    files, raws = [], []
+    for s, n in enumerate((40, 0, 25)):
+        raw = np.concatenate([rng.normal(0, 8, (n, 3)), rng.uniform(0, 1, (n, 2))], 1).astype(np.float32)
+        raw[:5, :2] *= 0.01  # near the sensor: dropped, so the parts are shorter than the files
+        path = tmp_path / f"{s}.pcd.bin"
+        (raw if n else np.zeros((1, 5), np.float32)).tofile(path)
+        files.append(str(path))
+        raws.append(raw)
+    matrices = np.stack([rigid(0.1 * s, 0.0, rng.normal(0, 2, 3)) for s in range(3)])
+    dts = np.array([0.0, 0.05, 0.1])
+    sample = load_sample_sweeps(files, matrices, dts, 1.0)
+    merged = sample.merged()
+    np.testing.assert_array_equal(merged, np.concatenate(sample.points))
+    for raw, matrix, dt, part in zip(raws, matrices, dts, sample.points, strict=True):
+        np.testing.assert_array_equal(part, reference(raw, matrix, dt, 1.0)[0] if len(raw) else np.zeros((0, 5)))
+        assert part.size == 0 or np.shares_memory(part, merged)
+    assert not merged.flags.writeable and sample.points[0].flags.writeable
+    loose = SampleSweeps([p.copy() for p in sample.points], sample.origins, sample.dts)
+    np.testing.assert_array_equal(loose.merged(), merged)
