@@ -53,6 +53,7 @@ from wysiwyg.pipeline.store import COMPRESSOR, VisibilityStore
 from wysiwyg.pipeline.sweeps import load_sample_sweeps
 
 TRAINVAL_SAMPLES = 34_149
+TRAIN_SAMPLES = 28_130
 
 
 def start_worker(job: Job, cfg) -> None:
@@ -69,9 +70,10 @@ def start_worker(job: Job, cfg) -> None:
 
 def run(prepared: Prepared, cfg, workers: int, folder: Path, repeat: int) -> tuple[float, float, float, int, dict]:
     """(seconds of the samples, seconds of the workers' start, seconds to flush the store to disk,
-    samples, bytes per sample). The store is flushed and deleted after its run: the kernel writes
-    dirty pages back once they pass a tenth of the memory, and a store left in the page cache
-    would be written back during a later run, on the cores it measures."""
+    samples, bytes per sample: each volume's and the object database's). The store is flushed and
+    deleted after its run: the kernel writes dirty pages back once they pass a tenth of the memory,
+    and a store left in the page cache would be written back during a later run, on the cores it
+    measures."""
     store = folder / f"w{workers}-{repeat}.zarr"
     first = plan(prepared.index, np.arange(1), prepared.dataroot, prepared.split in TRAIN_SPLITS)[0]
     with local_cluster(workers) as client:
@@ -84,6 +86,8 @@ def run(prepared: Prepared, cfg, workers: int, folder: Path, repeat: int) -> tup
                              on_start=lambda total, todo: started.append(time.perf_counter()))
         seconds = time.perf_counter() - started[0]
     size = VisibilityStore.open(store).bytes_per_sample()
+    size["objects"] = sum(f.stat().st_size for name in (object_db.POINTS_GROUP, object_db.COUNTS_ARRAY)
+                          for f in (store / name).rglob("*") if f.is_file()) / summary.samples
     t0 = time.perf_counter()
     os.sync()
     flush = time.perf_counter() - t0
@@ -163,8 +167,8 @@ def main() -> None:
                 rows.append((workers, samples, f"{seconds:.1f}", f"{samples / seconds:.2f}", f"{start:.2f}",
                              f"{samples / (seconds + start):.2f}", f"{flush:.1f}", f"{size['instantaneous'] / 1e3:.0f}",
                              f"{size['temporal'] / 1e3:.0f}",
-                             f"{(size['instantaneous'] + size['temporal']) / 1e3:.0f}"))
-    total_kb = float(rows[-1][-1])
+                             f"{(size['instantaneous'] + size['temporal']) / 1e3:.0f}", f"{size['objects'] / 1e3:.0f}"))
+    total_kb, objects_kb = float(rows[-1][-2]), float(rows[-1][-1])
     print(f"machine: {machine()}")
     print(f"dataset: {args.dataroot} {args.split}, config {cfg.name} (grid {cfg.grid.shape}, "
           f"{cfg.sweeps.n_sweeps} previous sweeps, {cfg.logodds.clamp and 'clamped' or 'unclamped'})")
@@ -173,13 +177,15 @@ def main() -> None:
                  for k, v in per_stage.items()], ("stage", "ms per sample", "x raycast")))
     print()
     print(table(rows, ("workers", "samples", "s", "samples/s", "worker start s", "samples/s with start",
-                       "flush s", "KB instantaneous", "KB temporal", "KB both")))
+                       "flush s", "KB instantaneous", "KB temporal", "KB both", "KB objects")))
     print()
     pairs = [p[2] / p[1] for p in pair_rates]
     print(f"scaling 1 -> 2 workers, best of {args.repeats} each: {rates[2] / rates[1]:.2f}x (target >= 1.8x); "
           f"with the workers' start: {with_start[2] / with_start[1]:.2f}x; each pair: "
           + ", ".join(f"{p:.2f}x" for p in pairs))
-    print(f"store per sample: {total_kb:.0f} KB (target <= 500 KB at the paper grid)")
+    print(f"store per sample: {total_kb:.0f} KB of volumes (target <= 500 KB at the paper grid)"
+          + (f", {objects_kb:.0f} KB of object database (nuScenes train, {TRAIN_SAMPLES} samples: "
+             f"{TRAIN_SAMPLES * objects_kb / 1e6:.1f} GB)" if objects_kb else ""))
     print(f"projection for nuScenes trainval ({TRAINVAL_SAMPLES} samples) on this machine, 2 workers: "
           f"{TRAINVAL_SAMPLES / rates[2] / 3600:.1f} h, {TRAINVAL_SAMPLES * total_kb / 1e6:.1f} GB")
     print(f"on 16 workers at one worker's rate each: {TRAINVAL_SAMPLES / (16 * rates[1]) / 3600:.2f} h")
