@@ -37,6 +37,7 @@ import numpy as np
 from common import machine, table
 from wysiwyg.pipeline import objects as object_db
 from wysiwyg.pipeline.config import load_config
+from wysiwyg.pipeline.nuscenes_index import build_index, find_version, missing_sweeps, split_scenes
 from wysiwyg.pipeline.preprocess import (
     TRAIN_SPLITS,
     Job,
@@ -66,6 +67,22 @@ def start_worker(job: Job, cfg) -> None:
     if job.boxes is not None:
         object_db.extract_objects(sample, job.boxes)
     Zstd(level=COMPRESSOR.level).encode(inst)
+
+
+def index_cost(dataroot: Path, split: str, cfg) -> tuple[float, float, int]:
+    """What `prepare` costs the client before any cluster: (s to load the version's tables with
+    the devkit, s to index the split and check its sweep files, samples in the version). The
+    devkit's import (a fixed 2-3 s) is not timed."""
+    from nuscenes import NuScenes
+
+    version = find_version(dataroot)
+    split_name, _ = split_scenes(version, split)
+    t0 = time.perf_counter()
+    nusc = NuScenes(version, str(dataroot), verbose=False)
+    t1 = time.perf_counter()
+    index = build_index(nusc, split_name, cfg.sweeps.n_sweeps)
+    missing_sweeps(index, dataroot)
+    return t1 - t0, time.perf_counter() - t1, len(nusc.sample)
 
 
 def run(prepared: Prepared, cfg, workers: int, folder: Path, repeat: int) -> tuple[float, float, float, int, dict]:
@@ -148,6 +165,7 @@ def main() -> None:
     if not args.dataroot.exists():
         sys.exit(f"{args.dataroot} not found: run `make demo` or `wysiwyg simulate --dataroot {args.dataroot}`")
     cfg = load_config(args.config)
+    tables_s, index_s, version_samples = index_cost(args.dataroot, args.split, cfg)
     prepared = prepare(args.dataroot, args.split, cfg)  # the devkit index, once for every run
     rows, rates, with_start, starts = [], {}, {}, []
     with tempfile.TemporaryDirectory() as tmp:
@@ -186,12 +204,22 @@ def main() -> None:
     print(f"store per sample: {total_kb:.0f} KB of volumes (target <= 500 KB at the paper grid)"
           + (f", {objects_kb:.0f} KB of object database (nuScenes train, {TRAIN_SAMPLES} samples: "
              f"{TRAIN_SAMPLES * objects_kb / 1e6:.1f} GB)" if objects_kb else ""))
+    index_ms = 1e3 * index_s / len(prepared.index)
+    # a split's run loads the whole version's tables and indexes the split's samples: trainval is
+    # two runs (train, val), its tables 34,149 samples' worth each time
+    trainval_index_min = (2 * tables_s * TRAINVAL_SAMPLES / version_samples + TRAINVAL_SAMPLES * index_ms / 1e3) / 60
+    print(f"before the cluster, in the client: the devkit's tables {tables_s:.1f} s ({version_samples} samples), "
+          f"the index and the file checks {index_ms:.1f} ms a sample; for trainval (two runs) "
+          f"{trainval_index_min:.1f} min")
     print(f"projection for nuScenes trainval ({TRAINVAL_SAMPLES} samples) on this machine, 2 workers: "
           f"{TRAINVAL_SAMPLES / rates[2] / 3600:.1f} h, {TRAINVAL_SAMPLES * total_kb / 1e6:.1f} GB")
-    print(f"on 16 workers at one worker's rate each: {TRAINVAL_SAMPLES / (16 * rates[1]) / 3600:.2f} h")
+    print(f"on 16 workers at one worker's rate each: {TRAINVAL_SAMPLES / (16 * rates[1]) / 60:.1f} min, "
+          "the index aside")
     if args.json:
         figures = {**per_stage, "samples_per_s_1_worker": rates[1], "samples_per_s_2_workers": rates[2],
-                   "scaling_each_pair": pairs,
+                   "scaling_each_pair": pairs, "tables_s": tables_s, "index_ms_per_sample": index_ms,
+                   "trainval_index_min": trainval_index_min,
+                   "objects_kb_per_sample": objects_kb,
                    "worker_start_s": statistics.median(starts), "samples_per_s_1_worker_with_start": with_start[1],
                    "samples_per_s_2_workers_with_start": with_start[2],
                    "split": args.split, "config": cfg.name, "machine": machine()}

@@ -126,6 +126,28 @@ def _matrix(translation, rotation) -> np.ndarray:
     return m
 
 
+def _lidar_boxes(nusc, sample: dict, cs: dict, pose: dict) -> list[tuple[dict, np.ndarray, np.ndarray, float]]:
+    """(annotation, centre, size, yaw) of each annotation of a sample, in its keyframe lidar frame:
+    the devkit's ``get_sample_data`` steps (translate, rotate by the inverse pose, the same for the
+    sensor), operation for operation, so the floats are its floats; the inverse rotations are made
+    once a sample rather than twice a box (nine tenths of the devkit's time here)."""
+    from pyquaternion import Quaternion
+
+    pose_inverse, sensor_inverse = Quaternion(pose["rotation"]).inverse, Quaternion(cs["rotation"]).inverse
+    pose_matrix, sensor_matrix = pose_inverse.rotation_matrix, sensor_inverse.rotation_matrix
+    out = []
+    for token in sample["anns"]:
+        ann = nusc.get("sample_annotation", token)
+        centre = np.array(ann["translation"])
+        centre += -np.array(pose["translation"])
+        centre = np.dot(pose_matrix, centre)
+        centre += -np.array(cs["translation"])
+        centre = np.dot(sensor_matrix, centre)
+        orientation = sensor_inverse * (pose_inverse * Quaternion(ann["rotation"]))
+        out.append((ann, centre, np.array(ann["size"]), orientation.yaw_pitch_roll[0]))
+    return out
+
+
 def build_index(nusc, split: str, n_sweeps: int) -> SampleIndex:
     """Walks the split's scenes with a loaded ``NuScenes`` and collects every sample."""
     from nuscenes.eval.detection.utils import category_to_detection_name
@@ -140,6 +162,13 @@ def build_index(nusc, split: str, n_sweeps: int) -> SampleIndex:
     box_rows: dict[str, list] = {k: [] for k in Boxes.__dataclass_fields__}
     offsets = [0]
     n_slots = n_sweeps + 1
+    matrices: dict[str, np.ndarray] = {}  # per pose or sensor token: a sweep's pose serves several samples
+
+    def matrix(record: dict) -> np.ndarray:
+        if record["token"] not in matrices:
+            matrices[record["token"]] = _matrix(record["translation"], record["rotation"])
+        return matrices[record["token"]]
+
     for scene in scenes:
         token = scene["first_sample_token"]
         while token:
@@ -155,8 +184,7 @@ def build_index(nusc, split: str, n_sweeps: int) -> SampleIndex:
             while current is not None and count < n_slots:
                 c_cs = nusc.get("calibrated_sensor", current["calibrated_sensor_token"])
                 c_pose = nusc.get("ego_pose", current["ego_pose_token"])
-                transforms[count] = (keyframe_from_global @ _matrix(c_pose["translation"], c_pose["rotation"])
-                                     @ _matrix(c_cs["translation"], c_cs["rotation"]))
+                transforms[count] = keyframe_from_global @ matrix(c_pose) @ matrix(c_cs)
                 paths[count] = current["filename"]
                 dts[count] = (sd["timestamp"] - current["timestamp"]) / 1e6
                 count += 1
@@ -166,22 +194,20 @@ def build_index(nusc, split: str, n_sweeps: int) -> SampleIndex:
                                ("sweep_count", count), ("sweep_path", paths), ("sweep_transform", transforms),
                                ("sweep_dt", dts)):
                 rows[key].append(value)
-            _, boxes, _ = nusc.get_sample_data(sd["token"])
-            for box in boxes:
-                ann = nusc.get("sample_annotation", box.token)
+            for ann, centre, size, yaw in _lidar_boxes(nusc, sample, cs, pose):
                 name = category_to_detection_name(ann["category_name"])
                 if name is None:
                     continue
-                velocity = keyframe_from_global[:3, :3] @ nusc.box_velocity(box.token)
+                velocity = keyframe_from_global[:3, :3] @ nusc.box_velocity(ann["token"])
                 attr = nusc.get("attribute", ann["attribute_tokens"][0])["name"] if ann["attribute_tokens"] else ""
-                w, l, h = box.wlh
-                box_rows["box"].append([*box.center, w, l, h, box.orientation.yaw_pitch_roll[0]])
+                w, l, h = size
+                box_rows["box"].append([*centre, w, l, h, yaw])
                 box_rows["velocity"].append(velocity[:2])
                 box_rows["label"].append(DETECTION_CLASSES.index(name))
                 box_rows["num_points"].append(ann["num_lidar_pts"])
                 box_rows["visibility"].append(int(ann["visibility_token"]))
                 box_rows["attribute"].append(attr)
-                box_rows["token"].append(box.token)
+                box_rows["token"].append(ann["token"])
             offsets.append(len(box_rows["token"]))
             token = sample["next"]
     boxes_all = Boxes(

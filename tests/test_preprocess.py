@@ -55,19 +55,23 @@ def _sample_inputs(store: VisibilityStore, i: int):
 
 
 def test_index_matches_the_devkit(train_store: Path, mini_nusc) -> None:
+    from nuscenes.eval.detection.utils import category_to_detection_name
+
     store = VisibilityStore.open(train_store)
     index = store.index
     assert store.spec.split == "mini_train" and len(index) == 32
     assert (index.sweep_count == 11).all()  # the keyframe and 10 previous sweeps
     np.testing.assert_allclose(index.sweep_transform[:, 0], np.tile(np.eye(4), (32, 1, 1)), atol=1e-9)
     assert (index.sweep_dt[:, 0] == 0).all() and (np.diff(index.sweep_dt, axis=1) > 0).all()
-    i = 5
-    _, boxes, _ = mini_nusc.get_sample_data(mini_nusc.get("sample", index.token[i])["data"]["LIDAR_TOP"])
-    mine = index.boxes(i)
-    by_token = {b.token: b for b in boxes}
-    for row, token in zip(mine.box, mine.token, strict=True):
-        np.testing.assert_allclose(row[:3], by_token[as_text(token)].center, atol=1e-6)
-        assert row[6] == pytest.approx(by_token[as_text(token)].orientation.yaw_pitch_roll[0], abs=1e-6)
+    # every box is the devkit's get_sample_data box to the last bit (the index redoes its steps
+    # without its per-box overhead), in its order, less the boxes of no detection class
+    for i in range(len(index)):
+        _, boxes, _ = mini_nusc.get_sample_data(mini_nusc.get("sample", index.token[i])["data"]["LIDAR_TOP"])
+        kept = [b for b in boxes if category_to_detection_name(b.name) is not None]
+        mine = index.boxes(i)
+        assert [as_text(t) for t in mine.token] == [b.token for b in kept]
+        for row, box in zip(mine.box, kept, strict=True):
+            assert row.tolist() == [*box.center, *box.wlh, box.orientation.yaw_pitch_roll[0]]
     # the strings that grow with the dataset are held as ASCII bytes, a quarter of numpy's str
     assert {a.dtype.kind for a in (index.boxes_all.token, index.boxes_all.attribute, index.sweep_path)} == {"S"}
 
