@@ -58,16 +58,20 @@ def preprocess(split: str, workers: int, dataroot: Path, version: str | None, co
         if workers == 0 and scheduler is None:
             executor = stage.execute_serial
         else:
-            if scheduler is not None:
-                from distributed import Client
-
-                client = stack.enter_context(Client(scheduler))
-            else:
-                client = stack.enter_context(stage.local_cluster(workers))
-            click.echo(f"dask dashboard: {client.dashboard_link}")
+            clients: list = []
 
             def executor(jobs, settings):
-                return stage.execute_dask(jobs, settings, client)
+                if not jobs:  # a finished store: no cluster to start (2 s on a small machine)
+                    return iter(())
+                if not clients:
+                    if scheduler is not None:
+                        from distributed import Client
+
+                        clients.append(stack.enter_context(Client(scheduler)))
+                    else:
+                        clients.append(stack.enter_context(stage.local_cluster(workers)))
+                    click.echo(f"dask dashboard: {clients[0].dashboard_link}")
+                return stage.execute_dask(jobs, settings, clients[0])
         try:
             summary = stage.preprocess(dataroot, split, cfg, store, version, executor, skip_bad, overwrite,
                                        objects=not no_objects, on_start=on_start,

@@ -153,6 +153,11 @@ def test_a_rerun_of_a_finished_store_changes_no_byte(train_store: Path, mini_dat
     assert res.exit_code == 0, res.output
     assert "32 of 32 samples already in the store" in res.output and " 0 computed now" in res.output
     assert _checksums(path) == before
+    # on dask too, without starting a cluster for nothing
+    res = CliRunner().invoke(cli, ["preprocess", "--split", "train", "--workers", "2", "--dataroot",
+                                   str(mini_dataroot), "--config", "tiny", "--store", str(path), "--quiet"])
+    assert res.exit_code == 0 and " 0 computed now" in res.output and "dask dashboard" not in res.output, res.output
+    assert _checksums(path) == before
     store = VisibilityStore.open(path)
     db = open_objects(store.group, store.index, np.arange(32), path, "x")
     assert len(db) > 100 and f"object database: {len(db)} objects" in res.output
