@@ -127,14 +127,14 @@ def timed_stages(jobs: list[Job], settings) -> dict[str, list[float]]:
         t0 = time.perf_counter()
         sample = load_sample_sweeps(list(job.files), job.transforms, job.dts, settings.sweeps.near_radius)
         t1 = time.perf_counter()
-        inst, temporal = compute_volumes(sample.points, sample.origins, settings.grid, settings.logodds, 1)
-        t2 = time.perf_counter()
         part = object_db.extract_objects(sample, job.boxes) if job.boxes is not None else None
+        t2 = time.perf_counter()
+        inst, temporal = compute_volumes(sample.points, sample.origins, settings.grid, settings.logodds, 1)
         t3 = time.perf_counter()
         open_store(settings.store, settings.run).write_sample(job.index, inst, temporal, sample.dropped, part)
         t4 = time.perf_counter()
-        if n:
-            for key, seconds in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0), strict=True):
+        if n:  # in run_job's order: the crop before the raycast
+            for key, seconds in zip(times, (t1 - t0, t3 - t2, t2 - t1, t4 - t3, t4 - t0), strict=True):
                 times[key].append(1e3 * seconds)
     return times
 

@@ -124,9 +124,10 @@ def run_job(job: Job, settings: JobSettings) -> JobResult:
         sample = load_sample_sweeps(list(job.files), job.transforms, job.dts, settings.sweeps.near_radius)
     except SweepError as err:
         return JobResult(job.index, job.token, BAD, str(err), 0, 0, time.perf_counter() - start)
+    # the crop first, while the points just read are in the cache (the raycast's volumes evict them)
+    part = object_db.extract_objects(sample, job.boxes) if job.boxes is not None else None
     inst, temporal = compute_volumes(sample.points, sample.origins, settings.grid, settings.logodds, settings.threads)
     store = open_store(settings.store, settings.run)
-    part = object_db.extract_objects(sample, job.boxes) if job.boxes is not None else None
     n_objects = int((part.num_points > 0).sum()) if part is not None else 0
     store.write_sample(job.index, inst, temporal, sample.dropped, part)
     return JobResult(job.index, job.token, COMPLETE, "", sample.dropped, n_objects, time.perf_counter() - start)
