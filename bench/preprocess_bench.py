@@ -31,6 +31,7 @@ import statistics
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -85,14 +86,33 @@ def index_cost(dataroot: Path, split: str, cfg) -> tuple[float, float, int]:
     return t1 - t0, time.perf_counter() - t1, len(nusc.sample)
 
 
-def run(prepared: Prepared, cfg, workers: int, folder: Path, repeat: int) -> tuple[float, float, float, int, dict]:
-    """(seconds of the samples, seconds of the workers' start, seconds to flush the store to disk,
-    samples, bytes per sample: each volume's and the object database's). The store is flushed and
-    deleted after its run: the kernel writes dirty pages back once they pass a tenth of the memory,
+@dataclass(frozen=True)
+class Run:
+    """One run of the split on a local cluster."""
+
+    seconds: float  # the samples, from the plan to the last result
+    start: float  # the workers' one-off start, timed apart
+    flush: float  # the store's flush to disk after the run
+    samples: int
+    size: dict  # bytes per sample: each volume's and the object database's
+    job_seconds: list[float]  # each sample's time in run_job, in its worker
+    workers: int
+
+    @property
+    def busy(self) -> float:
+        """The share of the workers' wall time spent in run_job: 1 when the pipeline never keeps a
+        worker waiting, whatever the machine does to each worker's speed."""
+        return sum(self.job_seconds) / (self.seconds * self.workers)
+
+
+def run(prepared: Prepared, cfg, workers: int, folder: Path, repeat: int) -> Run:
+    """Runs the split on a new local cluster of ``workers`` into a fresh store, which is flushed and
+    deleted afterwards: the kernel writes dirty pages back once they pass a tenth of the memory,
     and a store left in the page cache would be written back during a later run, on the cores it
     measures."""
     store = folder / f"w{workers}-{repeat}.zarr"
     first = plan(prepared.index, np.arange(1), prepared.dataroot, prepared.split in TRAIN_SPLITS)[0]
+    job_seconds: list[float] = []
     with local_cluster(workers) as client:
         t0 = time.perf_counter()
         client.run(start_worker, first, cfg)  # on every worker at once
@@ -100,7 +120,8 @@ def run(prepared: Prepared, cfg, workers: int, folder: Path, repeat: int) -> tup
         started: list[float] = []  # timed from the plan on
         summary = preprocess(prepared.dataroot, prepared.split, cfg, store_path=store, prepared=prepared,
                              executor=lambda jobs, settings: execute_dask(jobs, settings, client),
-                             on_start=lambda total, todo: started.append(time.perf_counter()))
+                             on_start=lambda total, todo: started.append(time.perf_counter()),
+                             on_result=lambda result: job_seconds.append(result.seconds))
         seconds = time.perf_counter() - started[0]
     size = VisibilityStore.open(store).bytes_per_sample()
     size["objects"] = sum(f.stat().st_size for name in (object_db.POINTS_GROUP, object_db.COUNTS_ARRAY)
@@ -109,7 +130,7 @@ def run(prepared: Prepared, cfg, workers: int, folder: Path, repeat: int) -> tup
     os.sync()
     flush = time.perf_counter() - t0
     shutil.rmtree(store)
-    return seconds, start, flush, summary.samples, size
+    return Run(seconds, start, flush, summary.samples, size, job_seconds, workers)
 
 
 def timed_stages(jobs: list[Job], settings) -> dict[str, list[float]]:
@@ -167,7 +188,7 @@ def main() -> None:
     cfg = load_config(args.config)
     tables_s, index_s, version_samples = index_cost(args.dataroot, args.split, cfg)
     prepared = prepare(args.dataroot, args.split, cfg)  # the devkit index, once for every run
-    rows, rates, with_start, starts = [], {}, {}, []
+    rows, rates, with_start, starts, busy = [], {}, {}, [], {}
     with tempfile.TemporaryDirectory() as tmp:
         per_stage = stages(prepared, cfg, args.samples, Path(tmp))
         # alternated, 1 2 2 1 1 2 ..., and the best of each kept: the two rates then see the same
@@ -177,15 +198,19 @@ def main() -> None:
         for repeat in range(args.repeats):
             pair_rates.append({})
             for workers in ((1, 2) if repeat % 2 == 0 else (2, 1)):
-                seconds, start, flush, samples, size = run(prepared, cfg, workers, Path(tmp), repeat)
-                pair_rates[-1][workers] = samples / seconds
-                rates[workers] = max(rates.get(workers, 0.0), samples / seconds)
-                with_start[workers] = max(with_start.get(workers, 0.0), samples / (seconds + start))
-                starts.append(start)
-                rows.append((workers, samples, f"{seconds:.1f}", f"{samples / seconds:.2f}", f"{start:.2f}",
-                             f"{samples / (seconds + start):.2f}", f"{flush:.1f}", f"{size['instantaneous'] / 1e3:.0f}",
-                             f"{size['temporal'] / 1e3:.0f}",
-                             f"{(size['instantaneous'] + size['temporal']) / 1e3:.0f}", f"{size['objects'] / 1e3:.0f}"))
+                r = run(prepared, cfg, workers, Path(tmp), repeat)
+                rate = r.samples / r.seconds
+                pair_rates[-1][workers] = rate
+                rates[workers] = max(rates.get(workers, 0.0), rate)
+                with_start[workers] = max(with_start.get(workers, 0.0), r.samples / (r.seconds + r.start))
+                starts.append(r.start)
+                busy.setdefault(workers, []).append(r.busy)
+                rows.append((workers, r.samples, f"{r.seconds:.1f}", f"{rate:.2f}", f"{r.start:.2f}",
+                             f"{r.samples / (r.seconds + r.start):.2f}", f"{100 * r.busy:.1f}",
+                             f"{1e3 * statistics.median(r.job_seconds):.1f}", f"{r.flush:.1f}",
+                             f"{r.size['instantaneous'] / 1e3:.0f}", f"{r.size['temporal'] / 1e3:.0f}",
+                             f"{(r.size['instantaneous'] + r.size['temporal']) / 1e3:.0f}",
+                             f"{r.size['objects'] / 1e3:.0f}"))
     total_kb, objects_kb = float(rows[-1][-2]), float(rows[-1][-1])
     print(f"machine: {machine()}")
     print(f"dataset: {args.dataroot} {args.split}, config {cfg.name} (grid {cfg.grid.shape}, "
@@ -195,12 +220,17 @@ def main() -> None:
                  for k, v in per_stage.items()], ("stage", "ms per sample", "x raycast")))
     print()
     print(table(rows, ("workers", "samples", "s", "samples/s", "worker start s", "samples/s with start",
-                       "flush s", "KB instantaneous", "KB temporal", "KB both", "KB objects")))
+                       "workers busy %", "ms a sample in a worker", "flush s", "KB instantaneous", "KB temporal",
+                       "KB both", "KB objects")))
     print()
     pairs = [p[2] / p[1] for p in pair_rates]
+    pipeline_scaling = 2 * min(busy[2]) / max(busy[1])
     print(f"scaling 1 -> 2 workers, best of {args.repeats} each: {rates[2] / rates[1]:.2f}x (target >= 1.8x); "
           f"with the workers' start: {with_start[2] / with_start[1]:.2f}x; each pair: "
           + ", ".join(f"{p:.2f}x" for p in pairs))
+    print(f"the workers busy in run_job: 1 worker {100 * min(busy[1]):.1f}-{100 * max(busy[1]):.1f} %, 2 workers "
+          f"{100 * min(busy[2]):.1f}-{100 * max(busy[2]):.1f} %: the pipeline's own scaling at least "
+          f"{pipeline_scaling:.2f}x, the rest is each worker's speed on this machine (its ms a sample)")
     print(f"store per sample: {total_kb:.0f} KB of volumes (target <= 500 KB at the paper grid)"
           + (f", {objects_kb:.0f} KB of object database (nuScenes train, {TRAIN_SAMPLES} samples: "
              f"{TRAIN_SAMPLES * objects_kb / 1e6:.1f} GB)" if objects_kb else ""))
@@ -217,7 +247,8 @@ def main() -> None:
           "the index aside")
     if args.json:
         figures = {**per_stage, "samples_per_s_1_worker": rates[1], "samples_per_s_2_workers": rates[2],
-                   "scaling_each_pair": pairs, "tables_s": tables_s, "index_ms_per_sample": index_ms,
+                   "scaling_each_pair": pairs, "pipeline_scaling": pipeline_scaling,
+                   "tables_s": tables_s, "index_ms_per_sample": index_ms,
                    "trainval_index_min": trainval_index_min,
                    "objects_kb_per_sample": objects_kb,
                    "worker_start_s": statistics.median(starts), "samples_per_s_1_worker_with_start": with_start[1],
