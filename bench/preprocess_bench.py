@@ -38,7 +38,7 @@ import numpy as np
 from common import machine, table
 from wysiwyg.pipeline import objects as object_db
 from wysiwyg.pipeline.config import load_config
-from wysiwyg.pipeline.nuscenes_index import build_index, find_version, missing_sweeps, split_scenes
+from wysiwyg.pipeline.nuscenes_index import build_index, check_tables, find_version, missing_sweeps, split_scenes
 from wysiwyg.pipeline.preprocess import (
     TRAIN_SPLITS,
     Job,
@@ -48,7 +48,6 @@ from wysiwyg.pipeline.preprocess import (
     local_cluster,
     open_store,
     plan,
-    prepare,
     preprocess,
 )
 from wysiwyg.pipeline.store import COMPRESSOR, VisibilityStore
@@ -70,20 +69,25 @@ def start_worker(job: Job, cfg) -> None:
     Zstd(level=COMPRESSOR.level).encode(inst)
 
 
-def index_cost(dataroot: Path, split: str, cfg) -> tuple[float, float, int]:
-    """What `prepare` costs the client before any cluster: (s to load the version's tables with
-    the devkit, s to index the split and check its sweep files, samples in the version). The
-    devkit's import (a fixed 2-3 s) is not timed."""
+def prepare_timed(dataroot: Path, split: str, cfg) -> tuple[Prepared, float, float, int]:
+    """`prepare`'s steps, timed: (the prepared split, s to load the version's tables with the
+    devkit, s to index the split and check its sweep files, samples in the version). The devkit's
+    import (a fixed 2-3 s) is not timed."""
     from nuscenes import NuScenes
 
+    dataroot = Path(dataroot).resolve()
     version = find_version(dataroot)
     split_name, _ = split_scenes(version, split)
+    check_tables(dataroot, version)
     t0 = time.perf_counter()
     nusc = NuScenes(version, str(dataroot), verbose=False)
     t1 = time.perf_counter()
     index = build_index(nusc, split_name, cfg.sweeps.n_sweeps)
-    missing_sweeps(index, dataroot)
-    return t1 - t0, time.perf_counter() - t1, len(nusc.sample)
+    missing = missing_sweeps(index, dataroot)
+    index_s = time.perf_counter() - t1
+    if missing:
+        sys.exit(f"{len(missing)} sweep files of {split_name} are missing under {dataroot} (first: {missing[0][1]})")
+    return Prepared(dataroot, version, split_name, index), t1 - t0, index_s, len(nusc.sample)
 
 
 @dataclass(frozen=True)
@@ -186,8 +190,7 @@ def main() -> None:
     if not args.dataroot.exists():
         sys.exit(f"{args.dataroot} not found: run `make demo` or `wysiwyg simulate --dataroot {args.dataroot}`")
     cfg = load_config(args.config)
-    tables_s, index_s, version_samples = index_cost(args.dataroot, args.split, cfg)
-    prepared = prepare(args.dataroot, args.split, cfg)  # the devkit index, once for every run
+    prepared, tables_s, index_s, version_samples = prepare_timed(args.dataroot, args.split, cfg)  # once for all runs
     rows, rates, with_start, starts, busy = [], {}, {}, [], {}
     with tempfile.TemporaryDirectory() as tmp:
         per_stage = stages(prepared, cfg, args.samples, Path(tmp))

@@ -176,8 +176,7 @@ def build_index(nusc, split: str, n_sweeps: int) -> SampleIndex:
             sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
             cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
             pose = nusc.get("ego_pose", sd["ego_pose_token"])
-            lidar_to_ego = _matrix(cs["translation"], cs["rotation"])
-            ego_to_global = _matrix(pose["translation"], pose["rotation"])
+            lidar_to_ego, ego_to_global = matrix(cs), matrix(pose)
             keyframe_from_global = np.linalg.inv(ego_to_global @ lidar_to_ego)
             paths, transforms, dts = [""] * n_slots, np.tile(np.eye(4), (n_slots, 1, 1)), np.zeros(n_slots)
             current, count = sd, 0

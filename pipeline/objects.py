@@ -294,10 +294,7 @@ def write_sample(counts: ArrayV3Metadata, folder: Path, i: int, part: SampleObje
     if len(part.points):
         array = folder / POINTS_GROUP / str(i)
         meta = write_array(_points_layout(), array, part.points.shape)
-        n_chunks = -(-len(part.points) // ROWS_PER_CHUNK)
-        for c in range(n_chunks):  # the chunks' folders, made here rather than on a failed first write
-            (array / meta.encode_chunk_key((c, 0))).parent.mkdir(parents=True, exist_ok=True)
-        for c in range(n_chunks):
+        for c in range(-(-len(part.points) // ROWS_PER_CHUNK)):
             chunk = part.points[c * ROWS_PER_CHUNK:(c + 1) * ROWS_PER_CHUNK]
             if len(chunk) < ROWS_PER_CHUNK:  # the edge chunk is stored whole, as zarr stores it
                 chunk = np.concatenate([chunk, np.zeros((ROWS_PER_CHUNK - len(chunk), 5), np.float32)])

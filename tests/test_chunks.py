@@ -30,16 +30,22 @@ def zarr_write(path: Path, i: int, inst, temporal, nonfinite: int, part: objects
     root["status"][i] = COMPLETE
 
 
+def new_store(source: Path, path: Path) -> VisibilityStore:
+    """A new empty store at ``path`` of the split the store at ``source`` holds, as preprocess
+    makes one, open for writing."""
+    like = VisibilityStore.open(source)
+    VisibilityStore.create(path, like.spec, like.index)
+    return VisibilityStore.open(path, mode="r+")
+
+
 def files(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def test_direct_chunk_writes_equal_zarrs_bytes(tiny_train_store: Path, tmp_path: Path) -> None:
     ours, theirs = tmp_path / "ours.zarr", tmp_path / "theirs.zarr"
-    source = VisibilityStore.open(tiny_train_store)
-    for path in (ours, theirs):  # two new stores of the same split, as preprocess makes them
-        VisibilityStore.create(path, source.spec, source.index)
-    store = VisibilityStore.open(ours, mode="r+")
+    store = new_store(tiny_train_store, ours)
+    new_store(tiny_train_store, theirs)
     shape = store.spec.grid.shape
     max_boxes = zarr.open_group(str(ours))[objects.COUNTS_ARRAY].shape[1]
     rng = np.random.default_rng(0)
@@ -74,9 +80,7 @@ def test_the_per_sample_records_read_directly_equal_zarrs_reads(tiny_train_store
     from wysiwyg.pipeline.chunks import read_rows
 
     path = tmp_path / "records.zarr"
-    source = VisibilityStore.open(tiny_train_store)
-    VisibilityStore.create(path, source.spec, source.index)
-    store = VisibilityStore.open(path, mode="r+")
+    store = new_store(tiny_train_store, path)
     shape = store.spec.grid.shape
     empty = objects.SampleObjects(np.zeros((0, 5), np.float32), np.zeros(0, np.int32))
     store.write_sample(2, np.zeros(shape, np.int8), np.zeros(shape, np.uint8), 7, empty)
@@ -98,9 +102,7 @@ def test_a_sample_written_again_is_not_complete_until_its_last_chunk(tiny_train_
     from wysiwyg.pipeline.store import PENDING
 
     path = tmp_path / "rewrite.zarr"
-    source = VisibilityStore.open(tiny_train_store)
-    VisibilityStore.create(path, source.spec, source.index)
-    store = VisibilityStore.open(path, mode="r+")
+    store = new_store(tiny_train_store, path)
     shape = store.spec.grid.shape
     part = objects.SampleObjects(np.ones((9, 5), np.float32), np.array([9], np.int32))
     store.write_sample(1, np.ones(shape, np.int8), np.ones(shape, np.uint8), 0, part)
@@ -121,9 +123,7 @@ def test_a_write_killed_midway_leaves_no_cut_chunk(tiny_train_store: Path, tmp_p
     from wysiwyg.pipeline.chunks import write_chunk
 
     path = tmp_path / "cut.zarr"
-    source = VisibilityStore.open(tiny_train_store)
-    VisibilityStore.create(path, source.spec, source.index)
-    store = VisibilityStore.open(path, mode="r+")
+    store = new_store(tiny_train_store, path)
     shape = store.spec.grid.shape
     part = objects.SampleObjects(np.ones((9, 5), np.float32), np.array([9], np.int32))
     store.write_sample(1, np.ones(shape, np.int8), np.ones(shape, np.uint8), 3, part)
@@ -160,12 +160,10 @@ def test_a_store_made_at_another_zstd_level_is_written_at_its_own(tiny_train_sto
     from numcodecs import Zstd
     from zarr.codecs import ZstdCodec
 
-    source = VisibilityStore.open(tiny_train_store)
-    path = tmp_path / "level3.zarr"
     monkeypatch.setattr(store_module, "COMPRESSOR", ZstdCodec(level=3))
-    VisibilityStore.create(path, source.spec, source.index)
+    path = tmp_path / "level3.zarr"
+    store = new_store(tiny_train_store, path)
     monkeypatch.undo()
-    store = VisibilityStore.open(path, mode="r+")
     shape = store.spec.grid.shape
     temporal = np.random.default_rng(1).integers(0, 4, shape).astype(np.uint8)
     store.write_sample(2, np.ones(shape, np.int8), temporal, 0, objects.SampleObjects(np.zeros((0, 5), np.float32),
